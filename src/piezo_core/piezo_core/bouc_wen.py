@@ -1,0 +1,261 @@
+"""Bouc-Wen hysteresis model (paper Eq. 1, discrete form Eq. 3).
+
+Continuous model::
+
+    y  = d V - h
+    dh = alpha dV - beta |dV| h - gamma dV |h|
+
+The discrete form of Eq. 3 multiplies the rates by the sample interval, so only the voltage
+increment ``dV_k = V_k - V_{k-1}`` enters and the model is rate independent::
+
+    h_k = h_{k-1} + alpha dV_k - beta |dV_k| h_{k-1} - gamma dV_k |h_{k-1}|
+    y_k = d V_k - h_k
+
+Units: V in volts, y and h in micrometres, alpha and d in um/V, beta and gamma in 1/V.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .validation import PiezoValueError, require_finite, require_finite_array, require_nonnegative, require_positive
+
+__all__ = [
+    "BoucWenParams",
+    "BoucWen",
+    "bouc_wen_h_next",
+    "bouc_wen_response_many",
+    "bouc_wen_fitness_many",
+    "fitness_eq2",
+]
+
+
+@dataclass(frozen=True)
+class BoucWenParams:
+    """Parameters of the Bouc-Wen model.
+
+    Parameters
+    ----------
+    alpha : float
+        um/V, > 0.
+    beta : float
+        1/V, >= 0.
+    gamma : float
+        1/V, finite (|gamma| <= beta keeps the loop clockwise and bounded).
+    d : float
+        Piezoelectric coefficient, um/V, > 0.
+    """
+
+    alpha: float
+    beta: float
+    gamma: float
+    d: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "alpha", require_positive("Bouc-Wen alpha [um/V]", self.alpha))
+        object.__setattr__(self, "beta", require_nonnegative("Bouc-Wen beta [1/V]", self.beta))
+        object.__setattr__(self, "gamma", require_finite("Bouc-Wen gamma [1/V]", self.gamma))
+        object.__setattr__(self, "d", require_positive("Bouc-Wen d [um/V]", self.d))
+        if abs(self.gamma) > self.beta:
+            raise PiezoValueError(
+                "Bouc-Wen needs |gamma| <= beta for a bounded hysteresis, got beta=%g gamma=%g"
+                % (self.beta, self.gamma))
+
+    def as_array(self):
+        """``np.array([alpha, beta, gamma, d])``."""
+        return np.array([self.alpha, self.beta, self.gamma, self.d], dtype=np.float64)
+
+    @classmethod
+    def from_array(cls, theta):
+        theta = np.asarray(theta, dtype=np.float64).ravel()
+        if theta.size != 4:
+            raise PiezoValueError("Bouc-Wen parameter vector needs 4 values (alpha, beta, gamma, d), got %d"
+                                  % theta.size)
+        return cls(*(float(t) for t in theta))
+
+    def as_dict(self):
+        return {"alpha": self.alpha, "beta": self.beta, "gamma": self.gamma, "d": self.d}
+
+    @property
+    def h_bound_um(self):
+        """Bound on |h| reached from h = 0 (um): alpha / (beta + gamma), or inf."""
+        s = self.beta + self.gamma
+        return self.alpha / s if s > 0 else np.inf
+
+
+@njit(cache=True, inline="always")
+def bouc_wen_h_next(h, dv, alpha, beta, gamma):
+    """One step of Eq. 3: hysteretic term after a voltage increment ``dv`` (V)."""
+    return h + alpha * dv - beta * abs(dv) * h - gamma * dv * abs(h)
+
+
+@njit(cache=True)
+def _bw_process(v, alpha, beta, gamma, d, state, out):
+    h = state[0]
+    vp = state[1]
+    for i in range(v.shape[0]):
+        h = bouc_wen_h_next(h, v[i] - vp, alpha, beta, gamma)
+        vp = v[i]
+        out[i] = d * vp - h
+    state[0] = h
+    state[1] = vp
+
+
+class BoucWen:
+    """Stateful Bouc-Wen block: voltage (V) in, displacement (um) out.
+
+    State is ``(h_um, v_prev_V)``; :meth:`get_state` / :meth:`set_state` read and restore it.
+    Processing a record in chunks gives exactly what one call gives.
+    """
+
+    def __init__(self, params, h0_um=0.0, v0_v=0.0):
+        if not isinstance(params, BoucWenParams):
+            params = BoucWenParams(**params) if isinstance(params, dict) else BoucWenParams.from_array(params)
+        self.params = params
+        self._h0 = require_finite("h0 [um]", h0_um)
+        self._v0 = require_finite("v0 [V]", v0_v)
+        self._state = np.empty(2)
+        self.reset()
+
+    def reset(self):
+        self._state[:] = (self._h0, self._v0)
+
+    def get_state(self):
+        return self._state.copy()
+
+    def set_state(self, state):
+        self._state[:] = require_finite_array("Bouc-Wen state", state, min_length=2)[:2]
+
+    @property
+    def h_um(self):
+        return float(self._state[0])
+
+    def step(self, v):
+        return float(self.process(np.array([require_finite("V [V]", v)]))[0])
+
+    def process(self, v):
+        v = require_finite_array("voltage record [V]", v, min_length=0)
+        out = np.empty_like(v)
+        p = self.params
+        _bw_process(v, p.alpha, p.beta, p.gamma, p.d, self._state, out)
+        return out
+
+
+@njit(cache=True, parallel=False)
+def _bw_many(theta, v, v0, out):
+    P = theta.shape[0]
+    N = v.shape[0]
+    h = np.zeros(P)
+    vp = v0
+    for k in range(N):
+        dv = v[k] - vp
+        vp = v[k]
+        for p in range(P):
+            h[p] = bouc_wen_h_next(h[p], dv, theta[p, 0], theta[p, 1], theta[p, 2])
+            out[p, k] = theta[p, 3] * vp - h[p]
+
+
+@njit(cache=True, parallel=True)
+def _bw_fitness_many(theta, v, v0, y_exp, out):
+    P = theta.shape[0]
+    N = v.shape[0]
+    den = 0.0
+    for k in range(N):
+        den += y_exp[k] * y_exp[k]
+    for p in prange(P):
+        a = theta[p, 0]
+        b = theta[p, 1]
+        g = theta[p, 2]
+        d = theta[p, 3]
+        h = 0.0
+        vp = v0
+        num = 0.0
+        for k in range(N):
+            h = bouc_wen_h_next(h, v[k] - vp, a, b, g)
+            vp = v[k]
+            r = y_exp[k] - (d * vp - h)
+            num += r * r
+        out[p] = np.sqrt(num / den)
+
+
+def _check_theta(theta):
+    theta = np.ascontiguousarray(theta, dtype=np.float64)
+    if theta.ndim == 1:
+        theta = theta[None, :]
+    if theta.ndim != 2 or theta.shape[1] != 4:
+        raise PiezoValueError("parameter sets must have shape (P, 4) = (alpha, beta, gamma, d), got %s"
+                              % (theta.shape,))
+    if not np.all(np.isfinite(theta)):
+        raise PiezoValueError("parameter sets hold non-finite values")
+    return theta
+
+
+def bouc_wen_response_many(theta, v, v0_v=None):
+    """Bouc-Wen output for many parameter sets over one voltage record.
+
+    Parameters
+    ----------
+    theta : array_like, shape (P, 4)
+        Rows ``(alpha [um/V], beta [1/V], gamma [1/V], d [um/V])``.
+    v : array_like, shape (N,)
+        Voltage record, V.
+    v0_v : float, optional
+        Voltage before the first sample (default ``v[0]``: the record starts at rest), V.
+
+    Returns
+    -------
+    ndarray, shape (P, N)
+        Displacements, um; every row starts from h = 0.
+    """
+    theta = _check_theta(theta)
+    v = require_finite_array("voltage record [V]", v)
+    v0 = float(v[0]) if v0_v is None else require_finite("v0 [V]", v0_v)
+    out = np.empty((theta.shape[0], v.shape[0]))
+    _bw_many(theta, v, v0, out)
+    return out
+
+
+def bouc_wen_fitness_many(theta, v, y_exp, v0_v=None):
+    """Paper Eq. 2 for many parameter sets at once (no (P, N) array is formed).
+
+    ``f = sqrt(sum (Y_exp - Y_BW)^2 / sum Y_exp^2)``, as a fraction (0.02 = 2 %).
+
+    Parameters
+    ----------
+    theta : array_like, shape (P, 4)
+    v : array_like, shape (N,)
+        Voltage record, V.
+    y_exp : array_like, shape (N,)
+        Measured displacement, um.
+    v0_v : float, optional
+        Voltage before the first sample (default ``v[0]``), V.
+
+    Returns
+    -------
+    ndarray, shape (P,)
+    """
+    theta = _check_theta(theta)
+    v = require_finite_array("voltage record [V]", v)
+    y_exp = require_finite_array("measured displacement [um]", y_exp)
+    if y_exp.shape != v.shape:
+        raise PiezoValueError("voltage (%d samples) and displacement (%d samples) differ in length"
+                              % (v.shape[0], y_exp.shape[0]))
+    if not np.any(y_exp != 0.0):
+        raise PiezoValueError("measured displacement is all zero: Eq. 2 is undefined")
+    v0 = float(v[0]) if v0_v is None else require_finite("v0 [V]", v0_v)
+    out = np.empty(theta.shape[0])
+    _bw_fitness_many(theta, v, v0, y_exp, out)
+    return out
+
+
+def fitness_eq2(y_exp, y_model):
+    """Paper Eq. 2 between a measured and a modelled record, as a fraction."""
+    y_exp = require_finite_array("measured displacement [um]", y_exp)
+    y_model = require_finite_array("model displacement [um]", y_model)
+    if y_exp.shape != y_model.shape:
+        raise PiezoValueError("records differ in length: %d vs %d" % (y_exp.size, y_model.size))
+    den = float(np.dot(y_exp, y_exp))
+    if den == 0.0:
+        raise PiezoValueError("measured displacement is all zero: Eq. 2 is undefined")
+    r = y_exp - y_model
+    return float(np.sqrt(np.dot(r, r) / den))

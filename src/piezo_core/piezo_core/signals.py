@@ -1,0 +1,312 @@
+"""Reference and excitation signals, evaluated by sample index.
+
+Every signal knows its sample rate and length and returns any block of samples
+``evaluate(first, n)`` -> ``(position, velocity, acceleration)``; smooth signals carry exact
+derivatives (used by the exact-derivative form of G^-1), the others return ``None`` for them.
+Units: um, um/s, um/s^2 for references; the same classes serve voltage excitations (V).
+"""
+import math
+
+import numpy as np
+import scipy.signal
+
+from .validation import (PiezoValueError, require_finite, require_finite_array, require_in_range,
+                         require_int_in_range, require_nonnegative, require_positive)
+
+__all__ = ["smoothstep5", "Signal", "Sine", "Multisine", "Triangle", "Step", "Chirp", "BandLimitedNoise", "Recorded",
+           "make_signal", "SIGNAL_KINDS"]
+
+
+class Signal:
+    """Base class: a record of ``n_samples`` samples at ``sample_rate_hz``."""
+
+    kind = "signal"
+    has_derivatives = False
+
+    def __init__(self, sample_rate_hz, duration_s):
+        self.sample_rate_hz = require_in_range("sample_rate_hz [Hz]", sample_rate_hz, 1.0, 1e7)
+        self.duration_s = require_positive("duration_s [s]", duration_s)
+        self.n_samples = int(round(self.duration_s * self.sample_rate_hz))
+        if self.n_samples < 1:
+            raise PiezoValueError("duration %g s is shorter than one sample" % duration_s)
+
+    def _indices(self, first, n):
+        first = int(first)
+        n = int(n)
+        if first < 0 or n < 0:
+            raise PiezoValueError("first (%d) and n (%d) must be >= 0" % (first, n))
+        return np.arange(first, first + n, dtype=np.float64)
+
+    def times(self, first=0, n=None):
+        n = self.n_samples - first if n is None else n
+        return self._indices(first, n) / self.sample_rate_hz
+
+    def evaluate(self, first=0, n=None, shift_samples=0.0):
+        """Samples ``first .. first+n-1`` (default: to the end) -> (pos, vel or None, acc or None).
+
+        ``shift_samples`` evaluates the signal that many samples later (a preview; fractional
+        shifts are exact for analytic signals, rounded for recorded ones).
+        """
+        n = self.n_samples - int(first) if n is None else int(n)
+        return self._evaluate(self.times(first, n) + float(shift_samples) / self.sample_rate_hz)
+
+    def _evaluate(self, t):
+        raise NotImplementedError
+
+    def describe(self):
+        """A dict that :func:`make_signal` turns back into this signal."""
+        raise NotImplementedError
+
+
+def smoothstep5(t, t0, t1):
+    """Quintic smooth step from 0 (t <= t0) to 1 (t >= t1) and its first two derivatives (C2)."""
+    if t1 <= t0:
+        one = np.ones_like(t)
+        return np.where(t >= t0, one, 0.0), np.zeros_like(t), np.zeros_like(t)
+    L = t1 - t0
+    x = np.clip((t - t0) / L, 0.0, 1.0)
+    s = x ** 3 * (10 - 15 * x + 6 * x * x)
+    ds = 30 * x * x * (1 - x) ** 2 / L
+    dds = 60 * x * (1 - x) * (1 - 2 * x) / (L * L)
+    return s, ds, dds
+
+
+class Multisine(Signal):
+    """``offset + sum_i a_i sin(2 pi f_i t + phi_i)``, exact derivatives.
+
+    A lead-in starts it from rest: the offset ramps from 0 over ``ramp_s``, then the
+    oscillation fades in over ``fade_s`` (both quintic smooth steps, so position, velocity and
+    acceleration stay continuous and exact).  Defaults: no lead-in.
+    """
+
+    kind = "multisine"
+    has_derivatives = True
+
+    def __init__(self, frequencies_hz, amplitudes, offset=0.0, phases_rad=None, sample_rate_hz=20000.0,
+                 duration_s=1.0, ramp_s=0.0, fade_s=0.0):
+        super().__init__(sample_rate_hz, duration_s)
+        self.ramp_s = require_nonnegative("ramp_s [s]", ramp_s)
+        self.fade_s = require_nonnegative("fade_s [s]", fade_s)
+        if self.ramp_s + self.fade_s >= self.duration_s:
+            raise PiezoValueError("lead-in (%g s + %g s) must be shorter than the signal (%g s)"
+                                  % (self.ramp_s, self.fade_s, self.duration_s))
+        f = require_finite_array("frequencies_hz [Hz]", np.atleast_1d(frequencies_hz))
+        a = require_finite_array("amplitudes", np.atleast_1d(amplitudes))
+        if a.size == 1 and f.size > 1:
+            a = np.full(f.size, a[0])
+        if a.size != f.size:
+            raise PiezoValueError("%d frequencies but %d amplitudes" % (f.size, a.size))
+        nyq = self.sample_rate_hz / 2.0
+        if np.any(f <= 0) or np.any(f >= nyq):
+            raise PiezoValueError("frequencies must lie in (0, %g) Hz, got %s" % (nyq, f.tolist()))
+        ph = np.zeros(f.size) if phases_rad is None else require_finite_array("phases_rad", np.atleast_1d(phases_rad))
+        if ph.size != f.size:
+            raise PiezoValueError("%d frequencies but %d phases" % (f.size, ph.size))
+        self.frequencies_hz = f
+        self.amplitudes = a
+        self.phases_rad = ph
+        self.offset = require_finite("offset", offset)
+
+    def _evaluate(self, t):
+        w = 2.0 * math.pi * self.frequencies_hz
+        arg = np.outer(t, w) + self.phases_rad
+        s = np.sin(arg)
+        c = np.cos(arg)
+        osc = s @ self.amplitudes
+        dosc = c @ (self.amplitudes * w)
+        ddosc = -(s @ (self.amplitudes * w * w))
+        if self.ramp_s == 0.0 and self.fade_s == 0.0:
+            return self.offset + osc, dosc, ddosc
+        r, dr, ddr = smoothstep5(t, 0.0, self.ramp_s)
+        e, de, dde = smoothstep5(t, self.ramp_s, self.ramp_s + self.fade_s)
+        pos = self.offset * r + e * osc
+        vel = self.offset * dr + de * osc + e * dosc
+        acc = self.offset * ddr + dde * osc + 2 * de * dosc + e * ddosc
+        return pos, vel, acc
+
+    @property
+    def lead_in_samples(self):
+        """Samples of the lead-in (ramp + fade)."""
+        return int(math.ceil((self.ramp_s + self.fade_s) * self.sample_rate_hz - 1e-9))
+
+    @property
+    def peak(self):
+        return float(np.sum(np.abs(self.amplitudes)))
+
+    def describe(self):
+        return {"kind": self.kind, "frequencies_hz": self.frequencies_hz.tolist(),
+                "amplitudes": self.amplitudes.tolist(), "offset": self.offset,
+                "phases_rad": self.phases_rad.tolist(), "sample_rate_hz": self.sample_rate_hz,
+                "duration_s": self.duration_s, "ramp_s": self.ramp_s, "fade_s": self.fade_s}
+
+
+class Sine(Multisine):
+    """``offset + amplitude sin(2 pi f t + phase)`` (with the optional lead-in of Multisine)."""
+
+    kind = "sine"
+
+    def __init__(self, frequency_hz, amplitude, offset=0.0, phase_rad=0.0, sample_rate_hz=20000.0,
+                 duration_s=1.0, ramp_s=0.0, fade_s=0.0):
+        super().__init__([frequency_hz], [amplitude], offset, [phase_rad], sample_rate_hz, duration_s,
+                         ramp_s, fade_s)
+
+    def describe(self):
+        return {"kind": self.kind, "frequency_hz": float(self.frequencies_hz[0]),
+                "amplitude": float(self.amplitudes[0]), "offset": self.offset,
+                "phase_rad": float(self.phases_rad[0]), "sample_rate_hz": self.sample_rate_hz,
+                "duration_s": self.duration_s, "ramp_s": self.ramp_s, "fade_s": self.fade_s}
+
+
+class Triangle(Signal):
+    """Symmetric triangle (raster scan line): ``offset +- amplitude`` at ``frequency_hz``.
+
+    Its derivatives are not smooth, so none are given (G^-1 then uses its epsilon form).
+    """
+
+    kind = "triangle"
+
+    def __init__(self, frequency_hz, amplitude, offset=0.0, sample_rate_hz=20000.0, duration_s=1.0):
+        super().__init__(sample_rate_hz, duration_s)
+        self.frequency_hz = require_in_range("frequency_hz [Hz]", frequency_hz, 1e-6, self.sample_rate_hz / 2)
+        self.amplitude = require_finite("amplitude", amplitude)
+        self.offset = require_finite("offset", offset)
+
+    def _evaluate(self, t):
+        ph = (t * self.frequency_hz) % 1.0
+        tri = np.where(ph < 0.25, 4 * ph, np.where(ph < 0.75, 2 - 4 * ph, 4 * ph - 4))
+        return self.offset + self.amplitude * tri, None, None
+
+    def describe(self):
+        return {"kind": self.kind, "frequency_hz": self.frequency_hz, "amplitude": self.amplitude,
+                "offset": self.offset, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
+
+
+class Step(Signal):
+    """``offset`` before ``t_step_s``, ``offset + amplitude`` from then on."""
+
+    kind = "step"
+
+    def __init__(self, amplitude, offset=0.0, t_step_s=0.0, sample_rate_hz=20000.0, duration_s=1.0):
+        super().__init__(sample_rate_hz, duration_s)
+        self.amplitude = require_finite("amplitude", amplitude)
+        self.offset = require_finite("offset", offset)
+        self.t_step_s = require_nonnegative("t_step_s [s]", t_step_s)
+
+    def _evaluate(self, t):
+        return self.offset + np.where(t >= self.t_step_s, self.amplitude, 0.0), None, None
+
+    def describe(self):
+        return {"kind": self.kind, "amplitude": self.amplitude, "offset": self.offset,
+                "t_step_s": self.t_step_s, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
+
+
+class Chirp(Signal):
+    """Linear chirp ``offset + amplitude sin(2 pi (f0 t + (f1 - f0) t^2 / (2 T)))``, exact derivatives."""
+
+    kind = "chirp"
+    has_derivatives = True
+
+    def __init__(self, f0_hz, f1_hz, amplitude, offset=0.0, sample_rate_hz=20000.0, duration_s=1.0):
+        super().__init__(sample_rate_hz, duration_s)
+        nyq = self.sample_rate_hz / 2
+        self.f0_hz = require_in_range("f0_hz [Hz]", f0_hz, 0.0, nyq)
+        self.f1_hz = require_in_range("f1_hz [Hz]", f1_hz, 0.0, nyq)
+        self.amplitude = require_finite("amplitude", amplitude)
+        self.offset = require_finite("offset", offset)
+
+    def _evaluate(self, t):
+        c = (self.f1_hz - self.f0_hz) / self.duration_s
+        phi = 2 * math.pi * (self.f0_hz * t + 0.5 * c * t * t)
+        dphi = 2 * math.pi * (self.f0_hz + c * t)
+        ddphi = 2 * math.pi * c
+        a = self.amplitude
+        pos = self.offset + a * np.sin(phi)
+        vel = a * np.cos(phi) * dphi
+        acc = a * (-np.sin(phi) * dphi * dphi + np.cos(phi) * ddphi)
+        return pos, vel, acc
+
+    def describe(self):
+        return {"kind": self.kind, "f0_hz": self.f0_hz, "f1_hz": self.f1_hz, "amplitude": self.amplitude,
+                "offset": self.offset, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
+
+
+class Recorded(Signal):
+    """A recorded reference (e.g. from a bag), no derivatives."""
+
+    kind = "recorded"
+
+    def __init__(self, samples, sample_rate_hz=20000.0):
+        samples = require_finite_array("recorded samples", samples)
+        super().__init__(sample_rate_hz, samples.size / float(sample_rate_hz))
+        self.n_samples = samples.size
+        self.samples = samples
+
+    def evaluate(self, first=0, n=None, shift_samples=0.0):
+        first = int(first)
+        n = self.n_samples - first if n is None else int(n)
+        if first < 0 or n < 0 or first + n > self.n_samples:
+            raise PiezoValueError("samples %d..%d outside the record of %d" % (first, first + n, self.n_samples))
+        idx = np.arange(first, first + n) + int(round(shift_samples))
+        return self.samples[np.clip(idx, 0, self.n_samples - 1)], None, None
+
+    def describe(self):
+        return {"kind": self.kind, "n_samples": self.n_samples, "sample_rate_hz": self.sample_rate_hz}
+
+
+class BandLimitedNoise(Recorded):
+    """Band-limited white Gaussian noise (seeded): white noise through an 8th-order Butterworth
+    band-pass ``[f_low_hz, f_high_hz]`` (low-pass when ``f_low_hz`` is 0), scaled to ``rms``."""
+
+    kind = "white_noise"
+
+    def __init__(self, rms, f_high_hz, f_low_hz=0.0, offset=0.0, seed=0, sample_rate_hz=20000.0,
+                 duration_s=1.0):
+        fs = require_in_range("sample_rate_hz [Hz]", sample_rate_hz, 1.0, 1e7)
+        self.rms = require_positive("noise rms", rms)
+        self.f_high_hz = require_in_range("f_high_hz [Hz]", f_high_hz, 1e-3, fs / 2 * 0.999)
+        self.f_low_hz = require_in_range("f_low_hz [Hz]", f_low_hz, 0.0, self.f_high_hz * 0.999)
+        self.offset = require_finite("offset", offset)
+        self.seed = require_int_in_range("seed", seed, 0, 2**63 - 1)
+        n = int(round(require_positive("duration_s [s]", duration_s) * fs))
+        if n < 16:
+            raise PiezoValueError("band-limited noise needs at least 16 samples, got %d" % n)
+        rng = np.random.default_rng(self.seed)
+        white = rng.standard_normal(n + 4096)
+        if self.f_low_hz > 0:
+            sos = scipy.signal.butter(4, [self.f_low_hz, self.f_high_hz], btype="bandpass", fs=fs, output="sos")
+        else:
+            sos = scipy.signal.butter(8, self.f_high_hz, btype="lowpass", fs=fs, output="sos")
+        x = scipy.signal.sosfilt(sos, white)[4096:]  # drop the filter's start-up transient
+        x = x - x.mean()
+        x *= self.rms / np.sqrt(np.mean(x * x))
+        super().__init__(self.offset + x, fs)
+        self.duration_s = require_positive("duration_s [s]", duration_s)
+
+    def describe(self):
+        return {"kind": self.kind, "rms": self.rms, "f_high_hz": self.f_high_hz, "f_low_hz": self.f_low_hz,
+                "offset": self.offset, "seed": self.seed, "sample_rate_hz": self.sample_rate_hz,
+                "duration_s": self.duration_s}
+
+
+SIGNAL_KINDS = {c.kind: c for c in (Sine, Multisine, Triangle, Step, Chirp, BandLimitedNoise)}
+
+
+def make_signal(spec):
+    """Build a signal from a dict such as ``Signal.describe()`` returns.
+
+    Raises
+    ------
+    PiezoValueError
+        For an unknown ``kind`` or bad parameters.
+    """
+    if not isinstance(spec, dict) or "kind" not in spec:
+        raise PiezoValueError("signal spec must be a dict with a 'kind', got %r" % (spec,))
+    spec = dict(spec)
+    kind = spec.pop("kind")
+    cls = SIGNAL_KINDS.get(kind)
+    if cls is None:
+        raise PiezoValueError("unknown signal kind %r (known: %s)" % (kind, ", ".join(sorted(SIGNAL_KINDS))))
+    try:
+        return cls(**spec)
+    except TypeError as exc:
+        raise PiezoValueError("bad parameters for a %s signal: %s" % (kind, exc)) from None

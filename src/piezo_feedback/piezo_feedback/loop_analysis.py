@@ -1,0 +1,201 @@
+"""Loop analysis of the feedback design (paper Figs. 9-11): margins, bandwidth, sensitivity.
+
+Two views of the same design:
+
+* **continuous**, as the paper states it: ``L(s) = C(s) N_f(s) G(s)`` with Eqs. 5, 8, 9;
+* **discrete**, as implemented: ``L(z) = C(z) N_f(z) z^-d G_zoh(z)`` at the sample rate, with
+  the forward-Euler PI of :mod:`piezo_feedback.pi`, the pre-warped Tustin notch of
+  :mod:`piezo_feedback.notch`, the loop delay d (samples) and the zero-order-hold equivalent of
+  G (the measurement y_k is taken before u_k is applied, so G_zoh is strictly proper).
+
+Margins are taken over every crossing on a dense logarithmic grid refined by bisection:
+the phase margin is the smallest over all gain crossovers (a resonant loop crosses 0 dB
+several times), the gain margin the smallest over all phase crossovers.  The closed-loop
+bandwidth is the first frequency where ``|T| = |L / (1 + L)|`` falls 3 dB (10^(-3/20), as
+python-control's ``bandwidth``) below its DC value.
+Stability is checked from the closed-loop characteristic polynomial.
+"""
+import math
+from dataclasses import dataclass, asdict
+
+import numpy as np
+import scipy.signal
+
+from piezo_core.validation import PiezoValueError, require_finite_array, require_int_in_range, require_positive
+
+from .notch import notch_sos, notch_tf
+
+DB3 = 10.0 ** (-3.0 / 20.0)
+
+__all__ = ["LoopDesign", "LoopAnalysis", "analyse_loop", "open_loop_response", "frequency_grid",
+           "pi_tf", "zoh_tf"]
+
+
+@dataclass(frozen=True)
+class LoopDesign:
+    """What defines the loop: plant G (num, den), notch sections, PI gains, rate, delay."""
+
+    num: tuple
+    den: tuple
+    notches: tuple
+    kp: float
+    ki: float
+    sample_rate_hz: float = 20000.0
+    delay_samples: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "num", tuple(require_finite_array("G num", np.atleast_1d(self.num)).tolist()))
+        object.__setattr__(self, "den", tuple(require_finite_array("G den", np.atleast_1d(self.den)).tolist()))
+        object.__setattr__(self, "notches", tuple(self.notches))
+        require_positive("sample_rate_hz", self.sample_rate_hz)
+        object.__setattr__(self, "delay_samples", require_int_in_range("delay_samples", self.delay_samples, 0, 64))
+        if self.kp < 0 or self.ki < 0 or not math.isfinite(self.kp) or not math.isfinite(self.ki):
+            raise PiezoValueError("PI gains must be finite and >= 0, got kp=%r ki=%r" % (self.kp, self.ki))
+
+
+@dataclass(frozen=True)
+class LoopAnalysis:
+    """Results in degrees, dB, Hz."""
+
+    phase_margin_deg: float
+    phase_crossover_hz: float       # gain-crossover frequency where the phase margin is taken
+    gain_margin_db: float
+    gain_margin_hz: float
+    bandwidth_hz: float             # closed-loop -3 dB
+    peak_sensitivity: float         # max |S|
+    peak_sensitivity_db: float
+    stable: bool
+
+    def as_dict(self):
+        return asdict(self)
+
+
+def frequency_grid(f_min_hz=0.01, f_max_hz=None, n=20000, sample_rate_hz=20000.0):
+    f_max_hz = 0.499 * sample_rate_hz if f_max_hz is None else f_max_hz
+    return np.logspace(math.log10(f_min_hz), math.log10(f_max_hz), n)
+
+
+def pi_tf(kp, ki):
+    """Continuous PI (b, a): (kp s + ki) / s."""
+    return np.array([kp, ki], dtype=float), np.array([1.0, 0.0])
+
+
+def zoh_tf(num, den, sample_rate_hz):
+    """ZOH equivalent (bz, az) of a continuous (num, den)."""
+    bz, az, _ = scipy.signal.cont2discrete((np.asarray(num, float), np.asarray(den, float)),
+                                           1.0 / sample_rate_hz, method="zoh")
+    return np.atleast_1d(np.squeeze(bz)), np.atleast_1d(az)
+
+
+def _cont_parts(design):
+    parts = [(np.asarray(design.num, float), np.asarray(design.den, float)), pi_tf(design.kp, design.ki)]
+    for n in design.notches:
+        parts.append(notch_tf(n))
+    return parts
+
+
+def _disc_parts(design):
+    fs = design.sample_rate_hz
+    T = 1.0 / fs
+    parts = [zoh_tf(design.num, design.den, fs),
+             (np.array([design.kp, design.ki * T - design.kp]), np.array([1.0, -1.0]))]  # kp + ki T/(z-1)
+    for row in notch_sos(design.notches, fs):
+        parts.append((row[:3], row[3:]))
+    if design.delay_samples:
+        parts.append((np.array([1.0]), np.r_[1.0, np.zeros(design.delay_samples)]))
+    return parts
+
+
+def open_loop_response(design, f_hz, discrete=False):
+    """L at ``f_hz`` (complex)."""
+    f = np.asarray(f_hz, dtype=float)
+    if discrete:
+        x = np.exp(1j * 2 * math.pi * f / design.sample_rate_hz)
+    else:
+        x = 1j * 2 * math.pi * f
+    L = np.ones_like(x)
+    for b, a in (_disc_parts(design) if discrete else _cont_parts(design)):
+        L *= np.polyval(b, x) / np.polyval(a, x)
+    return L
+
+
+def _characteristic_roots(design, discrete):
+    parts = _disc_parts(design) if discrete else _cont_parts(design)
+    num = np.array([1.0])
+    den = np.array([1.0])
+    for b, a in parts:
+        num = np.polymul(num, b)
+        den = np.polymul(den, a)
+    return np.roots(np.polyadd(den, num))
+
+
+def _refine(fun, f_lo, f_hi, iters=60):
+    """Bisection on log f for a sign change of fun."""
+    a, b = math.log(f_lo), math.log(f_hi)
+    fa = fun(math.exp(a))
+    for _ in range(iters):
+        m = 0.5 * (a + b)
+        fm = fun(math.exp(m))
+        if (fm > 0) == (fa > 0):
+            a, fa = m, fm
+        else:
+            b = m
+    return math.exp(0.5 * (a + b))
+
+
+def _wrap180(deg):
+    return (deg + 180.0) % 360.0 - 180.0
+
+
+def analyse_loop(design, discrete=False, f_hz=None):
+    """Margins, bandwidth, peak sensitivity and stability of ``design``.
+
+    Parameters
+    ----------
+    design : LoopDesign
+    discrete : bool
+        False: continuous, as the paper states it.  True: as implemented at the sample rate.
+    f_hz : array_like, optional
+        Grid (default 0.01 Hz .. 0.499 fs, 20000 log points).
+
+    Returns
+    -------
+    LoopAnalysis
+    """
+    f = frequency_grid(sample_rate_hz=design.sample_rate_hz) if f_hz is None else np.asarray(f_hz, float)
+    L_of = lambda x: complex(open_loop_response(design, np.array([x]), discrete)[0])  # noqa: E731
+    L = open_loop_response(design, f, discrete)
+    mag = np.abs(L)
+    # gain crossovers -> phase margin (smallest)
+    lg = np.log(mag)
+    pm, pm_f = math.inf, math.nan
+    for i in np.nonzero(np.sign(lg[:-1]) != np.sign(lg[1:]))[0]:
+        fc = _refine(lambda x: math.log(abs(L_of(x))), f[i], f[i + 1])
+        m = _wrap180(math.degrees(np.angle(L_of(fc))) + 180.0)
+        if m < pm:
+            pm, pm_f = m, fc
+    # phase crossovers (Im L = 0 with Re L < 0) -> gain margin (smallest)
+    gm, gm_f = math.inf, math.nan
+    im = L.imag
+    for i in np.nonzero((np.sign(im[:-1]) != np.sign(im[1:])))[0]:
+        fc = _refine(lambda x: L_of(x).imag, f[i], f[i + 1])
+        Lc = L_of(fc)
+        if Lc.real < 0:
+            g = -20 * math.log10(abs(Lc))
+            if g < gm:
+                gm, gm_f = g, fc
+    T = L / (1 + L)
+    S = 1 / (1 + L)
+    t0 = abs(T[0])
+    below = np.nonzero(np.abs(T) < t0 * DB3)[0]
+    if below.size and below[0] > 0:
+        i = below[0]
+        bw = _refine(lambda x: abs(L_of(x) / (1 + L_of(x))) - t0 * DB3, f[i - 1], f[i])
+    else:
+        bw = math.nan
+    ms = float(np.max(np.abs(S)))
+    roots = _characteristic_roots(design, discrete)
+    stable = bool(np.all(np.abs(roots) < 1.0)) if discrete else bool(np.all(roots.real < 0.0))
+    return LoopAnalysis(phase_margin_deg=float(pm), phase_crossover_hz=float(pm_f), gain_margin_db=float(gm),
+                        gain_margin_hz=float(gm_f), bandwidth_hz=float(bw), peak_sensitivity=ms,
+                        peak_sensitivity_db=20 * math.log10(ms), stable=stable)

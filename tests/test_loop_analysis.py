@@ -1,0 +1,88 @@
+"""Loop analysis (Figs. 9-11) against the paper's numbers and against python-control."""
+import math
+
+import control
+import numpy as np
+import pytest
+
+from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, open_loop_response
+from piezo_feedback.notch import NotchParams, notch_sos, notch_tf
+
+NUM, DEN = (3.62e5,), (1.0, 35.6, 3.62e5)
+NOTCH = NotchParams(0.03, 95.76, 0.39, 135.0)
+NO_NOTCH = LoopDesign(NUM, DEN, (), 0.73, 20.0)
+WITH_NOTCH = LoopDesign(NUM, DEN, (NOTCH,), 0.73, 280.0)
+
+
+def test_paper_without_notch_continuous():
+    a = analyse_loop(NO_NOTCH)
+    assert a.phase_margin_deg == pytest.approx(4.0, abs=0.5)      # paper: 4 deg
+    assert a.bandwidth_hz == pytest.approx(2.3, abs=0.1)          # paper: 2.3 Hz
+    assert a.stable
+
+
+def _control_tf(design, dt=None):
+    s = control.tf("s")
+    L = control.tf(list(design.num), list(design.den)) * (design.kp + design.ki / s)
+    for n in design.notches:
+        b, a = notch_tf(n)
+        L = L * control.tf(b, a)
+    if dt is None:
+        return L
+    fs = design.sample_rate_hz
+    G = control.sample_system(control.tf(list(design.num), list(design.den)), 1 / fs, method="zoh")
+    z = control.tf([1.0, 0.0], [1.0], 1 / fs)
+    Lz = G * (design.kp + design.ki / fs / (z - 1))
+    for row in notch_sos(design.notches, fs):
+        Lz = Lz * control.tf(row[:3], row[3:], 1 / fs)
+    for _ in range(design.delay_samples):
+        Lz = Lz / z
+    return Lz
+
+
+@pytest.mark.parametrize("design", [NO_NOTCH, WITH_NOTCH])
+def test_continuous_margins_and_bandwidth_equal_python_control(design):
+    a = analyse_loop(design)
+    L = _control_tf(design)
+    gm, pm, sm, wpc, wgc, wms = control.stability_margins(L)
+    assert a.phase_margin_deg == pytest.approx(pm, abs=0.05)
+    bw = control.bandwidth(control.feedback(L, 1)) / (2 * math.pi)
+    assert a.bandwidth_hz == pytest.approx(bw, rel=1e-4)
+    w = np.logspace(-1, 4, 500)
+    resp = L(1j * w)
+    assert np.allclose(open_loop_response(design, w / (2 * math.pi)), resp, rtol=1e-9)
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_discrete_margins_equal_python_control(delay):
+    d = LoopDesign(NUM, DEN, (NOTCH,), 0.73, 280.0, 20000.0, delay)
+    a = analyse_loop(d, discrete=True)
+    L = _control_tf(d, dt=True)
+    gm, pm, sm, wpc, wgc, wms = control.stability_margins(L)
+    assert a.phase_margin_deg == pytest.approx(pm, abs=0.05)
+    assert a.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=0.05)
+    f = np.logspace(-1, 3.5, 200)
+    ours = open_loop_response(d, f, discrete=True)
+    theirs = L(np.exp(2j * math.pi * f / 20000.0))   # one expanded polynomial: worse conditioned near z = 1
+    assert np.max(np.abs(ours - theirs) / np.abs(theirs)) < 1e-4
+    poles = control.poles(control.feedback(L, 1))
+    assert a.stable == bool(np.all(np.abs(poles) < 1))
+
+
+def test_delay_costs_phase_and_can_destabilise_the_no_notch_loop():
+    pms = [analyse_loop(LoopDesign(NUM, DEN, (), 0.73, 20.0, 20000.0, nd), discrete=True) for nd in (0, 1, 3)]
+    assert pms[0].phase_margin_deg > pms[1].phase_margin_deg > pms[2].phase_margin_deg
+    assert not pms[2].stable
+
+
+def test_with_notch_reported_as_it_comes_out():
+    # the paper's 39 deg / 72 Hz is not what Eqs. 5, 8, 9 give (see README): ~63 deg / ~41 Hz
+    a = analyse_loop(WITH_NOTCH)
+    assert 55 < a.phase_margin_deg < 70 and 35 < a.bandwidth_hz < 50
+
+
+def test_bad_design_raises():
+    with pytest.raises(ValueError):
+        LoopDesign(NUM, DEN, (), -1.0, 20.0)
+    with pytest.raises(ValueError):
+        LoopDesign(NUM, (1.0, float("nan"), 1.0), (), 1.0, 20.0)

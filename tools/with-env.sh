@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Run a command in the environment every node of the project needs: the venv (an ament prefix),
+# the colcon install space, DDS kept on loopback, and a ROS_DOMAIN_ID of its own for this run.
+# The domain id is held by an flock for the lifetime of the command, so parallel runs on one
+# machine never share a domain.
+set -eo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+[ -f "$ROOT/install/local_setup.bash" ] || { echo "with-env: run 'make setup' first" >&2; exit 2; }
+export AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV"
+unset COLCON_PREFIX_PATH
+# shellcheck disable=SC1091
+source "$ROOT/install/local_setup.bash"
+export PATH="$VENV/bin:$PATH"
+export VIRTUAL_ENV="$VENV"
+# DDS never leaves loopback (workplace rule; also the only setting under which processes here
+# discover each other, see README).
+export ROS_LOCALHOST_ONLY=1
+export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+if [ -z "${ROS_DOMAIN_ID:-}" ]; then
+  for id in $(seq 10 99 | shuf --random-source=<(yes "$$")); do
+    exec {lockfd}>"/tmp/piezo-ros-domain-$id.lock"
+    if flock -n "$lockfd"; then export ROS_DOMAIN_ID="$id"; break; fi
+    exec {lockfd}>&-
+  done
+  [ -n "${ROS_DOMAIN_ID:-}" ] || { echo "with-env: no free ROS_DOMAIN_ID in 10..99" >&2; exit 2; }
+fi
+exec "$@"
