@@ -21,13 +21,19 @@ def splitmix64(z):
 
 
 def gauss(seed, k):
+    """Marsaglia polar method on pair j = k // 2 of the splitmix64 stream (first deviate for even k)."""
     g = 0x9E3779B97F4A7C15
+    j = k // 2
     base = (seed * g) & MASK
-    a = splitmix64(base + (2 * k + 1) * g)
-    b = splitmix64(base + (2 * k + 2) * g)
-    u1 = ((a >> 11) + 0.5) / 2.0 ** 53
-    u2 = (b >> 11) / 2.0 ** 53
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+    for a in range(32):
+        z = splitmix64(base + (32 * j + a + 1) * g)
+        u = ((z >> 32) + 0.5) * 2.0 / 2.0 ** 32 - 1.0
+        v = ((z & 0xFFFFFFFF) + 0.5) * 2.0 / 2.0 ** 32 - 1.0
+        s = u * u + v * v
+        if 0.0 < s < 1.0:
+            f = math.sqrt(-2.0 * math.log(s) / s)
+            return u * f if k % 2 == 0 else v * f
+    return 0.0
 
 
 def quantize(x, lo, hi, bits):

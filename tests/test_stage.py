@@ -22,7 +22,7 @@ def test_profile_loads_with_paper_values():
 
 
 def test_noise_is_the_counter_based_normal_of_the_reference():
-    for k in (0, 1, 2, 12345, 2**40):
+    for k in (0, 1, 2, 3, 12345, 2**40 + 1):
         assert gauss_noise(7, k) == pytest.approx(gauss(7, k), abs=0, rel=1e-15)
     z = np.array([gauss_noise(3, k) for k in range(200000)])
     assert abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01

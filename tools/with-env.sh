@@ -16,6 +16,7 @@ export VIRTUAL_ENV="$VENV"
 # DDS never leaves loopback (workplace rule; also the only setting under which processes here
 # discover each other, see README).
 export ROS_LOCALHOST_ONLY=1
+export PIEZO_NUMBA_CACHE="$ROOT/build/numba-cache"
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   for id in $(seq 10 99 | shuf --random-source=<(yes "$$")); do

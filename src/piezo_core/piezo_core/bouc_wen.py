@@ -16,8 +16,9 @@ Units: V in volts, y and h in micrometres, alpha and d in um/V, beta and gamma i
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
+from .jit import cached, hot, kernel
 from .validation import PiezoValueError, require_finite, require_finite_array, require_nonnegative, require_positive
 
 __all__ = [
@@ -83,13 +84,13 @@ class BoucWenParams:
         return self.alpha / s if s > 0 else np.inf
 
 
-@njit(cache=True, inline="always")
+@hot
 def bouc_wen_h_next(h, dv, alpha, beta, gamma):
     """One step of Eq. 3: hysteretic term after a voltage increment ``dv`` (V)."""
     return h + alpha * dv - beta * abs(dv) * h - gamma * dv * abs(h)
 
 
-@njit(cache=True)
+@kernel
 def _bw_process(v, alpha, beta, gamma, d, state, out):
     h = state[0]
     vp = state[1]
@@ -141,7 +142,7 @@ class BoucWen:
         return out
 
 
-@njit(cache=True, parallel=False)
+@cached
 def _bw_many(theta, v, v0, out):
     P = theta.shape[0]
     N = v.shape[0]
@@ -155,7 +156,7 @@ def _bw_many(theta, v, v0, out):
             out[p, k] = theta[p, 3] * vp - h[p]
 
 
-@njit(cache=True, parallel=True)
+@cached(parallel=True)
 def _bw_fitness_many(theta, v, v0, y_exp, out):
     P = theta.shape[0]
     N = v.shape[0]

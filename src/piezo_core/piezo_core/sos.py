@@ -7,14 +7,13 @@ the loop kernel can call :func:`sos_step` without creating Python objects.
 import math
 
 import numpy as np
-from numba import njit
-
+from .jit import hot, kernel
 from .validation import PiezoValueError, require_finite_array, require_positive
 
 __all__ = ["sos_step", "sos_process", "sos_freqresp", "SosFilter"]
 
 
-@njit(cache=True)
+@hot
 def sos_step(sos, zi, x):
     """One sample through cascaded sections (state ``zi`` updated in place)."""
     for i in range(sos.shape[0]):
@@ -25,7 +24,7 @@ def sos_step(sos, zi, x):
     return x
 
 
-@njit(cache=True)
+@kernel
 def sos_process(sos, zi, x, out):
     """``out[k] = sos_step(sos, zi, x[k])`` for every k."""
     for k in range(x.shape[0]):

@@ -25,15 +25,16 @@ from dataclasses import dataclass, field, asdict
 import numpy as np
 import scipy.linalg
 import yaml
-from numba import njit
 
 from .bouc_wen import BoucWenParams, bouc_wen_h_next
+from .jit import hot, kernel, scalar
 from .validation import (PiezoValueError, require_finite, require_finite_array, require_in_range,
                          require_int_in_range, require_nonnegative, require_positive)
 
 __all__ = [
     "ModeParams", "StageParams", "SimulatedStage", "load_stage_profile", "stage_profile_path",
-    "stage_output", "stage_advance", "gauss_noise", "MAX_DELAY_SAMPLES", "PROFILE_DIR",
+    "stage_step", "stage_measure", "fill_noise", "gauss_pair", "stage_position", "stage_run", "quantize", "amplifier", "gauss_noise",
+    "MAX_DELAY_SAMPLES", "PROFILE_DIR",
 ]
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
@@ -262,7 +263,7 @@ _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 
 
-@njit(cache=True, inline="always")
+@hot
 def _splitmix64(z):
     z = z ^ (z >> np.uint64(30))
     z = z * _M1
@@ -271,20 +272,36 @@ def _splitmix64(z):
     return z ^ (z >> np.uint64(31))
 
 
-@njit(cache=True)
-def gauss_noise(seed, k):
-    """Standard normal deviate for sample ``k`` of stream ``seed`` (pure function)."""
+@scalar
+def gauss_pair(seed, j):
+    """Standard normal pair j of stream ``seed`` (Marsaglia's polar method, exact Gaussian).
+
+    Attempt a of pair j hashes counter ``32 j + a + 1`` with splitmix64; the high and low 32
+    bits give the two uniforms; samples 2j and 2j + 1 take the two deviates.  A pure function
+    of (seed, j).
+    """
     base = np.uint64(seed) * _GOLDEN
-    i = np.uint64(2) * np.uint64(k)
-    a = _splitmix64(base + (i + np.uint64(1)) * _GOLDEN)
-    b = _splitmix64(base + (i + np.uint64(2)) * _GOLDEN)
-    u1 = (float(a >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
-    u2 = float(b >> np.uint64(11)) * (1.0 / 9007199254740992.0)
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+    for a in range(32):                       # P(32 rejections) = 0.215^32: never
+        z = _splitmix64(base + (np.uint64(32) * np.uint64(j) + np.uint64(a + 1)) * _GOLDEN)
+        u = (float(z >> np.uint64(32)) + 0.5) * (2.0 / 4294967296.0) - 1.0
+        v = (float(z & np.uint64(0xFFFFFFFF)) + 0.5) * (2.0 / 4294967296.0) - 1.0
+        s = u * u + v * v
+        if 0.0 < s < 1.0:
+            f = math.sqrt(-2.0 * math.log(s) / s)
+            return u * f, v * f
+    return 0.0, 0.0
 
 
-@njit(cache=True, inline="always")
-def _quantize(x, lo, hi, lsb):
+@hot
+def gauss_noise(seed, k):
+    """Standard normal deviate for sample ``k`` of stream ``seed`` (a pure function of both)."""
+    n0, n1 = gauss_pair(seed, k // 2)
+    return n0 if k % 2 == 0 else n1
+
+
+@hot
+def quantize(x, lo, hi, lsb):
+    """Clip to [lo, hi], then round to the converter grid lo + n lsb (lsb 0: no quantisation)."""
     if x < lo:
         x = lo
     elif x > hi:
@@ -294,88 +311,127 @@ def _quantize(x, lo, hi, lsb):
     return x
 
 
-@njit(cache=True)
-def stage_output(p, C, s):
-    """Measured position y_k (um) for the current state: sensor noise + ADC, no state change."""
-    nx = int(p[P_NX])
-    x = 0.0
-    for i in range(nx):
-        x += C[i] * s[S_X0 + i]
-    if p[P_NOISE_STD] > 0.0:
-        x += p[P_NOISE_STD] * gauss_noise(int(p[P_SEED]), int(s[S_K]))
-    return _quantize(x, p[P_ADC_MIN], p[P_ADC_MAX], p[P_ADC_LSB])
-
-
-@njit(cache=True)
-def stage_true_position(C, s, nx):
-    x = 0.0
-    for i in range(nx):
-        x += C[i] * s[S_X0 + i]
-    return x
-
-
-@njit(cache=True)
-def stage_advance(p, A, B, s, u, xtmp):
-    """Apply command ``u`` (V) for one sample; returns the amplifier output V (V).
-
-    ``xtmp`` is scratch of length nx (no allocation per sample).
-    """
-    dt = p[P_DT]
-    # DAC
-    uq = _quantize(u, p[P_DAC_MIN], p[P_DAC_MAX], p[P_DAC_LSB])
-    # loop delay (ring buffer)
-    nd = int(p[P_DELAY])
-    if nd > 0:
-        head = int(s[S_HEAD])
-        ud = s[S_DELAY0 + head]
-        s[S_DELAY0 + head] = uq
-        head += 1
-        if head >= nd:
-            head = 0
-        s[S_HEAD] = head
-    else:
-        ud = uq
-    # amplifier: slew limit, then range
-    vp = s[S_VP]
-    dvmax = p[P_AMP_SLEW] * dt
-    v = ud
-    if v > vp + dvmax:
-        v = vp + dvmax
-    elif v < vp - dvmax:
-        v = vp - dvmax
-    if v > p[P_AMP_MAX]:
-        v = p[P_AMP_MAX]
-    elif v < p[P_AMP_MIN]:
-        v = p[P_AMP_MIN]
-    # Bouc-Wen
-    h = bouc_wen_h_next(s[S_H], v - vp, p[P_ALPHA], p[P_BETA], p[P_GAMMA])
-    s[S_H] = h
-    s[S_VP] = v
-    w = p[P_D] * v - h
-    # creep
-    c = p[P_CREEP_A] * s[S_CREEP] + (1.0 - p[P_CREEP_A]) * p[P_CREEP_GAIN] * w
-    s[S_CREEP] = c
-    w = w + c
-    # linear dynamics x+ = A x + B w
-    nx = int(p[P_NX])
-    for i in range(nx):
-        acc = B[i] * w
-        for j in range(nx):
-            acc += A[i, j] * s[S_X0 + j]
-        xtmp[i] = acc
-    for i in range(nx):
-        s[S_X0 + i] = xtmp[i]
-    s[S_K] = s[S_K] + 1.0
+@hot
+def amplifier(v_cmd, v_prev, dv_max, v_min, v_max):
+    """HV amplifier output: slew limit (dv_max per sample), then the voltage range."""
+    v = v_cmd
+    if v > v_prev + dv_max:
+        v = v_prev + dv_max
+    elif v < v_prev - dv_max:
+        v = v_prev - dv_max
+    if v > v_max:
+        v = v_max
+    elif v < v_min:
+        v = v_min
     return v
 
 
-@njit(cache=True)
-def _stage_process(p, A, B, C, s, u, y_out, x_out, xtmp):
-    nx = int(p[P_NX])
-    for k in range(u.shape[0]):
-        stage_advance(p, A, B, s, u[k], xtmp)
-        y_out[k] = stage_output(p, C, s)
-        x_out[k] = stage_true_position(C, s, nx)
+@hot
+def stage_position(C, x):
+    """True position C x (um)."""
+    acc = 0.0
+    for i in range(x.shape[0]):
+        acc += C[i] * x[i]
+    return acc
+
+
+@hot
+def stage_measure(p, xpos, noise):
+    """Strain gauge + ADC: y_k from the true position and the unit noise deviate of sample k."""
+    return quantize(xpos + p[P_NOISE_STD] * noise, p[P_ADC_MIN], p[P_ADC_MAX], p[P_ADC_LSB])
+
+
+@hot
+def fill_noise(seed, k0, out, n):
+    """``out[i]`` = unit noise of sample ``k0 + i`` for i < n (one Gaussian pair per two samples).
+
+    Kernels call this once per block before their sample loop: inside the loop, the polar
+    method's rejection branch would stall the loop's dependency chain (26 ns/sample instead of 7).
+    """
+    i = 0
+    if n > 0 and (k0 & 1) == 1:
+        out[0] = gauss_pair(seed, k0 >> 1)[1]
+        i = 1
+    while i + 1 < n:
+        a, b = gauss_pair(seed, (k0 + i) >> 1)
+        out[i] = a
+        out[i + 1] = b
+        i += 2
+    if i < n:
+        out[i] = gauss_pair(seed, (k0 + i) >> 1)[0]
+
+
+@hot
+def stage_step(p, A, B, x, xt, ring, h, vp, c, head, u):
+    """Advance the stage by one sample with command ``u`` (V).
+
+    Vector state (linear state ``x``, delay line ``ring``) is updated in place -- pass
+    function-local copies in hot loops; scalar state (h, v_prev, creep, ring head) comes
+    in and goes out as values.  Returns ``(h, vp, c, head)``.
+    """
+    uq = quantize(u, p[P_DAC_MIN], p[P_DAC_MAX], p[P_DAC_LSB])
+    nd = ring.shape[0]
+    if nd > 0:
+        ud = ring[head]
+        ring[head] = uq
+        head += 1
+        if head >= nd:
+            head = 0
+    else:
+        ud = uq
+    v = amplifier(ud, vp, p[P_AMP_SLEW] * p[P_DT], p[P_AMP_MIN], p[P_AMP_MAX])
+    h = bouc_wen_h_next(h, v - vp, p[P_ALPHA], p[P_BETA], p[P_GAMMA])
+    w = p[P_D] * v - h
+    a = p[P_CREEP_A]
+    c = a * c + (1.0 - a) * p[P_CREEP_GAIN] * w
+    w += c
+    n = x.shape[0]
+    if n == 4:   # the two-mode stage, unrolled
+        x0, x1, x2, x3 = x[0], x[1], x[2], x[3]
+        x[0] = A[0, 0] * x0 + A[0, 1] * x1 + A[0, 2] * x2 + A[0, 3] * x3 + B[0] * w
+        x[1] = A[1, 0] * x0 + A[1, 1] * x1 + A[1, 2] * x2 + A[1, 3] * x3 + B[1] * w
+        x[2] = A[2, 0] * x0 + A[2, 1] * x1 + A[2, 2] * x2 + A[2, 3] * x3 + B[2] * w
+        x[3] = A[3, 0] * x0 + A[3, 1] * x1 + A[3, 2] * x2 + A[3, 3] * x3 + B[3] * w
+    else:
+        for i in range(n):
+            acc = B[i] * w
+            for j in range(n):
+                acc += A[i, j] * x[j]
+            xt[i] = acc
+        for i in range(n):
+            x[i] = xt[i]
+    return h, v, c, head
+
+
+@kernel
+def stage_run(p, A, B, C, s, xt, noise, u, y_out, x_out):
+    """Open-loop run of the stage alone: command u (V) in; measurement after each sample out.
+
+    ``xt`` is scratch of the state's length, ``noise`` scratch of u's length; the vector state
+    is updated in place in ``s``.
+    """
+    nx = A.shape[0]
+    nd = int(p[P_DELAY])
+    x = s[S_X0:S_X0 + nx]
+    ring = s[S_DELAY0:S_DELAY0 + nd]
+    k = int(s[S_K])
+    h, vp, c, head = s[S_H], s[S_VP], s[S_CREEP], int(s[S_HEAD])
+    n = u.shape[0]
+    if p[P_NOISE_STD] > 0.0:
+        fill_noise(int(p[P_SEED]), k + 1, noise, n)
+    else:
+        noise[:n] = 0.0
+    for i in range(n):
+        h, vp, c, head = stage_step(p, A, B, x, xt, ring, h, vp, c, head, u[i])
+        k += 1
+        xpos = stage_position(C, x)
+        x_out[i] = xpos
+        y_out[i] = stage_measure(p, xpos, noise[i])
+    s[S_K] = k
+    s[S_H] = h
+    s[S_VP] = vp
+    s[S_CREEP] = c
+    s[S_HEAD] = head
 
 
 class SimulatedStage:
@@ -401,7 +457,7 @@ class SimulatedStage:
         self.v0_v = v0_v
         self.p = params.param_vector()
         self.A, self.B, self.C = params.discrete_state_space()
-        self._xtmp = np.zeros(self.A.shape[0])
+        self.xt = np.zeros(self.A.shape[0])   # scratch of the kernels
         self.reset()
 
     def reset(self):
@@ -421,10 +477,11 @@ class SimulatedStage:
         return int(self.s[S_K])
 
     def measure(self):
-        return float(stage_output(self.p, self.C, self.s))
+        n = gauss_noise(int(self.p[P_SEED]), self.sample_index) if self.p[P_NOISE_STD] > 0 else 0.0
+        return float(stage_measure(self.p, self.true_position(), n))
 
     def true_position(self):
-        return float(stage_true_position(self.C, self.s, self.A.shape[0]))
+        return float(stage_position(self.C, self.s[S_X0:]))
 
     def step(self, u):
         return float(self.process(np.array([require_finite("command u [V]", u)]))[0])
@@ -433,5 +490,5 @@ class SimulatedStage:
         u = require_finite_array("command u [V]", u, min_length=0)
         y = np.empty_like(u)
         x = np.empty_like(u)
-        _stage_process(self.p, self.A, self.B, self.C, self.s, u, y, x, self._xtmp)
+        stage_run(self.p, self.A, self.B, self.C, self.s, self.xt, np.empty_like(u), u, y, x)
         return (y, x) if return_true else y

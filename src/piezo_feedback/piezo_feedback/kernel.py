@@ -14,14 +14,15 @@ Nothing allocates per sample (numba-compiled).  The combined executor node and t
 target emulator both run :func:`run_loop`.
 """
 import numpy as np
-from numba import njit
-
+from piezo_core.jit import kernel
 from piezo_core.sos import sos_step
-from piezo_core.stage import SimulatedStage, stage_advance, stage_output, stage_true_position
+from piezo_core.stage import (P_DELAY, P_NOISE_STD, P_SEED, S_CREEP, S_DELAY0, S_H, S_HEAD, S_K, S_VP, S_X0,
+                              SimulatedStage, fill_noise, stage_measure, stage_position, stage_step)
 from piezo_core.validation import PiezoValueError, require_finite_array
 
 from .notch import NotchFilter
-from .pi import PI_UPREV, PIController, PIParams, limit_command, pi_reset_bumpless, pi_step
+from .pi import (PI_DT, PI_I, PI_KB, PI_KI, PI_KP, PI_AW, PI_DUMAX, PI_UMAX, PI_UMIN, PI_UPREV, PIController,
+                 PIParams, limit_command, pi_integral_next, pi_reset_bumpless)
 
 __all__ = ["run_loop", "ClosedLoop", "LoopRecord", "MODE_CLOSED", "MODE_OPEN", "FLAG_SERVO_OFF"]
 
@@ -30,25 +31,58 @@ MODE_OPEN = 1
 FLAG_SERVO_OFF = 16     # piezo_msgs/TelemetryBlock.FLAG_SERVO_OFF
 
 
-@njit(cache=True)
-def run_loop(mode, r, uff, sos, zi, pp, ps, sp, A, B, C, ss, xtmp,
-             u_out, y_out, x_out, flags_out):
-    """Run ``r.shape[0]`` samples.  Inputs r (um), uff (V); outputs u (V), y (um), true x (um), flags."""
+@kernel
+def run_loop(mode, r, uff, sos, zi, pp, ps, sp, A, B, C, ss, xt, noise, u_out, y_out, x_out, flags_out):
+    """Run ``r.shape[0]`` samples: r (um), uff (V) in; u (V), y (um), true x (um), flags out.
+
+    Scalar state (PI integral and last command, stage hysteresis, amplifier voltage, creep,
+    delay-line head, sample index) lives in locals and is written back once per call; vector
+    state (notch ``zi``, stage linear state and delay line inside ``ss``) is updated in place.
+    ``xt`` is scratch of the stage state's length, ``noise`` scratch of r's length (the block's
+    sensor noise is drawn before the sample loop).  Nothing is allocated.
+    """
     nx = A.shape[0]
-    for k in range(r.shape[0]):
-        y = stage_output(sp, C, ss)
-        x_out[k] = stage_true_position(C, ss, nx)
+    nd = int(sp[P_DELAY])
+    x = ss[S_X0:S_X0 + nx]
+    ring = ss[S_DELAY0:S_DELAY0 + nd]
+    k = int(ss[S_K])
+    h, vp, c, head = ss[S_H], ss[S_VP], ss[S_CREEP], int(ss[S_HEAD])
+    z = zi
+    kp, ki, dt, kb = pp[PI_KP], pp[PI_KI], pp[PI_DT], pp[PI_KB]
+    u_min, u_max, du = pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX]
+    aw = int(pp[PI_AW])
+    integral, u_prev = ps[PI_I], ps[PI_UPREV]
+    n = r.shape[0]
+    if sp[P_NOISE_STD] > 0.0:
+        fill_noise(int(sp[P_SEED]), k, noise, n)
+    else:
+        noise[:n] = 0.0
+    xpos = stage_position(C, x)
+    for i in range(n):
+        y = stage_measure(sp, xpos, noise[i])
         if mode == MODE_CLOSED:
-            en = sos_step(sos, zi, r[k] - y)
-            u, f = pi_step(pp, ps, en, uff[k])
+            e = sos_step(sos, z, r[i] - y)
+            u_unsat = uff[i] + kp * e + integral
+            u, f = limit_command(u_min, u_max, du, u_prev, u_unsat)
+            integral = pi_integral_next(integral, e, u, u_unsat, ki, kb, dt, aw)
         else:
-            u, f = limit_command(pp, ps[PI_UPREV], uff[k])
-            ps[PI_UPREV] = u
+            u, f = limit_command(u_min, u_max, du, u_prev, uff[i])
             f |= FLAG_SERVO_OFF
-        stage_advance(sp, A, B, ss, u, xtmp)
-        u_out[k] = u
-        y_out[k] = y
-        flags_out[k] = f
+        u_prev = u
+        u_out[i] = u
+        y_out[i] = y
+        x_out[i] = xpos
+        flags_out[i] = f
+        h, vp, c, head = stage_step(sp, A, B, x, xt, ring, h, vp, c, head, u)
+        k += 1
+        xpos = stage_position(C, x)
+    ps[PI_I] = integral
+    ps[PI_UPREV] = u_prev
+    ss[S_K] = k
+    ss[S_H] = h
+    ss[S_VP] = vp
+    ss[S_CREEP] = c
+    ss[S_HEAD] = head
 
 
 class LoopRecord:
@@ -148,7 +182,7 @@ class ClosedLoop:
         flags = np.zeros(n, dtype=np.uint32)
         st = self.stage
         run_loop(mode, r, uff, self.notch.sos, self.notch.zi, self.pi.pp, self.pi.ps,
-                 st.p, st.A, st.B, st.C, st.s, st._xtmp, u, y, x, flags)
+                 st.p, st.A, st.B, st.C, st.s, st.xt, np.empty(n), u, y, x, flags)
         return LoopRecord(first, r, uff, u, y, x, flags)
 
     @classmethod

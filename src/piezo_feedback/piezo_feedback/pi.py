@@ -19,12 +19,12 @@ import math
 from dataclasses import dataclass, asdict
 
 import numpy as np
-from numba import njit
-
+from piezo_core.jit import hot, kernel
 from piezo_core.validation import (PiezoValueError, require_finite, require_finite_array, require_nonnegative,
                                    require_positive)
 
-__all__ = ["PIParams", "PIController", "pi_step", "pi_reset_bumpless", "ANTI_WINDUP_MODES",
+__all__ = ["PIParams", "PIController", "limit_command", "pi_integral_next", "pi_run", "pi_reset_bumpless",
+           "ANTI_WINDUP_MODES",
            "FLAG_SATURATED", "FLAG_SLEW_LIMITED"]
 
 ANTI_WINDUP_MODES = {"none": 0, "conditional": 1, "back_calculation": 2}
@@ -107,59 +107,60 @@ class PIParams:
         return p
 
 
-@njit(cache=True)
-def limit_command(pp, u_prev, u_unsat):
-    """Range then slew limit; returns (u, flags)."""
+@hot
+def limit_command(u_min, u_max, du_max, u_prev, u_unsat):
+    """Range, then slew limit (``du_max`` per sample); returns (u, flags)."""
     flags = 0
     u = u_unsat
-    if u > pp[PI_UMAX]:
-        u = pp[PI_UMAX]
+    if u > u_max:
+        u = u_max
         flags |= FLAG_SATURATED
-    elif u < pp[PI_UMIN]:
-        u = pp[PI_UMIN]
+    elif u < u_min:
+        u = u_min
         flags |= FLAG_SATURATED
-    du = pp[PI_DUMAX]
-    if u > u_prev + du:
-        u = u_prev + du
+    if u > u_prev + du_max:
+        u = u_prev + du_max
         flags |= FLAG_SLEW_LIMITED
-    elif u < u_prev - du:
-        u = u_prev - du
+    elif u < u_prev - du_max:
+        u = u_prev - du_max
         flags |= FLAG_SLEW_LIMITED
     return u, flags
 
 
-@njit(cache=True)
-def pi_step(pp, ps, e, u_ff):
-    """One PI sample; mutates the state ``ps``; returns (u, flags)."""
-    u_unsat = u_ff + pp[PI_KP] * e + ps[PI_I]
-    u, flags = limit_command(pp, ps[PI_UPREV], u_unsat)
-    aw = int(pp[PI_AW])
-    dt = pp[PI_DT]
-    if aw == 2:
-        ps[PI_I] += dt * (pp[PI_KI] * e + pp[PI_KB] * (u - u_unsat))
-    elif aw == 1:
+@hot
+def pi_integral_next(integral, e, u, u_unsat, ki, kb, dt, aw):
+    """Integral after a sample with error e, applied command u and unlimited command u_unsat."""
+    if aw == 2:                                   # back-calculation
+        return integral + dt * (ki * e + kb * (u - u_unsat))
+    if aw == 1:                                   # conditional integration
         clip = u_unsat - u
-        if not ((clip > 0.0 and e > 0.0) or (clip < 0.0 and e < 0.0)):
-            ps[PI_I] += dt * pp[PI_KI] * e
-    else:
-        ps[PI_I] += dt * pp[PI_KI] * e
-    ps[PI_UPREV] = u
-    return u, flags
+        if (clip > 0.0 and e > 0.0) or (clip < 0.0 and e < 0.0):
+            return integral
+    return integral + dt * ki * e
 
 
-@njit(cache=True)
+@kernel
+def pi_run(pp, ps, e, u_ff, out, flags):
+    """PI over a block; state ``ps = [integral, u_prev]`` read once and written back once."""
+    kp, ki, dt, kb = pp[PI_KP], pp[PI_KI], pp[PI_DT], pp[PI_KB]
+    u_min, u_max, du = pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX]
+    aw = int(pp[PI_AW])
+    integral, u_prev = ps[PI_I], ps[PI_UPREV]
+    for k in range(e.shape[0]):
+        u_unsat = u_ff[k] + kp * e[k] + integral
+        u, f = limit_command(u_min, u_max, du, u_prev, u_unsat)
+        integral = pi_integral_next(integral, e[k], u, u_unsat, ki, kb, dt, aw)
+        u_prev = u
+        out[k] = u
+        flags[k] = f
+    ps[PI_I] = integral
+    ps[PI_UPREV] = u_prev
+
+
 def pi_reset_bumpless(pp, ps, u_now, e, u_ff):
     """Set the integral so that the next command equals ``u_now`` for error ``e``."""
     ps[PI_I] = u_now - u_ff - pp[PI_KP] * e
     ps[PI_UPREV] = u_now
-
-
-@njit(cache=True)
-def _pi_process(pp, ps, e, u_ff, out, flags):
-    for k in range(e.shape[0]):
-        u, f = pi_step(pp, ps, e[k], u_ff[k])
-        out[k] = u
-        flags[k] = f
 
 
 class PIController:
@@ -201,9 +202,9 @@ class PIController:
         return float(self.ps[PI_I])
 
     def step(self, e, u_ff=0.0):
-        u, f = pi_step(self.pp, self.ps, require_finite("e [um]", e), require_finite("u_ff [V]", u_ff))
-        self.last_flags = int(f)
-        return float(u)
+        out, _ = self.process(np.array([require_finite("e [um]", e)]), np.array([require_finite("u_ff [V]", u_ff)]),
+                              return_flags=True)
+        return float(out[0])
 
     def process(self, e, u_ff=None, return_flags=False):
         e = require_finite_array("error [um]", e, min_length=0)
@@ -212,6 +213,6 @@ class PIController:
             raise PiezoValueError("e (%d) and u_ff (%d) differ in length" % (e.size, uff.size))
         out = np.empty_like(e)
         flags = np.zeros(e.shape, dtype=np.uint32)
-        _pi_process(self.pp, self.ps, e, uff, out, flags)
+        pi_run(self.pp, self.ps, e, uff, out, flags)
         self.last_flags = int(flags[-1]) if flags.size else 0
         return (out, flags) if return_flags else out

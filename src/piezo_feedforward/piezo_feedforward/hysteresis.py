@@ -19,15 +19,14 @@ alpha / (beta + gamma), so D > 0 whenever ``d > alpha + alpha (beta - gamma) / (
 the constructor checks it (the paper's values give D >= 1.12 um/V).
 """
 import numpy as np
-from numba import njit
-
 from piezo_core.bouc_wen import BoucWenParams, bouc_wen_h_next
+from piezo_core.jit import hot, kernel
 from piezo_core.validation import PiezoValueError, require_finite, require_finite_array
 
 __all__ = ["DirectInverseCompensator", "direct_inverse_step"]
 
 
-@njit(cache=True)
+@hot
 def direct_inverse_step(theta, state, y_r):
     """One sample of H^-1: returns V (V); ``state = [h_um, v_prev_V]`` updated in place."""
     alpha, beta, gamma, d = theta[0], theta[1], theta[2], theta[3]
@@ -45,7 +44,7 @@ def direct_inverse_step(theta, state, y_r):
     return vp + dv
 
 
-@njit(cache=True)
+@kernel
 def _direct_inverse_process(theta, state, y, out):
     for k in range(y.shape[0]):
         out[k] = direct_inverse_step(theta, state, y[k])
