@@ -27,6 +27,7 @@ __all__ = [
     "bouc_wen_h_next",
     "bouc_wen_response_many",
     "bouc_wen_fitness_many",
+    "bouc_wen_projected_fit_many",
     "fitness_eq2",
 ]
 
@@ -177,6 +178,121 @@ def _bw_fitness_many(theta, v, v0, y_exp, out):
             r = y_exp[k] - (d * vp - h)
             num += r * r
         out[p] = np.sqrt(num / den)
+
+
+@cached(parallel=True)
+def _bw_projected_many(beta_gamma, v, v0, y_exp, alpha_lim, d_lim, sos, delay, out):
+    P = beta_gamma.shape[0]
+    N = v.shape[0]
+    ns = sos.shape[0]
+    yy = 0.0
+    for k in range(N):
+        yy += y_exp[k] * y_exp[k]
+    for p in prange(P):
+        b = beta_gamma[p, 0]
+        g = beta_gamma[p, 1]
+        h = 0.0
+        vp = v0
+        zv = np.zeros((ns, 2))
+        zh = np.zeros((ns, 2))
+        rv = np.full(delay + 1, v0)
+        rh = np.zeros(delay + 1)
+        # regressors start from the steady state of the filter for the rest voltage
+        for i in range(ns):
+            b0, b1, b2, a1, a2 = sos[i, 0], sos[i, 1], sos[i, 2], sos[i, 4], sos[i, 5]
+            x0 = v0
+            for j in range(i):
+                x0 *= (sos[j, 0] + sos[j, 1] + sos[j, 2]) / (1 + sos[j, 4] + sos[j, 5])
+            yv = (b0 + b1 + b2) / (1 + a1 + a2) * x0
+            zv[i, 1] = b2 * x0 - a2 * yv
+            zv[i, 0] = yv - b0 * x0
+        head = 0
+        svv = 0.0
+        svh = 0.0
+        shh = 0.0
+        svy = 0.0
+        shy = 0.0
+        for k in range(N):
+            h = bouc_wen_h_next(h, v[k] - vp, 1.0, b, g)
+            vp = v[k]
+            # pure delay (ring), then the cascade (transposed direct form II)
+            if delay > 0:
+                xv = rv[head]
+                xh = rh[head]
+                rv[head] = vp
+                rh[head] = h
+                head = head + 1 if head + 1 < delay else 0
+            else:
+                xv = vp
+                xh = h
+            for i in range(ns):
+                yv = sos[i, 0] * xv + zv[i, 0]
+                zv[i, 0] = sos[i, 1] * xv - sos[i, 4] * yv + zv[i, 1]
+                zv[i, 1] = sos[i, 2] * xv - sos[i, 5] * yv
+                xv = yv
+                yh = sos[i, 0] * xh + zh[i, 0]
+                zh[i, 0] = sos[i, 1] * xh - sos[i, 4] * yh + zh[i, 1]
+                zh[i, 1] = sos[i, 2] * xh - sos[i, 5] * yh
+                xh = yh
+            svv += xv * xv
+            svh += xv * xh
+            shh += xh * xh
+            svy += xv * y_exp[k]
+            shy += xh * y_exp[k]
+        # y ~ d V' - alpha h1': normal equations [svv -svh; -svh shh] [d; alpha] = [svy; -shy]
+        det = svv * shh - svh * svh
+        if det > 1e-300 * svv * shh:
+            d = (svy * shh - svh * shy) / det
+            a = (svh * svy - svv * shy) / det
+        else:
+            d = svy / svv
+            a = alpha_lim[0]
+        a = min(max(a, alpha_lim[0]), alpha_lim[1])
+        d = min(max(d, d_lim[0]), d_lim[1])
+        r2 = yy - 2 * d * svy + 2 * a * shy + d * d * svv - 2 * d * a * svh + a * a * shh
+        out[p, 0] = a
+        out[p, 1] = d
+        out[p, 2] = np.sqrt(max(r2, 0.0) / yy)
+
+
+def bouc_wen_projected_fit_many(beta_gamma, v, y_exp, alpha_bounds=(1e-6, 1e6), d_bounds=(1e-6, 1e6), v0_v=None,
+                                dynamics_sos=None, delay_samples=0):
+    """Best (alpha, d) and its Eq. 2 fitness for each (beta, gamma), in one pass per set.
+
+    The hysteretic term is homogeneous of degree one in alpha (h = alpha h1(beta, gamma)), so
+    for given (beta, gamma) the model ``y = d V - alpha h1`` is linear in (d, alpha): a 2x2
+    least-squares solve from sums accumulated while h1 is simulated.  (alpha, d) are clipped
+    to their bounds.  With ``dynamics_sos`` (discrete, unit DC gain) and ``delay_samples``
+    the model is ``y = z^-delay L(z) (d V - alpha h1)`` -- still linear in (d, alpha) -- which
+    removes the bias a known linear lag of the record would put into a static fit.
+
+    Returns
+    -------
+    ndarray, shape (P, 3)
+        Columns alpha [um/V], d [um/V], fitness (fraction).
+    """
+    bg = np.ascontiguousarray(beta_gamma, dtype=np.float64)
+    if bg.ndim != 2 or bg.shape[1] != 2 or not np.all(np.isfinite(bg)):
+        raise PiezoValueError("beta_gamma must be a finite (P, 2) array")
+    v = require_finite_array("voltage record [V]", v)
+    y_exp = require_finite_array("measured displacement [um]", y_exp)
+    if y_exp.shape != v.shape:
+        raise PiezoValueError("voltage (%d samples) and displacement (%d samples) differ in length"
+                              % (v.shape[0], y_exp.shape[0]))
+    if not np.any(y_exp != 0.0):
+        raise PiezoValueError("measured displacement is all zero: Eq. 2 is undefined")
+    v0 = float(v[0]) if v0_v is None else require_finite("v0 [V]", v0_v)
+    sos = np.zeros((0, 6)) if dynamics_sos is None else np.ascontiguousarray(dynamics_sos, dtype=np.float64)
+    if sos.ndim != 2 or (sos.size and sos.shape[1] != 6) or not np.all(np.isfinite(sos)):
+        raise PiezoValueError("dynamics_sos must be a finite (n, 6) array")
+    sos = sos.reshape(-1, 6)
+    delay = int(delay_samples)
+    if delay < 0:
+        raise PiezoValueError("delay_samples must be >= 0")
+    out = np.empty((bg.shape[0], 3))
+    _bw_projected_many(bg, v, v0, y_exp, np.asarray(alpha_bounds, dtype=np.float64),
+                       np.asarray(d_bounds, dtype=np.float64), sos, delay, out)
+    return out
 
 
 def _check_theta(theta):

@@ -7,10 +7,11 @@ the loop kernel can call :func:`sos_step` without creating Python objects.
 import math
 
 import numpy as np
+import scipy.signal
 from .jit import hot, kernel
 from .validation import PiezoValueError, require_finite_array, require_positive
 
-__all__ = ["sos_step", "sos_process", "sos_freqresp", "SosFilter"]
+__all__ = ["sos_step", "sos_process", "sos_freqresp", "SosFilter", "zoh_sos"]
 
 
 @hot
@@ -103,3 +104,28 @@ class SosFilter:
 
     def freqresp(self, f_hz):
         return sos_freqresp(self.sos, f_hz, self.sample_rate_hz)
+
+
+def zoh_sos(num, den, sample_rate_hz):
+    """Zero-order-hold equivalent of a continuous ``num/den`` as sos plus a pure delay.
+
+    ``scipy.signal.tf2sos`` drops the leading zero coefficients of a ZOH numerator, i.e. the
+    one-sample delay every strictly proper ZOH model has; here they are kept by shifting
+    section numerators (b0, b1, 0) -> (0, b0, b1).  Returns ``(sos, extra_delay_samples)``:
+    the delay that did not fit into a section.
+    """
+    fs = require_positive("sample_rate_hz [Hz]", sample_rate_hz)
+    bz, az, _ = scipy.signal.cont2discrete((np.atleast_1d(np.asarray(num, float)),
+                                             np.atleast_1d(np.asarray(den, float))), 1.0 / fs, method="zoh")
+    bz = np.atleast_1d(np.squeeze(bz))
+    tiny = 1e-12 * np.max(np.abs(bz))
+    lead = 0
+    while lead < bz.size - 1 and abs(bz[lead]) <= tiny:
+        lead += 1
+    sos = scipy.signal.tf2sos(bz[lead:], az)
+    for i in range(sos.shape[0]):
+        while lead > 0 and sos[i, 2] == 0.0:
+            sos[i, 1:3] = sos[i, 0:2].copy()
+            sos[i, 0] = 0.0
+            lead -= 1
+    return sos, lead

@@ -147,7 +147,14 @@ def _wrap180(deg):
     return (deg + 180.0) % 360.0 - 180.0
 
 
-def analyse_loop(design, discrete=False, f_hz=None):
+def _crossing(f, vals, i):
+    """Log-frequency of the zero of ``vals`` between grid points i and i+1 (linear interpolation)."""
+    a, b = vals[i], vals[i + 1]
+    t = a / (a - b) if a != b else 0.5
+    return math.exp(math.log(f[i]) + t * (math.log(f[i + 1]) - math.log(f[i])))
+
+
+def analyse_loop(design, discrete=False, f_hz=None, refine=True):
     """Margins, bandwidth, peak sensitivity and stability of ``design``.
 
     Parameters
@@ -157,6 +164,10 @@ def analyse_loop(design, discrete=False, f_hz=None):
         False: continuous, as the paper states it.  True: as implemented at the sample rate.
     f_hz : array_like, optional
         Grid (default 0.01 Hz .. 0.499 fs, 20000 log points).
+    refine : bool
+        Polish every crossing by bisection (default).  False interpolates on the grid: about
+        100 times faster, accurate to ~0.01 deg on a grid of 500 points per decade (used
+        inside tuning searches).
 
     Returns
     -------
@@ -165,20 +176,22 @@ def analyse_loop(design, discrete=False, f_hz=None):
     f = frequency_grid(sample_rate_hz=design.sample_rate_hz) if f_hz is None else np.asarray(f_hz, float)
     L_of = lambda x: complex(open_loop_response(design, np.array([x]), discrete)[0])  # noqa: E731
     L = open_loop_response(design, f, discrete)
-    mag = np.abs(L)
+    lg = np.log(np.abs(L))
     # gain crossovers -> phase margin (smallest)
-    lg = np.log(mag)
     pm, pm_f = math.inf, math.nan
     for i in np.nonzero(np.sign(lg[:-1]) != np.sign(lg[1:]))[0]:
-        fc = _refine(lambda x: math.log(abs(L_of(x))), f[i], f[i + 1])
-        m = _wrap180(math.degrees(np.angle(L_of(fc))) + 180.0)
+        fc = _refine(lambda x: math.log(abs(L_of(x))), f[i], f[i + 1]) if refine else _crossing(f, lg, i)
+        m = _wrap180(math.degrees(np.angle(L_of(fc) if refine else
+                                           open_loop_response(design, np.array([fc]), discrete)[0])) + 180.0)
         if m < pm:
             pm, pm_f = m, fc
     # phase crossovers (Im L = 0 with Re L < 0) -> gain margin (smallest)
     gm, gm_f = math.inf, math.nan
     im = L.imag
-    for i in np.nonzero((np.sign(im[:-1]) != np.sign(im[1:])))[0]:
-        fc = _refine(lambda x: L_of(x).imag, f[i], f[i + 1])
+    for i in np.nonzero(np.sign(im[:-1]) != np.sign(im[1:]))[0]:
+        if L.real[i] >= 0 and L.real[i + 1] >= 0:
+            continue
+        fc = _refine(lambda x: L_of(x).imag, f[i], f[i + 1]) if refine else _crossing(f, im, i)
         Lc = L_of(fc)
         if Lc.real < 0:
             g = -20 * math.log10(abs(Lc))
@@ -190,7 +203,10 @@ def analyse_loop(design, discrete=False, f_hz=None):
     below = np.nonzero(np.abs(T) < t0 * DB3)[0]
     if below.size and below[0] > 0:
         i = below[0]
-        bw = _refine(lambda x: abs(L_of(x) / (1 + L_of(x))) - t0 * DB3, f[i - 1], f[i])
+        if refine:
+            bw = _refine(lambda x: abs(L_of(x) / (1 + L_of(x))) - t0 * DB3, f[i - 1], f[i])
+        else:
+            bw = _crossing(f, np.abs(T) - t0 * DB3, i - 1)
     else:
         bw = math.nan
     ms = float(np.max(np.abs(S)))

@@ -1,0 +1,86 @@
+"""Controller design from the identified model (paper Sect. 3.3).
+
+* Notch (Eq. 8): zeta_n and f_n from the identified model's resonance, as the paper does;
+  zeta_d and f_d are chosen values (paper: 0.39 and 135 Hz); k gives unit DC gain unless set.
+* PI (Eq. 9): the paper's hand-tuned gains are reported as they are; going beyond the paper,
+  :func:`tune_pi` finds gains for a target phase margin on the *discrete* loop as implemented
+  (forward-Euler PI, Tustin notch, ZOH plant, loop delay).  Among all (kp, ki) reaching the
+  target it takes the largest integral gain (the best low-frequency disturbance rejection)
+  that also keeps a gain margin of at least ``min_gain_margin_db``.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from piezo_core.validation import PiezoValueError, require_in_range, require_positive
+from piezo_feedback.loop_analysis import LoopAnalysis, LoopDesign, analyse_loop, frequency_grid
+from piezo_feedback.notch import NotchParams
+
+__all__ = ["design_notch", "tune_pi", "TunedPI"]
+
+
+def design_notch(f_n_hz, zeta_n, zeta_d=0.39, f_d_hz=135.0, k=None):
+    """Notch section cancelling the identified resonance (f_n, zeta_n) with the chosen (zeta_d, f_d)."""
+    return NotchParams(zeta_n=float(zeta_n), f_n_hz=float(f_n_hz), zeta_d=float(zeta_d), f_d_hz=float(f_d_hz), k=k)
+
+
+@dataclass
+class TunedPI:
+    kp: float
+    ki: float
+    analysis: LoopAnalysis      # discrete, as implemented
+
+
+def tune_pi(num, den, notches, sample_rate_hz=20000.0, delay_samples=0, target_pm_deg=45.0,
+            min_gain_margin_db=6.0, kp_range=(0.02, 5.0), n_kp=28):
+    """PI gains reaching ``target_pm_deg`` on the discrete loop with the largest ki.
+
+    Raises
+    ------
+    PiezoValueError
+        If no gains in ``kp_range`` reach the target with the required gain margin.
+    """
+    target = require_in_range("target phase margin [deg]", target_pm_deg, 1.0, 89.0)
+    gm_min = require_in_range("minimum gain margin [dB]", min_gain_margin_db, 0.0, 60.0)
+    fs = require_positive("sample_rate_hz", sample_rate_hz)
+    grid = frequency_grid(0.05, 0.45 * fs, 3000, fs)
+
+    def analyse(kp, ki, f=grid, refine=False):
+        return analyse_loop(LoopDesign(num, den, tuple(notches), kp, ki, fs, delay_samples), discrete=True, f_hz=f,
+                            refine=refine)
+
+    def ok(a):
+        return a.stable and a.phase_margin_deg >= target and a.gain_margin_db >= gm_min
+
+    best = None
+    for kp in np.geomspace(kp_range[0], kp_range[1], n_kp):
+        if not ok(analyse(kp, 1e-6)):
+            continue
+        lo, hi = 1e-6, 10.0
+        while hi < 1e7 and ok(analyse(kp, hi)):
+            lo, hi = hi, hi * 4
+        for _ in range(40):                  # bisection on the boundary PM = target
+            mid = np.sqrt(lo * hi)
+            if ok(analyse(kp, mid)):
+                lo = mid
+            else:
+                hi = mid
+            if hi / lo < 1 + 1e-5:
+                break
+        if best is None or lo > best[1]:
+            best = (kp, lo)
+    if best is None:
+        raise PiezoValueError("no PI gains with kp in [%g, %g] reach a %g deg phase margin with %g dB gain margin"
+                              % (kp_range[0], kp_range[1], target, gm_min))
+    kp, ki = best
+    # the search interpolated on a coarse grid; settle the boundary on the refined analysis
+    fine = frequency_grid(sample_rate_hz=fs)
+    lo, hi = ki * 0.9, ki * 1.1
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        a = analyse(kp, mid, fine, True)
+        if a.stable and a.phase_margin_deg >= target:
+            lo = mid
+        else:
+            hi = mid
+    return TunedPI(kp=float(kp), ki=float(lo), analysis=analyse(kp, lo, fine, True))

@@ -1,0 +1,171 @@
+"""Identification: PSO, Bouc-Wen fit, FRF, Levy fit, controller design (paper Sects. 3.1-3.3)."""
+import math
+
+import numpy as np
+import pytest
+import scipy.optimize
+import scipy.signal
+from numpy.testing import assert_allclose
+
+from piezo_core.bouc_wen import BoucWen, BoucWenParams, bouc_wen_fitness_many, bouc_wen_projected_fit_many
+from piezo_core.sos import zoh_sos
+from piezo_core.stage import load_stage_profile
+from piezo_feedback.loop_analysis import LoopDesign, analyse_loop
+from piezo_feedback.notch import NotchParams
+from piezo_ident.bouc_wen_fit import fit_bouc_wen
+from piezo_ident.design import design_notch, tune_pi
+from piezo_ident.frf import estimate_frf
+from piezo_ident.identify import IdentificationSettings, SimulatedRunner, hysteresis_excitation, identify
+from piezo_ident.levy import levy_fit, second_order_parameters
+from piezo_ident.pso import pso_minimize
+
+TRUTH = np.array([0.78, 0.009, 0.007, 2.0])
+NUM, DEN = [3.62e5], [1.0, 35.6, 3.62e5]
+
+
+def test_pso_finds_the_minimum_of_a_known_function():
+    # shifted sphere and Rosenbrock (2-D): closed-form minima
+    sphere = lambda X: np.sum((X - [1.0, -2.0, 0.5]) ** 2, axis=1)  # noqa: E731
+    r = pso_minimize(sphere, [-5] * 3, [5] * 3, swarm_size=30, iterations=200, seed=1)
+    assert_allclose(r.x, [1.0, -2.0, 0.5], atol=1e-4)
+    rosen = lambda X: np.array([scipy.optimize.rosen(x) for x in X])  # noqa: E731
+    r = pso_minimize(rosen, [-2, -2], [2, 2], swarm_size=40, iterations=400, seed=2, stall_iterations=0)
+    assert_allclose(r.x, [1.0, 1.0], atol=2e-2)
+    assert r.history.shape == (r.nit + 1,) and np.all(np.diff(r.history) <= 0)
+
+
+def test_pso_is_seeded_feasible_and_stops():
+    seen = []
+
+    def f(X):
+        seen.append(X.copy())
+        return np.sum(X ** 2, axis=1)
+    a = pso_minimize(f, [1, 1], [2, 3], swarm_size=10, iterations=50, seed=5, stall_iterations=5)
+    allx = np.concatenate(seen)
+    assert np.all(allx >= [1, 1]) and np.all(allx <= [2, 3])
+    assert "stalled" in a.message and a.nit < 50
+    b = pso_minimize(lambda X: np.sum(X ** 2, axis=1), [1, 1], [2, 3], swarm_size=10, iterations=50, seed=5,
+                     stall_iterations=5)
+    assert np.array_equal(a.x, b.x)
+    c = pso_minimize(lambda X: np.sum(X ** 2, axis=1), [-1, -1], [1, 1], variant="constriction", tol=1e-8,
+                     iterations=500, seed=0)
+    assert c.fun <= 1e-8 and c.message == "tolerance reached"
+
+
+def test_projection_is_the_least_squares_optimum():
+    rng = np.random.default_rng(4)
+    v = hysteresis_excitation(IdentificationSettings()).evaluate()[0]
+    y = BoucWen(BoucWenParams(*TRUTH)).process(v) + 0.01 * rng.standard_normal(v.size)
+    bg = np.array([[0.009, 0.007], [0.02, -0.01]])
+    res = bouc_wen_projected_fit_many(bg, v, y)
+    for row, (b, g) in zip(res, bg):
+        # an independent solve: lstsq on the simulated regressors
+        h1 = v - BoucWen(BoucWenParams(1.0, b, g, 1.0)).process(v)   # y(alpha=1, d=1) = V - h1
+        coef, *_ = np.linalg.lstsq(np.column_stack([v, -h1]), y, rcond=None)
+        assert_allclose(row[[1, 0]], coef, rtol=1e-8)
+        f = bouc_wen_fitness_many(np.array([[coef[1], b, g, coef[0]]]), v, y)[0]
+        assert row[2] == pytest.approx(f, rel=1e-6)
+
+
+def _record(profile):
+    v = hysteresis_excitation(IdentificationSettings()).evaluate()[0]
+    return v, SimulatedRunner(profile).run_voltage(v)
+
+
+def test_noise_free_stage_pso_recovers_the_truth():
+    st = load_stage_profile("paper_stage_ideal")
+    v, y = _record("paper_stage_ideal")
+    sos, extra = zoh_sos(*st.linear_tf(), st.sample_rate_hz)
+    fit = fit_bouc_wen(v, y, swarm_size=40, iterations=80, seed=0, dynamics_sos=sos, delay_samples=extra)
+    assert_allclose(fit.params.as_array(), TRUTH, rtol=0.01)
+    assert fit.fitness < 0.001
+
+
+def test_default_noisy_stage_fitness_within_paper_modelling_error():
+    fit = fit_bouc_wen(*_record("paper_stage"), swarm_size=40, iterations=80, seed=0)
+    assert fit.fitness <= 0.02
+
+
+def test_decimated_fit_is_unchanged():
+    # the model is rate independent: a record at 2 kHz (every 10th sample) gives the same fit
+    v, y = _record("paper_stage_ideal")
+    a = fit_bouc_wen(v, y, seed=3)
+    b = fit_bouc_wen(v[::10], y[::10], seed=3)
+    assert_allclose(b.params.as_array(), a.params.as_array(), rtol=0.02)
+
+
+@pytest.mark.parametrize("bad, msg", [
+    (lambda v, y: (np.r_[v[:-1], np.nan], y), "non-finite"),
+    (lambda v, y: (np.full_like(v, 3.0), y), "constant"),
+    (lambda v, y: (v[:50], y[:50]), "at least"),
+    (lambda v, y: (v, y[:-3]), "differ in length"),
+    (lambda v, y: (v.reshape(-1, 2), y), "dimensional"),
+])
+def test_broken_records_raise_why(bad, msg):
+    v = np.linspace(0, 5, 1000)
+    y = 1.2 * v
+    with pytest.raises(ValueError, match=msg):
+        fit_bouc_wen(*bad(v, y), iterations=2)
+
+
+def test_levy_on_exact_response_returns_eq5():
+    f = np.linspace(1, 200, 300)
+    H = np.polyval(NUM, 2j * np.pi * f) / np.polyval(DEN, 2j * np.pi * f)
+    for sk in (0, 5):
+        fit = levy_fit(f, H, 0, 2, sk_iterations=sk)
+        assert_allclose(fit.num, NUM, rtol=0.005)
+        assert_allclose(fit.den, DEN, rtol=0.005)
+    f_n, zeta = second_order_parameters(fit.den)
+    assert f_n == pytest.approx(math.sqrt(3.62e5) / (2 * math.pi), rel=1e-9)
+
+
+def test_levy_recovers_a_higher_order_model_with_sk():
+    num = np.polymul([1.0, 400.0], [5e7])
+    den = np.polymul([1, 35.6, 3.62e5], [1, 800.0, 8.3e7])
+    f = np.logspace(0, 3.3, 400)
+    H = np.polyval(num, 2j * np.pi * f) / np.polyval(den, 2j * np.pi * f)
+    fit = levy_fit(f, H, 1, 4, sk_iterations=20)
+    assert_allclose(fit.den / fit.den[0], den / den[0], rtol=1e-4)
+    assert fit.rel_error < 1e-6
+
+
+def test_frf_estimate_of_a_known_filter():
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal(400000)
+    b, a = scipy.signal.butter(2, 0.01)
+    y = scipy.signal.lfilter(b, a, u) + 1e-3 * rng.standard_normal(u.size)
+    frf = estimate_frf(u, y, 20000.0, nperseg=8192)
+    _, h = scipy.signal.freqz(b, a, worN=frf.f_hz, fs=20000.0)
+    band = frf.f_hz < 150
+    assert np.max(np.abs(frf.H[band] / h[band] - 1)) < 0.02
+    assert np.all(frf.coherence[band] > 0.99)
+    with pytest.raises(ValueError, match="constant"):
+        estimate_frf(np.ones(20000), np.ones(20000), 20000.0, 1024)
+
+
+def test_whole_identification_on_the_default_stage():
+    st = load_stage_profile("paper_stage")
+    model, rep = identify(SimulatedRunner("paper_stage"), IdentificationSettings(loop_delay_samples=st.delay_samples))
+    assert model["bouc_wen"]["fitness"] <= 0.02
+    assert model["linear"]["f_n_hz"] == pytest.approx(st.modes[0].f_n_hz, rel=0.01)
+    assert model["linear"]["zeta"] == pytest.approx(st.modes[0].zeta, rel=0.15)
+    comp = rep["hysteresis_compensation"]
+    assert comp["e_pv_um_with"] < 0.3 * comp["e_pv_um_without"]
+    # the notch sits on the identified resonance
+    assert model["notches"][0]["f_n_hz"] == pytest.approx(model["linear"]["f_n_hz"])
+
+
+def test_auto_tuned_pi_meets_its_phase_margin_on_the_discrete_loop():
+    notch = design_notch(95.76, 0.03)
+    for target in (45.0, 60.0):
+        t = tune_pi(NUM, DEN, [notch], 20000.0, 2, target)
+        a = analyse_loop(LoopDesign(NUM, DEN, (notch,), t.kp, t.ki, 20000.0, 2), discrete=True)
+        assert a.stable and abs(a.phase_margin_deg - target) < 1.0
+        assert a.gain_margin_db >= 6.0
+    with pytest.raises(ValueError):
+        tune_pi(NUM, DEN, [notch], 20000.0, 2, 89.0, kp_range=(5.0, 6.0), n_kp=2)
+
+
+def test_design_notch_uses_the_model():
+    n = design_notch(95.5, 0.031)
+    assert isinstance(n, NotchParams) and n.f_n_hz == 95.5 and n.zeta_n == 0.031 and n.f_d_hz == 135.0
