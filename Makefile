@@ -19,7 +19,7 @@ run: setup
 	@$(ENV) python -m piezo_bringup.campaign $(RUN_ARGS)
 
 bench: setup
-	@$(ENV) python -m piezo_bringup.bench $(BENCH_ARGS)
+	@$(ENV) python bench/bench.py $(BENCH_ARGS)
 
 clean:
 	rm -rf build install log .venv/.piezo-stamps/build
