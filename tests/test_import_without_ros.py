@@ -7,7 +7,7 @@ ALGORITHMS = [
     "piezo_core.model_file", "piezo_core.validation",
     "piezo_feedforward.hysteresis", "piezo_feedforward.inverse_dynamics", "piezo_feedforward.feedforward",
     "piezo_feedback.notch", "piezo_feedback.pi", "piezo_feedback.kernel", "piezo_feedback.loop_analysis",
-    "piezo_feedback.controllers",
+    "piezo_feedback.controllers", "piezo_core.controllers",
     "piezo_ident.pso", "piezo_ident.bouc_wen_fit", "piezo_ident.frf", "piezo_ident.levy", "piezo_ident.design",
     "piezo_ident.identify", "piezo_core.jit",
 ]

@@ -13,6 +13,7 @@
   <exec_depend>piezo_plant_sim</exec_depend>
   <exec_depend>piezo_ident</exec_depend>
   <exec_depend>piezo_msgs</exec_depend>
+  <exec_depend>piezo_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

@@ -10,6 +10,7 @@
   <exec_depend>piezo_core</exec_depend>
   <exec_depend>piezo_feedforward</exec_depend>
   <exec_depend>piezo_msgs</exec_depend>
+  <exec_depend>piezo_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>

@@ -9,6 +9,7 @@
 
   <exec_depend>piezo_core</exec_depend>
   <exec_depend>piezo_msgs</exec_depend>
+  <exec_depend>piezo_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

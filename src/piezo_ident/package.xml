@@ -11,6 +11,7 @@
   <exec_depend>piezo_feedforward</exec_depend>
   <exec_depend>piezo_feedback</exec_depend>
   <exec_depend>piezo_msgs</exec_depend>
+  <exec_depend>piezo_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>

@@ -16,6 +16,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PIParams.msg"
   "msg/PiezoModel.msg"
   "msg/TrackingMetrics.msg"
+  "msg/ExperimentSpec.msg"
   "srv/SetServo.srv"
   "srv/ResetLoop.srv"
   "action/RunExperiment.action"

@@ -23,7 +23,5 @@ setup(
     description=open("package.xml").read().split("<description>")[1].split("</description>")[0],
     license="Apache-2.0",
     entry_points={"console_scripts": [
-        "plant_node = piezo_plant_sim.plant_node:main",
-        "target_emulator = piezo_plant_sim.target_emulator:main",
     ]},
 )

@@ -1,0 +1,30 @@
+# Parameters of every node of the graph (one file for the project's launcher and for ros2 launch).
+loop_node:
+  ros__parameters:
+    model_file: ""                 # "" = the paper's stated model until identification publishes one
+    stage_profile: paper_stage
+    stage_seed: -1
+    block_size: 1000               # samples per telemetry block (50 ms at 20 kHz)
+    feedforward_source: inprocess  # inprocess | topic
+    realtime: false
+    publish_clock: true
+    publish_model: true
+    feedforward_timeout_s: 10.0
+reference_node:
+  ros__parameters:
+    blocks_per_tick: 50
+feedforward_node:
+  ros__parameters:
+    model_file: ""
+monitor_node:
+  ros__parameters:
+    diagnostics_period_s: 1.0
+recorder_node:
+  ros__parameters:
+    bag_path: ""
+    close_after_s: 2.0
+ident_node:
+  ros__parameters:
+    model_path: identified_model.yaml
+    loop_delay_samples: 2
+    target_phase_margin_deg: 45.0

@@ -1,0 +1,21 @@
+"""Reference, feed-forward and loop nodes in processes of their own (blocks over DDS).
+
+    ros2 launch piezo_bringup multi_process.launch.py
+"""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
+    return LaunchDescription([
+        Node(package="piezo_feedback", executable="loop_node", name="loop_node",
+             parameters=[params, {"feedforward_source": "topic"}]),
+        Node(package="piezo_feedforward", executable="reference_node", name="reference_node", parameters=[params]),
+        Node(package="piezo_feedforward", executable="feedforward_node", name="feedforward_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),
+    ])

@@ -1,0 +1,19 @@
+"""Simulated composite experiment graph: the combined executor with in-process feed-forward.
+
+    ros2 launch piezo_bringup sim_composite.launch.py
+then send a RunExperiment goal to /piezo/run_experiment (see the README).
+"""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
+    return LaunchDescription([
+        Node(package="piezo_feedback", executable="loop_node", name="loop_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),
+    ])

@@ -1,0 +1,189 @@
+"""The project's launcher: starts the graph's executables as processes, as ``ros2 run`` would.
+
+Each executable is found through the ament index (``<prefix>/lib/<package>/<executable>``)
+and started with ``--ros-args --params-file <yaml>`` (plus ``-p name:=value`` overrides);
+the launcher waits until every node is visible in the ROS graph, and stops them with SIGINT,
+then SIGTERM/SIGKILL after a timeout, checking exit codes.  Importable (``Launcher``) and a
+CLI (``launch_graph``).  On a full ROS 2 install the launch files in ``launch/`` start the
+same executables with the same YAML.
+"""
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+
+__all__ = ["NODES", "GRAPHS", "executable_path", "default_params_file", "Launcher", "main"]
+
+NODES = {
+    "loop_node": ("piezo_feedback", "loop_node"),
+    "reference_node": ("piezo_feedforward", "reference_node"),
+    "feedforward_node": ("piezo_feedforward", "feedforward_node"),
+    "monitor_node": ("piezo_bringup", "monitor_node"),
+    "recorder_node": ("piezo_bringup", "recorder_node"),
+    "ident_node": ("piezo_ident", "ident_node"),
+}
+GRAPHS = {
+    # the combined executor computes reference and feed-forward in process
+    "sim": {"loop_node": {}, "monitor_node": {}, "recorder_node": {}, "ident_node": {}},
+    # reference and feed-forward nodes in processes of their own, blocks over DDS
+    "multi": {"loop_node": {"feedforward_source": "topic"}, "reference_node": {}, "feedforward_node": {},
+              "monitor_node": {}, "recorder_node": {}, "ident_node": {}},
+}
+
+
+def executable_path(package, executable):
+    """``<prefix>/lib/<package>/<executable>`` from the ament index, as ``ros2 run`` resolves it."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    try:
+        prefix = get_package_prefix(package)
+    except PackageNotFoundError:
+        raise FileNotFoundError("package %s is not in the ament index (AMENT_PREFIX_PATH)" % package) from None
+    path = os.path.join(prefix, "lib", package, executable)
+    if not os.access(path, os.X_OK):
+        raise FileNotFoundError("no executable %s in %s" % (executable, os.path.dirname(path)))
+    return path
+
+
+def default_params_file():
+    from ament_index_python.packages import get_package_share_directory
+    return os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
+
+
+def _fmt(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return str(v)
+
+
+class Launcher:
+    """Starts and stops node processes; a context manager.
+
+    Parameters
+    ----------
+    params_file : str
+        ROS parameter YAML given to every process (default: piezo_bringup's graph.yaml).
+    log_dir : str, optional
+        Each process's stdout/stderr go to ``<log_dir>/<name>.log`` (default: inherited).
+    """
+
+    def __init__(self, params_file=None, log_dir=None):
+        self.params_file = params_file or default_params_file()
+        if not os.path.isfile(self.params_file):
+            raise FileNotFoundError("parameter file %s not found" % self.params_file)
+        self.log_dir = log_dir
+        self.procs = {}
+        self._logs = []
+
+    def start(self, name, overrides=None, node_name=None):
+        pkg, exe = NODES[name]
+        cmd = [executable_path(pkg, exe), "--ros-args", "--params-file", self.params_file]
+        for k, v in (overrides or {}).items():
+            cmd += ["-p", "%s:=%s" % (k, _fmt(v))]
+        out = None
+        if self.log_dir:
+            os.makedirs(self.log_dir, exist_ok=True)
+            out = open(os.path.join(self.log_dir, name + ".log"), "w")
+            self._logs.append(out)
+        self.procs[name] = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT if out else None,
+                                            start_new_session=True)
+        return self.procs[name]
+
+    def start_graph(self, graph="sim", overrides=None):
+        """Start the nodes of ``GRAPHS[graph]``; ``overrides`` maps node -> {param: value}."""
+        for name, params in GRAPHS[graph].items():
+            self.start(name, dict(params, **(overrides or {}).get(name, {})))
+
+    def wait_ready(self, timeout_s=60.0, node=None):
+        """Wait until every started node appears in the ROS graph; raise if one dies or time runs out."""
+        import rclpy
+        own = node is None
+        if own:
+            if not rclpy.ok():
+                rclpy.init()
+            node = rclpy.create_node("piezo_launcher_probe")
+        try:
+            want = set(self.procs)
+            end = time.monotonic() + timeout_s
+            while True:
+                for name, p in self.procs.items():
+                    if p.poll() is not None:
+                        raise RuntimeError("%s exited with code %d during start-up" % (name, p.returncode))
+                seen = set(node.get_node_names())
+                if want <= seen:
+                    return
+                if time.monotonic() > end:
+                    raise TimeoutError("nodes not up after %.0f s: %s" % (timeout_s, ", ".join(sorted(want - seen))))
+                rclpy.spin_once(node, timeout_sec=0.1)
+        finally:
+            if own:
+                node.destroy_node()
+
+    def stop(self, timeout_s=15.0, check=True):
+        """SIGINT every process, wait, escalate; returns {name: exit code}; raises on non-zero if ``check``."""
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        codes = {}
+        end = time.monotonic() + timeout_s
+        for name, p in self.procs.items():
+            try:
+                codes[name] = p.wait(max(end - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.terminate()
+                try:
+                    codes[name] = p.wait(3.0)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    codes[name] = p.wait()
+        for f in self._logs:
+            f.close()
+        self._logs = []
+        self.procs = {}
+        bad = {n: c for n, c in codes.items() if c != 0}
+        if check and bad:
+            raise RuntimeError("nodes exited uncleanly: %s" % bad)
+        return codes
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop(check=exc[0] is None)
+
+
+def _parse_overrides(items):
+    out = {}
+    for it in items or ():
+        key, _, val = it.partition("=")
+        node, _, param = key.partition(".")
+        if not (node and param and _):
+            raise SystemExit("--set needs node.param=value, got %r" % it)
+        out.setdefault(node, {})[param] = val
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="launch_graph", description="Start the piezo node graph (Ctrl-C stops it).")
+    ap.add_argument("--graph", choices=sorted(GRAPHS), default="sim")
+    ap.add_argument("--params-file", default=None, help="parameter YAML (default: piezo_bringup config/graph.yaml)")
+    ap.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a parameter")
+    ap.add_argument("--log-dir", default=None)
+    a = ap.parse_args(argv)
+    launcher = Launcher(a.params_file, a.log_dir)
+    launcher.start_graph(a.graph, _parse_overrides(a.set))
+    try:
+        launcher.wait_ready()
+        print("launch_graph: %s graph up (%s); Ctrl-C to stop" % (a.graph, ", ".join(launcher.procs)), flush=True)
+        signal.sigwait([signal.SIGINT, signal.SIGTERM])
+    except KeyboardInterrupt:
+        pass
+    finally:
+        codes = launcher.stop(check=False)
+        print("launch_graph: stopped, exit codes %s" % codes, flush=True)
+    return 0 if all(c == 0 for c in codes.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""Monitor node: tracking metrics per experiment, completeness by sequence number, diagnostics.
+
+Subscribes ``/piezo/experiment`` and ``/piezo/telemetry``.  For each experiment it checks that
+blocks arrive with consecutive ``seq`` and contiguous ``first_sample`` -- a missing block raises
+an alarm at once (log ERROR + diagnostics ERROR) -- accumulates ``error_um`` after the settle
+window, and on the last block publishes TrackingMetrics (e_pv, e_rms, max |e|) on
+``/piezo/metrics``.  ``/diagnostics`` (1 Hz): telemetry completeness, saturation, slew
+limiting, feed-forward underruns, sensor faults.
+"""
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from piezo_msgs.msg import ExperimentSpec, TelemetryBlock, TrackingMetrics
+from rclpy.node import Node
+
+from piezo_core.metrics import e_max_abs, e_pv, e_rms
+from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, ParameterSet,
+                              as_numpy)
+from piezo_ros.conversions import spec_from_msg
+
+__all__ = ["MonitorNode", "ExperimentTally", "main"]
+
+F = TelemetryBlock
+
+
+class ExperimentTally:
+    """Completeness and metrics of one experiment's telemetry (ROS-free)."""
+
+    def __init__(self, experiment_id, total, settle):
+        self.experiment_id = experiment_id
+        self.total = int(total)
+        self.settle = int(settle)
+        self.next_seq = 0
+        self.next_sample = 0
+        self.received = 0
+        self.lost_blocks = 0
+        self.errors = []
+        self.flag_counts = {F.FLAG_SATURATED: 0, F.FLAG_SLEW_LIMITED: 0, F.FLAG_FF_UNDERRUN: 0, F.FLAG_SENSOR_FAULT: 0}
+        self.done = False
+
+    def add(self, seq, first, error, flags, last):
+        """Returns a gap description when blocks are missing before this one, else None."""
+        gap = None
+        if seq != self.next_seq or first != self.next_sample:
+            missing = max(seq - self.next_seq, 1)
+            self.lost_blocks += missing
+            gap = "expected block %d (sample %d), got block %d (sample %d)" % (self.next_seq, self.next_sample, seq,
+                                                                               first)
+        self.next_seq = seq + 1
+        self.next_sample = first + error.size
+        self.received += error.size
+        lo = max(self.settle - first, 0)
+        if lo < error.size:
+            self.errors.append(error[lo:])
+        for bit in self.flag_counts:
+            self.flag_counts[bit] += int(np.count_nonzero(flags & bit))
+        self.done = bool(last)
+        return gap
+
+    @property
+    def complete(self):
+        return self.done and self.lost_blocks == 0 and self.received == self.total
+
+    def metrics(self):
+        e = np.concatenate(self.errors) if self.errors else np.zeros(0)
+        if e.size == 0:
+            return float("nan"), float("nan"), float("nan"), 0
+        return e_pv(e), e_rms(e), e_max_abs(e), e.size
+
+
+class MonitorNode(Node):
+    def __init__(self, **kw):
+        super().__init__("monitor_node", **kw)
+        self.params = ParameterSet(self, {
+            "diagnostics_period_s": (1.0, "period of /diagnostics, s", (0.05, 60.0), None),
+        })
+        self.pub_metrics = self.create_publisher(TrackingMetrics, TOPIC_METRICS, 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
+        self.create_subscription(TelemetryBlock, TOPIC_TELEMETRY, self._on_telemetry, BLOCK_QOS)
+        self.specs = {}
+        self.tallies = {}
+        self.last = None
+        self.alarm = None
+        self.create_timer(self.params["diagnostics_period_s"], self._diagnostics)
+
+    def _on_spec(self, msg):
+        self.specs[msg.experiment_id] = spec_from_msg(msg)
+
+    def _on_telemetry(self, msg):
+        t = self.tallies.get(msg.experiment_id)
+        if t is None:
+            spec = self.specs.get(msg.experiment_id, {})
+            t = self.tallies[msg.experiment_id] = ExperimentTally(msg.experiment_id, msg.total_samples,
+                                                                  spec.get("settle_samples", 0))
+            while len(self.tallies) > 256:
+                self.tallies.pop(next(iter(self.tallies)))
+        gap = t.add(int(msg.seq), int(msg.first_sample), as_numpy(msg.error_um), as_numpy(msg.flags, np.uint32),
+                    msg.last)
+        if gap:
+            self.alarm = "experiment %s: telemetry block missing: %s" % (msg.experiment_id, gap)
+            self.get_logger().error(self.alarm)
+            self._diagnostics()
+        self.last = t
+        if msg.last:
+            self.publish_metrics(t)
+
+    def publish_metrics(self, t):
+        pv, rms, mx, n = t.metrics()
+        spec = self.specs.get(t.experiment_id, {})
+        m = TrackingMetrics(experiment_id=t.experiment_id, controller=spec.get("controller", ""),
+                            e_pv_um=pv, e_rms_um=rms, e_max_abs_um=mx, first_sample=t.settle, n_samples=n,
+                            samples_received=t.received, lost_blocks=t.lost_blocks, complete=t.complete)
+        m.header.stamp = self.get_clock().now().to_msg()
+        self.pub_metrics.publish(m)
+        self.get_logger().info("experiment %s: e_pv %.4f um, e_rms %.4f um over %d samples%s"
+                               % (t.experiment_id, pv, rms, n, "" if t.complete else " (INCOMPLETE)"))
+
+    def _diagnostics(self):
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        st = DiagnosticStatus(name="piezo/telemetry", hardware_id="piezo_loop")
+        t = self.last
+        if self.alarm:
+            st.level, st.message = DiagnosticStatus.ERROR, self.alarm
+        elif t is None:
+            st.level, st.message = DiagnosticStatus.OK, "no experiment yet"
+        else:
+            st.level = DiagnosticStatus.OK
+            st.message = "%s: %d/%d samples, %d blocks lost" % (t.experiment_id, t.received, t.total, t.lost_blocks)
+        if t is not None:
+            st.values = [KeyValue(key="experiment_id", value=t.experiment_id),
+                         KeyValue(key="samples_received", value=str(t.received)),
+                         KeyValue(key="lost_blocks", value=str(t.lost_blocks)),
+                         KeyValue(key="saturated_samples", value=str(t.flag_counts[F.FLAG_SATURATED])),
+                         KeyValue(key="slew_limited_samples", value=str(t.flag_counts[F.FLAG_SLEW_LIMITED])),
+                         KeyValue(key="ff_underrun_samples", value=str(t.flag_counts[F.FLAG_FF_UNDERRUN])),
+                         KeyValue(key="sensor_fault_samples", value=str(t.flag_counts[F.FLAG_SENSOR_FAULT]))]
+            if st.level == DiagnosticStatus.OK and (t.flag_counts[F.FLAG_SATURATED] or t.flag_counts[F.FLAG_FF_UNDERRUN]):
+                st.level, st.message = DiagnosticStatus.WARN, st.message + " (saturation or underruns)"
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([MonitorNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

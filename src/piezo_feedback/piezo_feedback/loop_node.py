@@ -1,0 +1,255 @@
+"""Loop node: the combined executor that owns the sample clock.
+
+Serves ``/piezo/run_experiment`` (RunExperiment action, progress feedback, metrics in the
+result).  Per experiment it announces an ExperimentSpec, then runs the loop kernel block by
+block -- notch + PI + limits + the simulated stage, all state in one compiled loop -- and
+publishes every block as TelemetryBlock (reliable, KEEP_ALL, sequence numbers) and, in
+simulation, ``/clock``.  Feed-forward comes one of two ways, with identical samples:
+
+* ``feedforward_source: inprocess`` -- the reference and feed-forward code runs in this
+  process, called directly block by block (the default: fastest);
+* ``feedforward_source: topic`` -- FeedForwardBlocks from the feed-forward node are buffered
+  ahead; in simulation the loop waits for them (bounded by ``feedforward_timeout_s``), in
+  real-time mode a block that is not there in time is an underrun: flagged FLAG_FF_UNDERRUN,
+  u_ff held at 0 V for it, never silently filled.
+
+``realtime: true`` paces the blocks by the wall clock (otherwise as fast as possible).
+A new model on ``/piezo/model`` applies from the next experiment on; ``/piezo/set_servo``
+switches feedback, ``/piezo/reset`` resets the stage and clears a latched fault.
+"""
+import itertools
+import json
+import threading
+import time
+
+import numpy as np
+from piezo_msgs.action import RunExperiment
+from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, TelemetryBlock, TrackingMetrics
+from piezo_msgs.srv import ResetLoop, SetServo
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from piezo_core.metrics import compute_metrics
+from piezo_core.model_file import default_model_dict, load_model
+from piezo_core.stage import SimulatedStage, load_stage_profile
+from piezo_feedforward.experiment import ExperimentFeedForward, signal_from_spec
+from piezo_ros.common import (ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SERVICE_RESET, SERVICE_SERVO, SPEC_QOS,
+                              TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_TELEMETRY, ParameterSet,
+                              as_numpy, to_array_d)
+from piezo_ros.conversions import model_to_msg, msg_to_model, spec_msg, telemetry_msg
+
+from .controllers import controller_config
+from .kernel import MODE_CLOSED, MODE_OPEN, ClosedLoop
+
+__all__ = ["LoopNode", "main"]
+
+FLAG_FF_UNDERRUN = TelemetryBlock.FLAG_FF_UNDERRUN
+
+
+def _one_of(*choices):
+    return lambda v: None if v in choices else "must be one of %s, got %r" % (", ".join(choices), v)
+
+
+class LoopNode(Node):
+    def __init__(self, **kw):
+        super().__init__("loop_node", **kw)
+        self.params = ParameterSet(self, {
+            "model_file": ("", "model YAML ('' = the paper's stated model)", None, None),
+            "stage_profile": ("paper_stage", "simulated stage profile name or YAML path", None, None),
+            "stage_seed": (-1, "sensor-noise seed of the stage (-1 = the profile's)", (-1, 2 ** 31 - 1), None),
+            "block_size": (1000, "samples per block (telemetry message)", (10, 100000), None),
+            "feedforward_source": ("inprocess", "inprocess | topic", None, _one_of("inprocess", "topic")),
+            "realtime": (False, "pace blocks by the wall clock (else as fast as possible)", None, None),
+            "publish_clock": (True, "publish /clock (simulated time)", None, None),
+            "publish_model": (True, "publish the loaded model on /piezo/model at start", None, None),
+            "feedforward_timeout_s": (10.0, "longest wait for a feed-forward block, s", (0.01, 600.0), None),
+        })
+        path = self.params["model_file"]
+        self.model = load_model(path) if path else default_model_dict()
+        seed = self.params["stage_seed"]
+        self.stage_params = load_stage_profile(self.params["stage_profile"], **({"seed": seed} if seed >= 0 else {}))
+        if abs(self.stage_params.sample_rate_hz - self.model["sample_rate_hz"]) > 1e-9:
+            raise ValueError("stage runs at %g Hz, model at %g Hz" % (self.stage_params.sample_rate_hz,
+                                                                      self.model["sample_rate_hz"]))
+        self.pending_model = None
+        self.servo_on = True
+        self.busy = threading.Lock()
+        self._counter = itertools.count(1)
+        self._ff = {}
+        self._ff_cv = threading.Condition()
+        self.pub_tel = self.create_publisher(TelemetryBlock, TOPIC_TELEMETRY, BLOCK_QOS)
+        self.pub_spec = self.create_publisher(ExperimentSpec, TOPIC_EXPERIMENT, SPEC_QOS)
+        self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
+        self.pub_clock = self.create_publisher(Clock, "/clock", 10)
+        io = ReentrantCallbackGroup()
+        self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
+        self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS, callback_group=io)
+        self.create_service(SetServo, SERVICE_SERVO, self._on_servo, callback_group=io)
+        self.create_service(ResetLoop, SERVICE_RESET, self._on_reset, callback_group=io)
+        self.action = ActionServer(self, RunExperiment, ACTION_EXPERIMENT, execute_callback=self._execute,
+                                   goal_callback=self._on_goal, cancel_callback=lambda g: CancelResponse.ACCEPT,
+                                   callback_group=MutuallyExclusiveCallbackGroup())
+        if self.params["publish_model"]:
+            self.pub_model.publish(model_to_msg(self.model, self.get_clock().now().to_msg()))
+        self.get_logger().info("loop ready: stage %s, model v%d, feed-forward %s%s"
+                               % (self.stage_params.name, self.model["model_version"],
+                                  self.params["feedforward_source"], ", real time" if self.params["realtime"] else ""))
+
+    # ---- inputs ------------------------------------------------------------------------------
+    def _on_model(self, msg):
+        try:
+            m = msg_to_model(msg)
+        except ValueError as exc:
+            self.get_logger().error("rejected model message: %s" % exc)
+            return
+        if m["model_version"] != self.model["model_version"] or m != self.model:
+            self.pending_model = m
+            self.get_logger().info("model v%d received; applies from the next experiment" % m["model_version"])
+
+    def _on_ff(self, msg):
+        with self._ff_cv:
+            buf = self._ff.setdefault(msg.experiment_id, {})
+            buf[int(msg.first_sample)] = (as_numpy(msg.reference_um).copy(), as_numpy(msg.u_ff_v).copy())
+            self._ff_cv.notify_all()
+
+    def _on_servo(self, req, res):
+        self.servo_on = bool(req.enable)
+        res.success, res.servo_on = True, self.servo_on
+        res.message = "servo %s" % ("on (bumpless from the next experiment)" if self.servo_on else "off")
+        return res
+
+    def _on_reset(self, req, res):
+        if self.busy.locked():
+            res.success, res.message = False, "an experiment is running: reset refused"
+        else:
+            res.success, res.message = True, "loop reset: stage at rest, filters and integrator zero"
+        return res
+
+    def _on_goal(self, goal):
+        return GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT
+
+    # ---- the experiment ----------------------------------------------------------------------
+    def make_spec(self, goal):
+        """(spec dict, signal) of a goal; raises ValueError saying what is wrong."""
+        fs = self.stage_params.sample_rate_hz
+        spec = {"experiment_id": goal.experiment_id or "exp-%d-%d" % (int(time.time()), next(self._counter)),
+                "controller": goal.controller, "reference_json": goal.reference_json,
+                "samples": as_numpy(goal.samples), "sample_period_s": 1.0 / fs,
+                "block_size": int(self.params["block_size"]), "bag_path": goal.bag_path,
+                "model_version": int(self.model["model_version"])}
+        if not np.all(np.isfinite(spec["samples"])):
+            raise ValueError("goal samples hold non-finite values")
+        sig = signal_from_spec(dict(spec))
+        spec["total_samples"] = sig.n_samples
+        if not np.isfinite(goal.settle_s) or goal.settle_s < 0:
+            raise ValueError("settle_s must be finite and >= 0, got %r" % goal.settle_s)
+        spec["settle_samples"] = int(round(goal.settle_s * fs))
+        if spec["settle_samples"] >= sig.n_samples:
+            raise ValueError("settle_s %.3g s leaves no samples of a %.3g s experiment"
+                             % (goal.settle_s, sig.n_samples / fs))
+        return spec, sig
+
+    def _ff_block(self, exp_id, first, n, deadline, realtime):
+        with self._ff_cv:
+            while True:
+                blk = self._ff.get(exp_id, {}).pop(first, None)
+                if blk is not None:
+                    if blk[0].size != n:
+                        raise ValueError("feed-forward block at %d has %d samples, expected %d"
+                                         % (first, blk[0].size, n))
+                    return blk[0], blk[1], 0
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    if realtime:
+                        return None, np.zeros(n), FLAG_FF_UNDERRUN
+                    raise TimeoutError("no feed-forward block for samples %d.. within %.3g s"
+                                       % (first, self.params["feedforward_timeout_s"]))
+                self._ff_cv.wait(left)
+
+    def _execute(self, goal_handle):
+        with self.busy:
+            try:
+                return self._run(goal_handle)
+            except (ValueError, TimeoutError) as exc:
+                self.get_logger().error("experiment aborted: %s" % exc)
+                goal_handle.abort()
+                return RunExperiment.Result(success=False, message=str(exc))
+
+    def _run(self, goal_handle):
+        goal = goal_handle.request
+        if self.pending_model is not None:
+            self.model, self.pending_model = self.pending_model, None
+        spec, signal = self.make_spec(goal)
+        cfg = controller_config(self.model, spec["controller"])
+        if cfg.feedback and not self.servo_on:
+            raise ValueError("servo is off: controller %r needs feedback" % spec["controller"])
+        loop = ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(self.stage_params))
+        mode = MODE_CLOSED if cfg.feedback else MODE_OPEN
+        exp_id, total, bs = spec["experiment_id"], spec["total_samples"], spec["block_size"]
+        fs = self.stage_params.sample_rate_hz
+        topic = self.params["feedforward_source"] == "topic"
+        realtime = bool(self.params["realtime"])
+        local = None if topic else ExperimentFeedForward(spec, self.model)
+        self.pub_spec.publish(spec_msg(spec))
+        error = np.empty(total)
+        position = np.empty(total) if json.loads(spec["reference_json"]).get("kind") == "samples" else None
+        flags_seen = 0
+        t0 = time.monotonic()
+        timeout = self.params["feedforward_timeout_s"]
+        for seq, first in enumerate(range(0, total, bs)):
+            if goal_handle.is_cancel_requested:
+                goal_handle.canceled()
+                return RunExperiment.Result(success=False, message="canceled at sample %d" % first)
+            n = min(bs, total - first)
+            extra = 0
+            if topic:
+                deadline = t0 + first / fs if realtime else time.monotonic() + timeout
+                r, uff, extra = self._ff_block(exp_id, first, n, deadline, realtime)
+                if r is None:     # underrun: the reference itself is known from the spec
+                    r = signal.evaluate(first, n)[0]
+            else:
+                r, uff = local.block(first, n)
+            rec = loop.run(r, uff, mode)
+            self.pub_tel.publish(telemetry_msg(rec, exp_id, seq, total, 1.0 / fs, first + n >= total, extra,
+                                               self.get_clock().now().to_msg()))
+            error[first:first + n] = rec.error_um
+            if position is not None:
+                position[first:first + n] = rec.position_um
+            flags_seen |= int(np.bitwise_or.reduce(rec.flags)) | extra
+            if self.params["publish_clock"]:
+                c = Clock()
+                c.clock.sec, c.clock.nanosec = divmod(int(round((first + n) / fs * 1e9)), 10 ** 9)
+                self.pub_clock.publish(c)
+            if seq % 20 == 0 or first + n >= total:
+                fb = RunExperiment.Feedback(samples_done=first + n, samples_total=total,
+                                            e_rms_so_far_um=float(np.sqrt(np.mean(error[:first + n] ** 2))))
+                goal_handle.publish_feedback(fb)
+            if realtime:
+                lag = t0 + (first + n) / fs - time.monotonic()
+                if lag > 0:
+                    time.sleep(lag)
+        with self._ff_cv:
+            self._ff.pop(exp_id, None)
+        met = compute_metrics(error, settle_samples=spec["settle_samples"])
+        goal_handle.succeed()
+        res = RunExperiment.Result(success=True, message="ok", n_samples=total, lost_blocks=0, flags_seen=flags_seen)
+        ref = json.loads(spec["reference_json"])
+        res.metrics = TrackingMetrics(experiment_id=exp_id, controller=spec["controller"],
+                                      reference=str(ref.get("kind", "")), e_pv_um=met.e_pv_um, e_rms_um=met.e_rms_um,
+                                      e_max_abs_um=met.e_max_abs_um, first_sample=met.first_sample,
+                                      n_samples=met.n_samples, samples_received=total, lost_blocks=0, complete=True)
+        res.metrics.header.stamp = self.get_clock().now().to_msg()
+        if position is not None:
+            res.position_um = to_array_d(position)
+        return res
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([LoopNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

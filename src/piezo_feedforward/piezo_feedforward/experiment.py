@@ -1,0 +1,69 @@
+"""The reference and feed-forward of one experiment, from its spec (ROS-free).
+
+An experiment spec is a dict with ``experiment_id``, ``controller``, ``reference_json`` (a
+JSON signal spec, or ``{"kind": "samples"}`` with the samples in ``samples``),
+``total_samples``, ``sample_period_s``, ``block_size``, ``settle_samples``.  The reference
+node, the feed-forward node and the loop node's in-process path all build their samples here,
+so every path gives the same numbers.
+"""
+import json
+
+import numpy as np
+
+from piezo_core.controllers import controller_kind
+from piezo_core.signals import Recorded, make_signal
+from piezo_core.validation import PiezoValueError
+
+from .feedforward import FeedForward
+
+__all__ = ["signal_from_spec", "reference_blocks", "ExperimentFeedForward"]
+
+
+def signal_from_spec(spec):
+    """The Signal of an experiment spec (raises ValueError for a bad spec)."""
+    try:
+        d = json.loads(spec["reference_json"])
+    except (ValueError, TypeError) as exc:
+        raise PiezoValueError("reference_json is not valid JSON: %s" % exc) from None
+    if not isinstance(d, dict):
+        raise PiezoValueError("reference_json must be a JSON object, got %r" % (d,))
+    fs = 1.0 / float(spec["sample_period_s"])
+    if d.get("kind") == "samples":
+        return Recorded(np.asarray(spec["samples"], dtype=float), fs)
+    d.setdefault("sample_rate_hz", fs)
+    return make_signal(d)
+
+
+def reference_blocks(signal, block_size):
+    """Yield (seq, first, pos, vel, acc, last) over the whole signal."""
+    n = signal.n_samples
+    for seq, first in enumerate(range(0, n, block_size)):
+        m = min(block_size, n - first)
+        pos, vel, acc = signal.evaluate(first, m)
+        yield seq, first, pos, vel, acc, first + m >= n
+
+
+class ExperimentFeedForward:
+    """Reference and u_ff of one experiment, block by block, in order."""
+
+    def __init__(self, spec, model):
+        self.spec = spec
+        self.signal = signal_from_spec(spec)
+        self.kind = controller_kind(spec["controller"])
+        self.ff = FeedForward(model) if self.kind.feedforward else None
+        self.model_version = int(model["model_version"])
+
+    def block(self, first, n, received_position=None):
+        """(reference_um, u_ff_v) of samples first .. first+n-1.
+
+        ``received_position``, when given, must equal the signal's samples (a reference block
+        received from elsewhere is checked against the spec it claims to come from).
+        """
+        r = self.signal.evaluate(first, n)[0]
+        if received_position is not None and not np.array_equal(r, received_position):
+            raise PiezoValueError("reference block %d..%d differs from the experiment's signal" % (first, first + n))
+        if self.kind.open_loop_voltage:
+            return np.zeros(n), r                  # the "reference" is the voltage itself
+        if self.ff is None:
+            return r, np.zeros(n)
+        return self.ff.compute(self.signal, first, n)

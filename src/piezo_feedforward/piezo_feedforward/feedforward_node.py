@@ -1,0 +1,89 @@
+"""Feed-forward node: H^-1 . G^-1 on reference blocks -> feed-forward blocks.
+
+For every ReferenceBlock of an announced experiment it publishes a FeedForwardBlock with the
+same indices on ``/piezo/feedforward``.  The preview (look-ahead) of the feed-forward needs the
+reference a few samples beyond the block; the node rebuilds the experiment's signal from its
+spec (a pure function of it) and checks that it reproduces the received block exactly, so the
+samples are bit-identical to the loop node's in-process feed-forward.  Controllers without
+feed-forward get u_ff = 0; ``open_loop`` passes the reference through as the voltage.
+A new model (``/piezo/model``) applies from the next experiment on.
+"""
+from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock
+from rclpy.node import Node
+
+from piezo_core.model_file import default_model_dict, load_model
+from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL,
+                              TOPIC_REFERENCE, ParameterSet, as_numpy, to_array_d)
+from piezo_ros.conversions import msg_to_model, spec_from_msg
+
+from .experiment import ExperimentFeedForward
+
+__all__ = ["FeedForwardNode", "main"]
+
+
+class FeedForwardNode(Node):
+    def __init__(self, **kw):
+        super().__init__("feedforward_node", **kw)
+        self.params = ParameterSet(self, {
+            "model_file": ("", "model YAML used until a model arrives on /piezo/model ('' = the paper's model)",
+                           None, None),
+        })
+        path = self.params["model_file"]
+        self.model = load_model(path) if path else default_model_dict()
+        self.pub = self.create_publisher(FeedForwardBlock, TOPIC_FEEDFORWARD, BLOCK_QOS)
+        self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS)
+        self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
+        self.create_subscription(ReferenceBlock, TOPIC_REFERENCE, self._on_reference, BLOCK_QOS)
+        self.experiments = {}
+        self.pending_model = None
+
+    def _on_model(self, msg):
+        try:
+            self.pending_model = msg_to_model(msg)
+        except ValueError as exc:
+            self.get_logger().error("rejected model message: %s" % exc)
+
+    def _on_spec(self, msg):
+        if msg.experiment_id in self.experiments:
+            return
+        if self.pending_model is not None:
+            self.model, self.pending_model = self.pending_model, None
+        try:
+            self.experiments[msg.experiment_id] = ExperimentFeedForward(spec_from_msg(msg), self.model)
+        except ValueError as exc:
+            self.get_logger().error("experiment %s: %s" % (msg.experiment_id, exc))
+        while len(self.experiments) > 64:
+            self.experiments.pop(next(iter(self.experiments)))
+
+    def _on_reference(self, msg):
+        exp = self.experiments.get(msg.experiment_id)
+        if exp is None:
+            self.get_logger().error("reference block for unknown experiment %s dropped" % msg.experiment_id)
+            return
+        pos = as_numpy(msg.position_um)
+        try:
+            r, uff = exp.block(int(msg.first_sample), pos.size, pos)
+        except ValueError as exc:
+            self.get_logger().error("experiment %s: %s" % (msg.experiment_id, exc))
+            return
+        out = FeedForwardBlock()
+        out.header.stamp = self.get_clock().now().to_msg()
+        out.experiment_id = msg.experiment_id
+        out.seq = msg.seq
+        out.first_sample = msg.first_sample
+        out.total_samples = msg.total_samples
+        out.sample_period_s = msg.sample_period_s
+        out.model_version = exp.model_version
+        out.reference_um = to_array_d(r)
+        out.u_ff_v = to_array_d(uff)
+        out.last = msg.last
+        self.pub.publish(out)
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([FeedForwardNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

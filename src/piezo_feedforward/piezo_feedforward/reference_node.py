@@ -1,0 +1,82 @@
+"""Reference node: publishes an announced experiment's reference as sequenced blocks, ahead of time.
+
+Listens to ``/piezo/experiment`` (ExperimentSpec, latched) and publishes ``/piezo/reference``
+(ReferenceBlock, reliable + KEEP_ALL): position and, for smooth signals, exact velocity and
+acceleration.  Signals: sine, multisine, triangle (raster scan), step, chirp, white noise, and a
+recorded reference carried by the spec (``{"kind": "samples"}``, e.g. from a bag).
+"""
+from piezo_msgs.msg import ExperimentSpec, ReferenceBlock
+from rclpy.node import Node
+
+from piezo_ros.common import BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_REFERENCE, ParameterSet, to_array_d
+from piezo_ros.conversions import spec_from_msg
+
+from .experiment import reference_blocks, signal_from_spec
+
+__all__ = ["ReferenceNode", "main"]
+
+
+class ReferenceNode(Node):
+    def __init__(self, **kw):
+        super().__init__("reference_node", **kw)
+        self.params = ParameterSet(self, {
+            "blocks_per_tick": (50, "reference blocks published per 10 ms timer tick", (1, 100000), None),
+        })
+        self.pub = self.create_publisher(ReferenceBlock, TOPIC_REFERENCE, BLOCK_QOS)
+        self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
+        self._seen = set()
+        self._queue = []            # generators of pending experiments
+        self.create_timer(0.01, self._tick)
+
+    def _on_spec(self, msg):
+        if msg.experiment_id in self._seen:
+            return
+        self._seen.add(msg.experiment_id)
+        spec = spec_from_msg(msg)
+        try:
+            sig = signal_from_spec(spec)
+        except ValueError as exc:
+            self.get_logger().error("experiment %s: bad reference: %s" % (msg.experiment_id, exc))
+            return
+        if sig.n_samples != spec["total_samples"]:
+            self.get_logger().error("experiment %s: reference has %d samples, spec says %d"
+                                    % (msg.experiment_id, sig.n_samples, spec["total_samples"]))
+            return
+        self._queue.append((spec, reference_blocks(sig, spec["block_size"])))
+
+    def _tick(self):
+        budget = self.params["blocks_per_tick"]
+        while self._queue and budget > 0:
+            spec, gen = self._queue[0]
+            for seq, first, pos, vel, acc, last in gen:
+                self.pub.publish(self.block_msg(spec, seq, first, pos, vel, acc, last))
+                budget -= 1
+                if last:
+                    self._queue.pop(0)
+                    break
+                if budget == 0:
+                    return
+
+    def block_msg(self, spec, seq, first, pos, vel, acc, last):
+        m = ReferenceBlock()
+        m.header.stamp = self.get_clock().now().to_msg()
+        m.experiment_id = spec["experiment_id"]
+        m.seq = seq
+        m.first_sample = first
+        m.total_samples = spec["total_samples"]
+        m.sample_period_s = spec["sample_period_s"]
+        m.position_um = to_array_d(pos)
+        if vel is not None:
+            m.velocity_um_s = to_array_d(vel)
+            m.acceleration_um_s2 = to_array_d(acc)
+        m.last = bool(last)
+        return m
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([ReferenceNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

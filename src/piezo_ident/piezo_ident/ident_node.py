@@ -1,0 +1,133 @@
+"""Identification node: the paper's identification through the graph (Identify action).
+
+Each excitation (the 1 Hz voltage sine; band-limited white noise through H^-1) runs as an
+open-loop experiment of the loop node (RunExperiment, controller ``open_loop``, the waveform
+in the goal's samples); :func:`piezo_ident.identify.identify` fits the models.  The model
+is written to YAML and published latched on ``/piezo/model`` with the next model version;
+the loop and feed-forward nodes apply it from their next experiment on.
+"""
+import os
+import threading
+
+import numpy as np
+from piezo_msgs.action import Identify, RunExperiment
+from piezo_msgs.msg import PiezoModel
+from rclpy.action import ActionClient, ActionServer, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+
+from piezo_core.model_file import save_model
+from piezo_ros.common import ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, ParameterSet, as_numpy, to_array_d
+from piezo_ros.conversions import model_to_msg, msg_to_model
+
+from .identify import ExperimentRunner, IdentificationSettings, identify
+
+__all__ = ["IdentNode", "GraphRunner", "main"]
+
+
+def _wait(future, timeout):
+    ev = threading.Event()
+    future.add_done_callback(lambda f: ev.set())
+    if not ev.wait(timeout):
+        raise TimeoutError("no answer from the loop node within %.0f s" % timeout)
+    return future.result()
+
+
+class GraphRunner(ExperimentRunner):
+    """Runs open-loop voltage waveforms as experiments of the loop node."""
+
+    def __init__(self, node, client, timeout_s=600.0):
+        self.node, self.client, self.timeout = node, client, timeout_s
+        self.count = 0
+
+    def run_voltage(self, v):
+        if not self.client.wait_for_server(timeout_sec=10.0):
+            raise TimeoutError("loop node action %s not available" % ACTION_EXPERIMENT)
+        self.count += 1
+        goal = RunExperiment.Goal(experiment_id="ident-%d-%d" % (os.getpid(), self.count), controller="open_loop",
+                                  reference_json='{"kind": "samples"}', samples=to_array_d(v), settle_s=0.0)
+        handle = _wait(self.client.send_goal_async(goal), self.timeout)
+        if not handle.accepted:
+            raise RuntimeError("loop node rejected the identification experiment (busy?)")
+        res = _wait(handle.get_result_async(), self.timeout).result
+        if not res.success:
+            raise RuntimeError("identification experiment failed: %s" % res.message)
+        y = as_numpy(res.position_um).copy()
+        if y.size != len(v):
+            raise RuntimeError("identification experiment returned %d samples for %d" % (y.size, len(v)))
+        return y
+
+
+class IdentNode(Node):
+    def __init__(self, **kw):
+        super().__init__("ident_node", **kw)
+        self.params = ParameterSet(self, {
+            "model_path": ("identified_model.yaml", "where the identified model YAML is written", None,
+                           lambda v: None if v else "must not be empty"),
+            "loop_delay_samples": (2, "loop delay of the hardware (DAC + amplifier + ADC), samples", (0, 32), None),
+            "target_phase_margin_deg": (45.0, "phase margin of the auto-tuned PI, deg", (5.0, 85.0), None),
+        })
+        self.cb = ReentrantCallbackGroup()
+        self.client = ActionClient(self, RunExperiment, ACTION_EXPERIMENT, callback_group=self.cb)
+        self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
+        self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=self.cb)
+        self.latest_version = 0
+        self.busy = threading.Lock()
+        ActionServer(self, Identify, ACTION_IDENTIFY, execute_callback=self._execute, callback_group=self.cb,
+                     goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT)
+
+    def _on_model(self, msg):
+        try:
+            self.latest_version = max(self.latest_version, msg_to_model(msg)["model_version"])
+        except ValueError:
+            pass
+
+    def settings(self, goal):
+        kw = dict(loop_delay_samples=self.params["loop_delay_samples"],
+                  target_phase_margin_deg=self.params["target_phase_margin_deg"])
+        for field, key in (("sine_amplitude_v", "sine_amplitude_v"), ("sine_offset_v", "sine_offset_v"),
+                           ("noise_rms_um", "noise_rms_um"), ("noise_band_hz", "noise_band_hz"),
+                           ("noise_duration_s", "noise_duration_s")):
+            val = getattr(goal, field)
+            if val:
+                kw[key] = float(val)
+        for field in ("sine_cycles", "swarm_size", "iterations", "seed"):
+            val = getattr(goal, field)
+            if val:
+                kw[field] = int(val)
+        return IdentificationSettings(**kw)
+
+    def _execute(self, goal_handle):
+        with self.busy:
+            goal = goal_handle.request
+            try:
+                s = self.settings(goal)
+
+                def progress(stage, fraction, best):
+                    goal_handle.publish_feedback(Identify.Feedback(stage=stage, progress=float(fraction),
+                                                                   best_fitness=float(best)))
+                model, _ = identify(GraphRunner(self, self.client), s, progress, self.latest_version + 1,
+                                    "identification by %s" % self.get_fully_qualified_name())
+                path = goal.model_path or self.params["model_path"]
+                save_model(model, path)
+                msg = model_to_msg(model, self.get_clock().now().to_msg())
+                self.pub_model.publish(msg)
+                self.latest_version = model["model_version"]
+            except (ValueError, RuntimeError, TimeoutError) as exc:
+                self.get_logger().error("identification failed: %s" % exc)
+                goal_handle.abort()
+                return Identify.Result(success=False, message=str(exc))
+            goal_handle.succeed()
+            self.get_logger().info("model v%d identified: fitness %.4f, f_n %.2f Hz, zeta %.4f -> %s"
+                                   % (model["model_version"], model["bouc_wen"]["fitness"],
+                                      model["linear"]["f_n_hz"], model["linear"]["zeta"], path))
+            return Identify.Result(success=True, message="ok", model=msg, model_path=os.path.abspath(path))
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([IdentNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,126 @@
+"""Model dict (piezo_core.model_file) <-> piezo_msgs/PiezoModel, and telemetry blocks."""
+import numpy as np
+from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LinearModel, NotchParams, PIParams, PiezoModel,
+                            TelemetryBlock)
+
+from piezo_core.model_file import SCHEMA_VERSION, validate_model
+
+from .common import as_numpy, to_array_d, to_array_u32
+
+__all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg"]
+
+
+def _pi_msg(m, key):
+    aw = m["anti_windup"]
+    span = m["limits"]["u_max_v"] - m["limits"]["u_min_v"]
+    return PIParams(kp=float(m[key]["kp"]), ki=float(m[key]["ki"]), anti_windup=aw["mode"], kb=float(aw["kb"]),
+                    u_fb_min_v=-span, u_fb_max_v=span)
+
+
+def model_to_msg(model, stamp=None):
+    """PiezoModel message of a model dict (validated first)."""
+    m = validate_model(model)
+    msg = PiezoModel()
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.schema_version = SCHEMA_VERSION
+    msg.model_version = int(m["model_version"])
+    msg.source = m["source"]
+    msg.sample_rate_hz = float(m["sample_rate_hz"])
+    bw = m["bouc_wen"]
+    msg.bouc_wen = BoucWenParams(alpha_um_per_v=bw["alpha"], beta_per_v=bw["beta"], gamma_per_v=bw["gamma"],
+                                 d_um_per_v=bw["d"])
+    msg.bouc_wen_fitness = float(bw.get("fitness", float("nan")))
+    lin = m["linear"]
+    msg.linear = LinearModel(num=to_array_d(lin["num"]), den=to_array_d(lin["den"]),
+                             f_n_hz=float(lin.get("f_n_hz", float("nan"))), zeta=float(lin.get("zeta", float("nan"))))
+    inv = m["inverse"]
+    msg.inverse_method = inv["method"]
+    msg.inverse_epsilon_s = float(inv["epsilon_s"])
+    msg.preview_samples = float(inv["preview_samples"])
+    msg.notches = [NotchParams(zeta_n=n["zeta_n"], f_n_hz=n["f_n_hz"], zeta_d=n["zeta_d"], f_d_hz=n["f_d_hz"],
+                               k=n["k"]) for n in m["notches"]]
+    msg.pi = _pi_msg(m, "pi")
+    msg.pi_without_notch = _pi_msg(m, "pi_without_notch")
+    msg.has_pi_tuned = "pi_tuned" in m
+    if msg.has_pi_tuned:
+        msg.pi_tuned = _pi_msg(m, "pi_tuned")
+        msg.pi_tuned_target_phase_margin_deg = float(m["pi_tuned"].get("target_phase_margin_deg", float("nan")))
+    lim = m["limits"]
+    msg.loop_delay_samples = int(m["loop_delay_samples"])
+    msg.u_min_v = lim["u_min_v"]
+    msg.u_max_v = lim["u_max_v"]
+    msg.slew_rate_v_per_s = lim["slew_rate_v_per_s"]
+    return msg
+
+
+def msg_to_model(msg):
+    """Model dict from a PiezoModel message; raises ValueError naming a bad field."""
+    m = {
+        "schema_version": int(msg.schema_version),
+        "model_version": int(msg.model_version),
+        "source": msg.source,
+        "sample_rate_hz": msg.sample_rate_hz,
+        "loop_delay_samples": int(msg.loop_delay_samples),
+        "bouc_wen": {"alpha": msg.bouc_wen.alpha_um_per_v, "beta": msg.bouc_wen.beta_per_v,
+                     "gamma": msg.bouc_wen.gamma_per_v, "d": msg.bouc_wen.d_um_per_v},
+        "linear": {"num": as_numpy(msg.linear.num).tolist(), "den": as_numpy(msg.linear.den).tolist(),
+                   "f_n_hz": msg.linear.f_n_hz, "zeta": msg.linear.zeta},
+        "inverse": {"method": msg.inverse_method or "exact", "epsilon_s": msg.inverse_epsilon_s,
+                    "preview_samples": msg.preview_samples},
+        "notches": [{"zeta_n": n.zeta_n, "f_n_hz": n.f_n_hz, "zeta_d": n.zeta_d, "f_d_hz": n.f_d_hz, "k": n.k}
+                    for n in msg.notches],
+        "pi": {"kp": msg.pi.kp, "ki": msg.pi.ki},
+        "pi_without_notch": {"kp": msg.pi_without_notch.kp, "ki": msg.pi_without_notch.ki},
+        "anti_windup": {"mode": msg.pi.anti_windup or "conditional", "kb": msg.pi.kb},
+        "limits": {"u_min_v": msg.u_min_v, "u_max_v": msg.u_max_v, "slew_rate_v_per_s": msg.slew_rate_v_per_s},
+    }
+    if np.isfinite(msg.bouc_wen_fitness):
+        m["bouc_wen"]["fitness"] = msg.bouc_wen_fitness
+    if msg.has_pi_tuned:
+        m["pi_tuned"] = {"kp": msg.pi_tuned.kp, "ki": msg.pi_tuned.ki}
+        if np.isfinite(msg.pi_tuned_target_phase_margin_deg):
+            m["pi_tuned"]["target_phase_margin_deg"] = msg.pi_tuned_target_phase_margin_deg
+    return validate_model(m, "PiezoModel message")
+
+
+def telemetry_msg(rec, experiment_id, seq, total, period_s, last, extra_flags=0, stamp=None):
+    """TelemetryBlock from a :class:`piezo_feedback.kernel.LoopRecord`."""
+    msg = TelemetryBlock()
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.experiment_id = experiment_id
+    msg.seq = int(seq)
+    msg.first_sample = int(rec.first_sample)
+    msg.total_samples = int(total)
+    msg.sample_period_s = float(period_s)
+    msg.reference_um = to_array_d(rec.reference_um)
+    msg.u_ff_v = to_array_d(rec.u_ff_v)
+    msg.u_fb_v = to_array_d(rec.u_fb_v)
+    msg.u_v = to_array_d(rec.u_v)
+    msg.position_um = to_array_d(rec.position_um)
+    msg.error_um = to_array_d(rec.error_um)
+    msg.flags = to_array_u32(np.asarray(rec.flags, dtype=np.uint32) | np.uint32(extra_flags))
+    msg.last = bool(last)
+    return msg
+
+
+def spec_msg(spec):
+    """ExperimentSpec from a dict with the same keys."""
+    msg = ExperimentSpec()
+    for k in ("experiment_id", "controller", "reference_json", "bag_path"):
+        setattr(msg, k, str(spec.get(k, "")))
+    msg.samples = to_array_d(spec.get("samples", ()))
+    msg.total_samples = int(spec["total_samples"])
+    msg.sample_period_s = float(spec["sample_period_s"])
+    msg.settle_samples = int(spec.get("settle_samples", 0))
+    msg.block_size = int(spec["block_size"])
+    msg.model_version = int(spec.get("model_version", 0))
+    return msg
+
+
+def spec_from_msg(msg):
+    return {"experiment_id": msg.experiment_id, "controller": msg.controller, "reference_json": msg.reference_json,
+            "samples": as_numpy(msg.samples).copy(), "total_samples": int(msg.total_samples),
+            "sample_period_s": msg.sample_period_s, "settle_samples": int(msg.settle_samples),
+            "block_size": int(msg.block_size), "model_version": int(msg.model_version), "bag_path": msg.bag_path}

@@ -1,0 +1,26 @@
+"""ament_python package piezo_ros (colcon installs console scripts to lib/piezo_ros, where ros2 run looks)."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "piezo_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    package_data={},
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/launch", glob("launch/*.py")),
+        ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=False,
+    maintainer="Piezo nanopositioning maintainers",
+    maintainer_email="maintainers@piezo-nanopositioning.org",
+    description=open("package.xml").read().split("<description>")[1].split("</description>")[0],
+    license="Apache-2.0",
+    entry_points={"console_scripts": []},
+)
