@@ -169,3 +169,10 @@ def test_auto_tuned_pi_meets_its_phase_margin_on_the_discrete_loop():
 def test_design_notch_uses_the_model():
     n = design_notch(95.5, 0.031)
     assert isinstance(n, NotchParams) and n.f_n_hz == 95.5 and n.zeta_n == 0.031 and n.f_d_hz == 135.0
+
+
+def test_settings_refuse_a_too_short_noise_record():
+    with pytest.raises(ValueError, match="Welch"):
+        IdentificationSettings(noise_duration_s=2.0)
+    with pytest.raises(ValueError, match="voltage range"):
+        IdentificationSettings(sine_amplitude_v=8.0)

@@ -10,6 +10,8 @@ loop_node:
     publish_clock: true
     publish_model: true
     feedforward_timeout_s: 10.0
+    min_telemetry_subscribers: 0  # the launcher sets it to the listeners it starts
+    subscriber_timeout_s: 10.0
 reference_node:
   ros__parameters:
     blocks_per_tick: 50

@@ -24,6 +24,7 @@ NODES = {
     "recorder_node": ("piezo_bringup", "recorder_node"),
     "ident_node": ("piezo_ident", "ident_node"),
 }
+TELEMETRY_LISTENERS = ("monitor_node", "recorder_node")
 GRAPHS = {
     # the combined executor computes reference and feed-forward in process
     "sim": {"loop_node": {}, "monitor_node": {}, "recorder_node": {}, "ident_node": {}},
@@ -91,9 +92,18 @@ class Launcher:
         return self.procs[name]
 
     def start_graph(self, graph="sim", overrides=None):
-        """Start the nodes of ``GRAPHS[graph]``; ``overrides`` maps node -> {param: value}."""
-        for name, params in GRAPHS[graph].items():
-            self.start(name, dict(params, **(overrides or {}).get(name, {})))
+        """Start the nodes of ``GRAPHS[graph]``; ``overrides`` maps node -> {param: value}.
+
+        The loop node is told how many telemetry subscribers of the graph to wait for before
+        an experiment streams (monitor, recorder).
+        """
+        nodes = GRAPHS[graph]
+        listeners = sum(n in nodes for n in TELEMETRY_LISTENERS)
+        for name, params in nodes.items():
+            p = dict(params)
+            if name == "loop_node":
+                p["min_telemetry_subscribers"] = listeners
+            self.start(name, dict(p, **(overrides or {}).get(name, {})))
 
     def wait_ready(self, timeout_s=60.0, node=None):
         """Wait until every started node appears in the ROS graph; raise if one dies or time runs out."""

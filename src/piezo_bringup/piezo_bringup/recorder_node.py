@@ -4,7 +4,8 @@ Subscriptions are raw: messages are written as the serialized bytes that arrived
 definitions stored in the bag.  ``bag_path`` records everything into one bag from start to
 stop; an ExperimentSpec with a ``bag_path`` opens a bag of its own for that experiment (the
 latest model and the spec are written first), which closes when the monitor's metrics for it
-arrive, or ``close_after_s`` after its last telemetry block.
+arrive after its last telemetry block (callbacks of different topics come in any order), or
+``close_after_s`` after that last block.
 """
 import time
 import importlib
@@ -32,6 +33,7 @@ class RecorderNode(Node):
         self.exp_bag = None
         self.exp_id = None
         self.close_at = None
+        self.telemetry_done = self.metrics_done = False
         self.latest = {}
         for topic, ty in RECORDED_TOPICS.items():
             pkg, _, name = ty.split("/")
@@ -57,11 +59,14 @@ class RecorderNode(Node):
         if topic == "/piezo/telemetry":
             t = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
             if t.last and t.experiment_id == self.exp_id:
+                self.telemetry_done = True
                 self.close_at = time.monotonic() + self.params["close_after_s"]
         elif topic == "/piezo/metrics":
             m = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
             if m.experiment_id == self.exp_id:
-                self._close()
+                self.metrics_done = True
+        if self.telemetry_done and self.metrics_done:
+            self._close()
 
     def _open(self, exp_id, path):
         self._close()
@@ -71,6 +76,7 @@ class RecorderNode(Node):
             self.get_logger().error("experiment %s not recorded: %s" % (exp_id, exc))
             return
         self.exp_id = exp_id
+        self.telemetry_done = self.metrics_done = False
         for topic in ("/piezo/model", "/piezo/experiment"):
             if topic in self.latest:
                 self.exp_bag.write(topic, *self.latest[topic])

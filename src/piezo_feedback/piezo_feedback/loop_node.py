@@ -65,6 +65,10 @@ class LoopNode(Node):
             "publish_clock": (True, "publish /clock (simulated time)", None, None),
             "publish_model": (True, "publish the loaded model on /piezo/model at start", None, None),
             "feedforward_timeout_s": (10.0, "longest wait for a feed-forward block, s", (0.01, 600.0), None),
+            "min_telemetry_subscribers": (0, "an experiment waits (up to subscriber_timeout_s) until this many "
+                                          "telemetry subscribers are matched: a block sent before is lost to them",
+                                          (0, 1000), None),
+            "subscriber_timeout_s": (10.0, "longest wait for the telemetry subscribers, s", (0.0, 600.0), None),
         })
         path = self.params["model_file"]
         self.model = load_model(path) if path else default_model_dict()
@@ -192,6 +196,13 @@ class LoopNode(Node):
         topic = self.params["feedforward_source"] == "topic"
         realtime = bool(self.params["realtime"])
         local = None if topic else ExperimentFeedForward(spec, self.model)
+        need = self.params["min_telemetry_subscribers"]
+        end = time.monotonic() + self.params["subscriber_timeout_s"]
+        while self.pub_tel.get_subscription_count() < need:
+            if time.monotonic() > end:
+                raise TimeoutError("only %d of %d telemetry subscribers matched after %.3g s"
+                                   % (self.pub_tel.get_subscription_count(), need, self.params["subscriber_timeout_s"]))
+            time.sleep(0.01)
         self.pub_spec.publish(spec_msg(spec))
         error = np.empty(total)
         position = np.empty(total) if json.loads(spec["reference_json"]).get("kind") == "samples" else None

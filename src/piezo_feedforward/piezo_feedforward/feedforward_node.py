@@ -36,6 +36,8 @@ class FeedForwardNode(Node):
         self.create_subscription(ReferenceBlock, TOPIC_REFERENCE, self._on_reference, BLOCK_QOS)
         self.experiments = {}
         self.pending_model = None
+        self.outbox = []           # blocks held until the loop's subscription is matched
+        self.create_timer(0.01, self._flush)
 
     def _on_model(self, msg):
         try:
@@ -77,7 +79,14 @@ class FeedForwardNode(Node):
         out.reference_um = to_array_d(r)
         out.u_ff_v = to_array_d(uff)
         out.last = msg.last
-        self.pub.publish(out)
+        self.outbox.append(out)
+        self._flush()
+
+    def _flush(self):
+        if self.outbox and self.pub.get_subscription_count() > 0:
+            for m in self.outbox:
+                self.pub.publish(m)
+            self.outbox = []
 
 
 def main(args=None):

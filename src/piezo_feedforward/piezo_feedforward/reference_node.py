@@ -45,6 +45,8 @@ class ReferenceNode(Node):
         self._queue.append((spec, reference_blocks(sig, spec["block_size"])))
 
     def _tick(self):
+        if self.pub.get_subscription_count() == 0:
+            return                 # nobody matched yet: a block sent now would be lost
         budget = self.params["blocks_per_tick"]
         while self._queue and budget > 0:
             spec, gen = self._queue[0]

@@ -66,6 +66,10 @@ class IdentificationSettings:
         require_in_range("sine_frequency_hz", self.sine_frequency_hz, 0.01, 20.0)
         require_positive("sine_amplitude_v", self.sine_amplitude_v)
         require_positive("noise_rms_um", self.noise_rms_um)
+        if self.noise_duration_s * self.sample_rate_hz < 2 * self.nperseg:
+            raise PiezoValueError("noise_duration_s %.3g s gives fewer than two Welch segments of %d samples "
+                                  "(needs >= %.3g s)" % (self.noise_duration_s, self.nperseg,
+                                                         2 * self.nperseg / self.sample_rate_hz))
         if self.sine_offset_v - self.sine_amplitude_v < self.limits["u_min_v"] - 1e-12 or \
                 self.sine_offset_v + self.sine_amplitude_v > self.limits["u_max_v"] + 1e-12:
             raise PiezoValueError("1 Hz excitation %g +- %g V leaves the voltage range [%g, %g] V"

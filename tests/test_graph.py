@@ -1,0 +1,175 @@
+"""The node graph over real DDS between separate processes (loopback, this session's domain)."""
+import json
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from conftest import call_action, wait_for
+
+pytestmark = pytest.mark.ros
+
+SINE = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 1.0,
+        "ramp_s": 0.2, "fade_s": 0.1}
+
+
+class Telemetry:
+    def __init__(self, ros):
+        from piezo_msgs.msg import ExperimentSpec, TelemetryBlock, TrackingMetrics
+        from piezo_ros.common import BLOCK_QOS, SPEC_QOS
+        self.blocks, self.metrics, self.specs = [], [], []
+        self.lock = threading.Lock()
+        self.subs = [ros.create_subscription(TelemetryBlock, "/piezo/telemetry", self._tel, BLOCK_QOS),
+                     ros.create_subscription(TrackingMetrics, "/piezo/metrics", self.metrics.append, 10),
+                     ros.create_subscription(ExperimentSpec, "/piezo/experiment", self.specs.append, SPEC_QOS)]
+        self.ros = ros
+
+    def _tel(self, m):
+        from piezo_ros.common import as_numpy
+        with self.lock:
+            self.blocks.append((m.experiment_id, m.seq, m.first_sample, as_numpy(m.position_um).copy(),
+                                as_numpy(m.error_um).copy(), as_numpy(m.u_v).copy(), m.last))
+
+    def of(self, exp_id):
+        with self.lock:
+            return [b for b in self.blocks if b[0] == exp_id]
+
+    def close(self):
+        for s in self.subs:
+            self.ros.destroy_subscription(s)
+
+
+def run_experiment(ros, exp_id, controller="composite", reference=SINE, settle_s=0.5, bag_path=""):
+    from piezo_msgs.action import RunExperiment
+    from rclpy.action import ActionClient
+    cli = ActionClient(ros, RunExperiment, "/piezo/run_experiment")
+    try:
+        goal = RunExperiment.Goal(experiment_id=exp_id, controller=controller, reference_json=json.dumps(reference),
+                                  settle_s=settle_s, bag_path=bag_path)
+        return call_action(cli, goal, 180)
+    finally:
+        cli.destroy()
+
+
+def collect(ros, tmp_path, graph, exp_id, **kw):
+    from piezo_bringup.launcher import GRAPHS, Launcher
+    tel = Telemetry(ros)
+    la = Launcher(log_dir=str(tmp_path / graph))
+    nodes = {n: p for n, p in GRAPHS[graph].items() if n in ("loop_node", "reference_node", "feedforward_node",
+                                                                 "monitor_node")}
+    try:
+        for n, p in nodes.items():
+            la.start(n, dict(p, min_telemetry_subscribers=2) if n == "loop_node" else p)   # monitor + this test
+        la.wait_ready(60)
+        res = run_experiment(ros, exp_id, **kw)
+        assert res.success, res.message
+        assert wait_for(lambda: any(b[6] for b in tel.of(exp_id)) and
+                        any(m.experiment_id == exp_id for m in tel.metrics), 30)
+        blocks = tel.of(exp_id)
+        monitor = [m for m in tel.metrics if m.experiment_id == exp_id][0]
+    finally:
+        tel.close()
+        codes = la.stop()
+    assert all(c == 0 for c in codes.values()), codes
+    return res, blocks, monitor
+
+
+def bare_kernel(reference, controller="composite"):
+    from piezo_core.model_file import default_model_dict
+    from piezo_core.stage import SimulatedStage, load_stage_profile
+    from piezo_feedback.controllers import controller_config
+    from piezo_feedback.kernel import ClosedLoop
+    from piezo_feedforward.experiment import ExperimentFeedForward
+    m = default_model_dict()
+    spec = {"experiment_id": "k", "controller": controller, "reference_json": json.dumps(reference),
+            "samples": np.zeros(0), "sample_period_s": 1 / 20000.0}
+    ff = ExperimentFeedForward(spec, m)
+    r, uff = ff.block(0, ff.signal.n_samples)
+    cfg = controller_config(m, controller)
+    return ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(load_stage_profile("paper_stage"))).run(r, uff)
+
+
+def test_multi_process_equals_single_process_equals_kernel(ros, tmp_path):
+    from piezo_core.metrics import compute_metrics
+    res_m, blk_m, mon_m = collect(ros, tmp_path, "multi", "acc-multi")
+    res_s, blk_s, mon_s = collect(ros, tmp_path, "sim", "acc-single")
+    for blocks in (blk_m, blk_s):
+        assert [b[1] for b in blocks] == list(range(len(blocks)))            # no sequence gap
+        assert [b[2] for b in blocks] == list(range(0, 20000, 1000))         # contiguous samples
+        assert sum(b[3].size for b in blocks) == 20000                        # exactly 1 s at 20 kHz
+    pos_m = np.concatenate([b[3] for b in blk_m])
+    pos_s = np.concatenate([b[3] for b in blk_s])
+    assert np.array_equal(pos_m, pos_s)
+    rec = bare_kernel(SINE)
+    assert np.array_equal(pos_s, rec.position_um)
+    ref = compute_metrics(rec.error_um, settle_samples=10000)
+    for res, mon in ((res_m, mon_m), (res_s, mon_s)):
+        for got in (res.metrics, mon):
+            assert abs(got.e_pv_um - ref.e_pv_um) <= 1e-12 and abs(got.e_rms_um - ref.e_rms_um) <= 1e-12
+        assert mon.complete and mon.lost_blocks == 0 and mon.samples_received == 20000
+
+
+def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_path):
+    from piezo_core.model_file import load_model
+    from piezo_msgs.action import Identify
+    from piezo_bringup.launcher import Launcher
+    from rclpy.action import ActionClient
+    tel = Telemetry(ros)
+    model_path = str(tmp_path / "identified.yaml")
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start("loop_node")
+        la.start("ident_node", {"model_path": model_path})
+        la.wait_ready(60)
+        fb = []
+        cli = ActionClient(ros, Identify, "/piezo/identify")
+        res = call_action(cli, Identify.Goal(iterations=40), 600,
+                          feedback=lambda m: fb.append(m.feedback.progress))
+        cli.destroy()
+        assert res.success, res.message
+        assert fb and max(fb) == pytest.approx(1.0)
+        model = load_model(model_path)
+        assert model["model_version"] == res.model.model_version >= 1
+        assert model["bouc_wen"]["fitness"] <= 0.02
+        assert model["linear"]["f_n_hz"] == pytest.approx(95.76, rel=0.01)
+        r = run_experiment(ros, "after-ident", "composite_tuned")    # needs pi_tuned: only the new model has it
+        assert r.success, r.message
+        assert wait_for(lambda: any(s.experiment_id == "after-ident" for s in tel.specs), 20), \
+            [s.experiment_id for s in tel.specs]
+        spec = [s for s in tel.specs if s.experiment_id == "after-ident"]
+        assert spec[0].model_version == model["model_version"]
+        assert r.metrics.e_rms_um < 0.05
+    finally:
+        tel.close()
+        la.stop()
+
+
+def test_recorder_writes_one_complete_bag_per_experiment(ros, tmp_path):
+    from rosbags.highlevel import AnyReader
+    from pathlib import Path
+    from piezo_bringup.launcher import Launcher
+    bag = tmp_path / "bags" / "exp-rec"
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start("loop_node", {"min_telemetry_subscribers": 2})
+        la.start("monitor_node")
+        la.start("recorder_node")
+        la.wait_ready(60)
+        res = run_experiment(ros, "exp-rec", "pi_notch", bag_path=str(bag))
+        assert res.success
+        assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30), "bag not closed"
+    finally:
+        la.stop()
+    with AnyReader([Path(bag)]) as reader:         # only the definitions stored in the bag
+        topics = {c.topic for c in reader.connections}
+        assert {"/piezo/telemetry", "/piezo/model", "/piezo/experiment", "/piezo/metrics"} <= topics
+        n, seqs, errs = 0, [], []
+        for conn, _, raw in reader.messages([c for c in reader.connections if c.topic == "/piezo/telemetry"]):
+            m = reader.deserialize(raw, conn.msgtype)
+            n += len(m.position_um)
+            seqs.append(m.seq)
+            errs.append(np.asarray(m.error_um))
+    assert n == res.n_samples == 20000 and seqs == list(range(20))
+    e = np.concatenate(errs)[10000:]
+    assert float(np.sqrt(np.mean(e ** 2))) == pytest.approx(res.metrics.e_rms_um, abs=1e-12)
