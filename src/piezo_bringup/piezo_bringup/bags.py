@@ -9,7 +9,7 @@ import os
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-__all__ = ["piezo_typestore", "msg_dir", "BagWriter", "RECORDED_TOPICS"]
+__all__ = ["piezo_typestore", "msg_dir", "BagWriter", "RECORDED_TOPICS", "read_telemetry"]
 
 RECORDED_TOPICS = {
     "/piezo/reference": "piezo_msgs/msg/ReferenceBlock",
@@ -61,3 +61,34 @@ class BagWriter:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+
+
+def read_telemetry(path):
+    """Telemetry of a bag (only its stored definitions are used) as concatenated numpy arrays.
+
+    Returns a dict with ``reference_um, u_ff_v, u_fb_v, u_v, position_um, error_um, flags``,
+    ``first_sample`` per block, ``seq``, ``experiment_id`` and ``complete`` (no sequence gap,
+    contiguous samples, last block present, sample count equal to total_samples).
+    """
+    import numpy as np
+    from pathlib import Path
+    from rosbags.highlevel import AnyReader
+    fields = ("reference_um", "u_ff_v", "u_fb_v", "u_v", "position_um", "error_um", "flags")
+    parts = {f: [] for f in fields}
+    seqs, firsts, total, last, exp_id = [], [], 0, False, ""
+    with AnyReader([Path(path)]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/piezo/telemetry"]
+        for conn, _, raw in reader.messages(conns):
+            m = reader.deserialize(raw, conn.msgtype)
+            for f in fields:
+                parts[f].append(np.asarray(getattr(m, f)))
+            seqs.append(int(m.seq))
+            firsts.append(int(m.first_sample))
+            total, last, exp_id = int(m.total_samples), bool(m.last), m.experiment_id
+    out = {f: (np.concatenate(v) if v else np.zeros(0)) for f, v in parts.items()}
+    n = out["position_um"].size
+    contiguous = all(b == a + len(p) for a, b, p in zip(firsts, firsts[1:], parts["position_um"]))
+    out.update(seq=np.array(seqs), first_sample=np.array(firsts), experiment_id=exp_id,
+               complete=bool(last and seqs == list(range(len(seqs))) and contiguous and n == total and
+                             (not firsts or firsts[0] == 0)), total_samples=total)
+    return out

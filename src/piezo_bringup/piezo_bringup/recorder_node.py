@@ -3,9 +3,11 @@
 Subscriptions are raw: messages are written as the serialized bytes that arrived, with their
 definitions stored in the bag.  ``bag_path`` records everything into one bag from start to
 stop; an ExperimentSpec with a ``bag_path`` opens a bag of its own for that experiment (the
-latest model and the spec are written first), which closes when the monitor's metrics for it
-arrive after its last telemetry block (callbacks of different topics come in any order), or
-``close_after_s`` after that last block.
+latest model and the spec are written first).  Messages are routed by their experiment_id --
+callbacks of different topics arrive in any order, so one that comes before its experiment's
+spec is held until the spec arrives -- and model and diagnostics go to every open bag.  A bag
+closes once its last telemetry block and the monitor's metrics are in, or ``close_after_s``
+after that last block.
 """
 import time
 import importlib
@@ -21,20 +23,31 @@ __all__ = ["RecorderNode", "main"]
 QOS = {"/piezo/model": LATCHED_QOS, "/piezo/experiment": SPEC_QOS}
 
 
+TAGGED = ("/piezo/reference", "/piezo/feedforward", "/piezo/telemetry", "/piezo/metrics", "/piezo/experiment")
+
+
+class _ExperimentBag:
+    def __init__(self, writer):
+        self.writer = writer
+        self.telemetry_done = False
+        self.metrics_done = False
+        self.close_at = None
+
+
 class RecorderNode(Node):
     def __init__(self, **kw):
         super().__init__("recorder_node", **kw)
         self.params = ParameterSet(self, {
             "bag_path": ("", "one bag for the whole run ('' = only per-experiment bags)", None, None),
             "close_after_s": (2.0, "close an experiment's bag this long after its last block, s", (0.0, 600.0), None),
+            "max_early_messages": (20000, "messages held per experiment until its spec arrives", (0, 10 ** 7), None),
         })
         self.ts = piezo_typestore()
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
-        self.exp_bag = None
-        self.exp_id = None
-        self.close_at = None
-        self.telemetry_done = self.metrics_done = False
-        self.latest = {}
+        self.bags = {}          # experiment_id -> _ExperimentBag
+        self.early = {}         # experiment_id -> [(topic, t, data)] arrived before the spec
+        self.unrecorded = set()  # experiments announced without a bag_path
+        self.latest_model = None
         for topic, ty in RECORDED_TOPICS.items():
             pkg, _, name = ty.split("/")
             cls = getattr(importlib.import_module(pkg + ".msg"), name)
@@ -42,57 +55,75 @@ class RecorderNode(Node):
                                      QOS.get(topic, BLOCK_QOS if topic.startswith("/piezo/") else 10), raw=True)
         self.create_timer(0.2, self._maybe_close)
 
+    @property
+    def open_bags(self):
+        return {k: b.writer.path for k, b in self.bags.items()}
+
     def _on_raw(self, topic, data):
         now = time.time_ns()
         if self.run_bag is not None:
             self.run_bag.write(topic, now, data)
-        if topic in ("/piezo/model", "/piezo/experiment"):
-            self.latest[topic] = (now, data)
-        if topic == "/piezo/experiment":
-            spec = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
-            if spec.bag_path:
-                self._open(spec.experiment_id, spec.bag_path)   # writes the latest model and this spec
-                return
-        if self.exp_bag is None:
+        if topic not in TAGGED:                         # model, diagnostics: every open experiment bag
+            if topic == "/piezo/model":
+                self.latest_model = (now, data)
+            for b in self.bags.values():
+                b.writer.write(topic, now, data)
             return
-        self.exp_bag.write(topic, now, data)
-        if topic == "/piezo/telemetry":
-            t = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
-            if t.last and t.experiment_id == self.exp_id:
-                self.telemetry_done = True
-                self.close_at = time.monotonic() + self.params["close_after_s"]
-        elif topic == "/piezo/metrics":
-            m = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
-            if m.experiment_id == self.exp_id:
-                self.metrics_done = True
-        if self.telemetry_done and self.metrics_done:
-            self._close()
+        msg = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
+        exp_id = msg.experiment_id
+        if topic == "/piezo/experiment":
+            if msg.bag_path and exp_id not in self.bags:
+                self._open(exp_id, msg.bag_path, now, data)
+            elif not msg.bag_path:
+                self.unrecorded.add(exp_id)
+                self.early.pop(exp_id, None)
+            return
+        bag = self.bags.get(exp_id)
+        if bag is None:
+            if exp_id not in self.unrecorded and len(self.early.get(exp_id, ())) < self.params["max_early_messages"]:
+                self.early.setdefault(exp_id, []).append((topic, now, data))
+            return
+        self._write(exp_id, bag, topic, now, data, msg)
 
-    def _open(self, exp_id, path):
-        self._close()
+    def _write(self, exp_id, bag, topic, now, data, msg):
+        bag.writer.write(topic, now, data)
+        if topic == "/piezo/telemetry" and msg.last:
+            bag.telemetry_done = True
+            bag.close_at = time.monotonic() + self.params["close_after_s"]
+        elif topic == "/piezo/metrics":
+            bag.metrics_done = True
+        if bag.telemetry_done and bag.metrics_done:
+            self._close(exp_id)
+
+    def _open(self, exp_id, path, now, spec_data):
         try:
-            self.exp_bag = BagWriter(path, self.ts)
+            w = BagWriter(path, self.ts)
         except (OSError, FileExistsError) as exc:
             self.get_logger().error("experiment %s not recorded: %s" % (exp_id, exc))
+            self.unrecorded.add(exp_id)
             return
-        self.exp_id = exp_id
-        self.telemetry_done = self.metrics_done = False
-        for topic in ("/piezo/model", "/piezo/experiment"):
-            if topic in self.latest:
-                self.exp_bag.write(topic, *self.latest[topic])
+        bag = self.bags[exp_id] = _ExperimentBag(w)
+        if self.latest_model is not None:
+            w.write("/piezo/model", *self.latest_model)
+        w.write("/piezo/experiment", now, spec_data)
+        for topic, t, data in self.early.pop(exp_id, []):
+            if exp_id in self.bags:
+                self._write(exp_id, bag, topic, t, data, self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic]))
 
     def _maybe_close(self):
-        if self.close_at is not None and time.monotonic() >= self.close_at:
-            self._close()
+        now = time.monotonic()
+        for exp_id in [k for k, b in self.bags.items() if b.close_at is not None and now >= b.close_at]:
+            self._close(exp_id)
 
-    def _close(self):
-        if self.exp_bag is not None:
-            self.exp_bag.close()
-            self.get_logger().info("bag %s closed (%d messages)" % (self.exp_bag.path, self.exp_bag.count))
-        self.exp_bag, self.exp_id, self.close_at = None, None, None
+    def _close(self, exp_id):
+        bag = self.bags.pop(exp_id, None)
+        if bag is not None:
+            bag.writer.close()
+            self.get_logger().info("bag %s closed (%d messages)" % (bag.writer.path, bag.writer.count))
 
     def close(self):
-        self._close()
+        for exp_id in list(self.bags):
+            self._close(exp_id)
         if self.run_bag is not None:
             self.run_bag.close()
             self.run_bag = None

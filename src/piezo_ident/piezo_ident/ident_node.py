@@ -3,7 +3,7 @@
 Each excitation (the 1 Hz voltage sine; band-limited white noise through H^-1) runs as an
 open-loop experiment of the loop node (RunExperiment, controller ``open_loop``, the waveform
 in the goal's samples); :func:`piezo_ident.identify.identify` fits the models.  The model
-is written to YAML and published latched on ``/piezo/model`` with the next model version;
+is written to YAML (its records and fits beside it, ``<model>_records.npz``) and published latched on ``/piezo/model`` with the next model version;
 the loop and feed-forward nodes apply it from their next experiment on.
 """
 import os
@@ -20,7 +20,7 @@ from piezo_core.model_file import save_model
 from piezo_ros.common import ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, ParameterSet, as_numpy, to_array_d
 from piezo_ros.conversions import model_to_msg, msg_to_model
 
-from .identify import ExperimentRunner, IdentificationSettings, identify
+from .identify import ExperimentRunner, IdentificationSettings, identify, save_report
 
 __all__ = ["IdentNode", "GraphRunner", "main"]
 
@@ -106,10 +106,11 @@ class IdentNode(Node):
                 def progress(stage, fraction, best):
                     goal_handle.publish_feedback(Identify.Feedback(stage=stage, progress=float(fraction),
                                                                    best_fitness=float(best)))
-                model, _ = identify(GraphRunner(self, self.client), s, progress, self.latest_version + 1,
-                                    "identification by %s" % self.get_fully_qualified_name())
+                model, report = identify(GraphRunner(self, self.client), s, progress, self.latest_version + 1,
+                                         "identification by %s" % self.get_fully_qualified_name())
                 path = goal.model_path or self.params["model_path"]
                 save_model(model, path)
+                save_report(report, os.path.splitext(path)[0] + "_records.npz")
                 msg = model_to_msg(model, self.get_clock().now().to_msg())
                 self.pub_model.publish(msg)
                 self.latest_version = model["model_version"]

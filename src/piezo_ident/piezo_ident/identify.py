@@ -27,7 +27,7 @@ from .frf import estimate_frf
 from .levy import levy_fit, second_order_parameters
 
 __all__ = ["IdentificationSettings", "identify", "ExperimentRunner", "SimulatedRunner",
-           "hysteresis_excitation", "frf_excitation"]
+           "hysteresis_excitation", "frf_excitation", "save_report", "load_report"]
 
 
 @dataclass
@@ -222,3 +222,25 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
               "frf_fit_data": data, "levy": lf, "tuned_pi": tuned, "settings": s}
     say("done", 1.0, fit.fitness)
     return model, report
+
+
+def save_report(report, path):
+    """The identification's records and fits as one .npz (for plots and re-analysis)."""
+    v, y = report["hysteresis_record"]
+    y_r, y_with, y_without = report["compensation_records"]
+    frf, data, lf = report["frf"], report["frf_fit_data"], report["levy"]
+    fit, fit0 = report["bouc_wen_fit"], report["bouc_wen_fit_static"]
+    comp = report["hysteresis_compensation"]
+    np.savez_compressed(
+        path, v=v, y=y, bouc_wen=fit.params.as_array(), bouc_wen_static=fit0.params.as_array(),
+        fitness=fit.fitness, pso_history=fit.pso.history, y_r=y_r, y_with=y_with, y_without=y_without,
+        comp=np.array([comp["e_pv_um_without"], comp["e_pv_um_with"], comp["e_rms_um_without"], comp["e_rms_um_with"]]),
+        frf_f=frf.f_hz, frf_H=frf.H, frf_coh=frf.coherence, fit_f=data.f_hz, fit_H=data.H, levy_num=lf.num,
+        levy_den=lf.den, levy_rel_error=lf.rel_error, tuned_pi=np.array([report["tuned_pi"].kp, report["tuned_pi"].ki]),
+        sample_rate_hz=report["settings"].sample_rate_hz, loop_delay_samples=report["settings"].loop_delay_samples)
+
+
+def load_report(path):
+    """The dict of arrays :func:`save_report` wrote."""
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}

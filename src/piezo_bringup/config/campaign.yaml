@@ -1,0 +1,27 @@
+# The paper's experiment campaign (Sects. 3-4) on the simulated stage. Amplitudes and offsets are
+# not stated in the paper: these are the project's choices (see the report).
+stage_profile: paper_stage
+offset_um: 6.0                 # every reference runs around this position
+sine_amplitude_um: 2.0         # single sines (Table 1 40 Hz; Table 2 20/50/70 Hz)
+multisine_amplitude_um: 0.5    # each of the five components of the 10..50 Hz multisine
+ramp_s: 0.2                    # lead-in from rest: offset ramp ...
+fade_s: 0.1                    # ... then the oscillation fades in
+settle_s: 0.5                  # excluded from the metrics
+measure_s: 1.0                 # the metrics window: the last 1 s = 20000 samples
+hysteresis_check_hz: 1.0
+controllers: [pi, pi_notch, composite, composite_tuned]
+references:
+  - {name: sine_40hz, kind: sine, frequencies_hz: [40.0], table: 1}
+  - {name: multisine_10_50hz, kind: multisine, frequencies_hz: [10.0, 20.0, 30.0, 40.0, 50.0], table: 1}
+  - {name: sine_20hz, kind: sine, frequencies_hz: [20.0], table: 2}
+  - {name: sine_50hz, kind: sine, frequencies_hz: [50.0], table: 2}
+  - {name: sine_70hz, kind: sine, frequencies_hz: [70.0], table: 2}
+paper:                         # Tables 1-2: e_pv / e_rms in um, "PI" is the high-gain PI with the notch
+  sine_40hz: {pi_notch: [0.361, 0.116], composite: [0.216, 0.068]}
+  multisine_10_50hz: {pi_notch: [0.386, 0.078], composite: [0.225, 0.045]}
+  sine_20hz: {pi_notch: [0.409, 0.137], composite: [0.205, 0.064]}
+  sine_50hz: {pi_notch: [0.513, 0.190], composite: [0.267, 0.083]}
+  sine_70hz: {pi_notch: [0.593, 0.189], composite: [0.281, 0.088]}
+paper_loop_analysis:           # Figs. 10-11
+  without_notch: {phase_margin_deg: 4.0, bandwidth_hz: 2.3}
+  with_notch: {phase_margin_deg: 39.0, bandwidth_hz: 72.0}

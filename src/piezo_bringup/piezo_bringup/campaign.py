@@ -1,0 +1,173 @@
+"""The main job: the paper's experiment campaign end to end through the ROS 2 graph.
+
+``make run`` (``python -m piezo_bringup.campaign``) starts the graph with the project's
+launcher (loop node, monitor, recorder, identification node), then, showing progress:
+
+1. identifies the stage through the graph (Identify action: 1 Hz Bouc-Wen record and PSO,
+   H^-1 check, white-noise frequency response of the compensated stage, Levy fit, design);
+2. runs feed-forward-only tracking of a 40 Hz sine (Fig. 8);
+3. analyses the loop with and without the notch (Figs. 9-11), continuous and discrete;
+4. runs every controller on every reference (Tables 1-2, Figs. 12-14), one MCAP bag each;
+
+and writes ``results/<UTC timestamp>/`` (``results/latest`` points to it): ``summary.json``,
+``report.md``, ``report.html``, the figures, the model YAML and the bags.
+"""
+import argparse
+import datetime
+import json
+import math
+import os
+import shutil
+import sys
+import time
+
+import yaml
+
+__all__ = ["run_campaign", "main", "load_campaign_config"]
+
+
+def load_campaign_config(path=None):
+    if path is None:
+        from ament_index_python.packages import get_package_share_directory
+        path = os.path.join(get_package_share_directory("piezo_bringup"), "config", "campaign.yaml")
+    with open(path, encoding="utf-8") as f:
+        return yaml.safe_load(f)
+
+
+def reference_spec(cfg, ref):
+    """JSON signal spec of a campaign reference."""
+    dur = cfg["ramp_s"] + cfg["fade_s"] + cfg["settle_s"] + cfg["measure_s"]
+    dur = max(dur, cfg["settle_s"] + cfg["measure_s"])
+    common = {"offset": cfg["offset_um"], "duration_s": dur, "ramp_s": cfg["ramp_s"], "fade_s": cfg["fade_s"]}
+    if ref["kind"] == "sine":
+        return dict(common, kind="sine", frequency_hz=ref["frequencies_hz"][0], amplitude=cfg["sine_amplitude_um"])
+    return dict(common, kind="multisine", frequencies_hz=ref["frequencies_hz"],
+                amplitudes=[cfg["multisine_amplitude_um"]] * len(ref["frequencies_hz"]))
+
+
+class Progress:
+    def __init__(self, total_steps):
+        self.t0 = time.monotonic()
+        self.total = total_steps
+        self.done = 0
+
+    def say(self, text, step=False):
+        if step:
+            self.done += 1
+        print("[%5.1f s] [%2d/%d] %s" % (time.monotonic() - self.t0, self.done, self.total, text), flush=True)
+
+
+def run_campaign(out_root="results", config=None, params_file=None, stage_profile=None):
+    """Run everything; returns the results folder."""
+    from piezo_msgs.action import Identify, RunExperiment
+    from rclpy.action import ActionClient
+
+    from piezo_core.model_file import load_model
+    from piezo_ros.client import SpunNode, call_action
+
+    from .launcher import Launcher
+    from .report import analyse_design, write_report
+
+    cfg = config or load_campaign_config()
+    profile = stage_profile or cfg["stage_profile"]
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    out = os.path.abspath(os.path.join(out_root, stamp))
+    os.makedirs(os.path.join(out, "bags"))
+    n_exp = 1 + len(cfg["controllers"]) * len(cfg["references"])
+    prog = Progress(3 + n_exp)
+    prog.say("results in %s" % out)
+    model_path = os.path.join(out, "model.yaml")
+    la = Launcher(params_file, log_dir=os.path.join(out, "logs"))
+    la.start_graph("sim", {"loop_node": {"stage_profile": profile}, "ident_node": {"model_path": model_path}})
+    spun = SpunNode("piezo_campaign")
+    rows = []
+    t_start = time.monotonic()
+    try:
+        la.wait_ready(60)
+        prog.say("graph up: %s" % ", ".join(la.procs))
+        node = spun.node
+        ident = ActionClient(node, Identify, "/piezo/identify")
+        exp = ActionClient(node, RunExperiment, "/piezo/run_experiment")
+        last = [-1.0]
+
+        def fb(msg):
+            f = msg.feedback
+            if f.progress - last[0] >= 0.1 or f.stage == "done":
+                last[0] = f.progress
+                prog.say("identification: %-20s %3.0f %%  best Eq. 2 fitness %.5f"
+                         % (f.stage, 100 * f.progress, f.best_fitness))
+        res = call_action(ident, Identify.Goal(), 900, fb)
+        if not res.success:
+            raise RuntimeError("identification failed: %s" % res.message)
+        model = load_model(model_path)
+        prog.say("identified: Bouc-Wen fitness %.4f %%, f_n %.2f Hz, zeta %.4f"
+                 % (100 * model["bouc_wen"]["fitness"], model["linear"]["f_n_hz"], model["linear"]["zeta"]), True)
+
+        def experiment(name, controller, ref):
+            bag = os.path.join("bags", name)
+            goal = RunExperiment.Goal(experiment_id=name, controller=controller,
+                                      reference_json=json.dumps(reference_spec(cfg, ref)),
+                                      settle_s=float(reference_spec(cfg, ref)["duration_s"] - cfg["measure_s"]),
+                                      bag_path=os.path.join(out, bag))
+            r = call_action(exp, goal, 300)
+            if not r.success:
+                raise RuntimeError("experiment %s failed: %s" % (name, r.message))
+            row = {"reference": ref["kind"], "name": ref["name"], "frequencies_hz": list(ref["frequencies_hz"]),
+                   "amplitude_um": cfg["sine_amplitude_um"] if ref["kind"] == "sine" else cfg["multisine_amplitude_um"],
+                   "controller": controller, "e_pv_um": r.metrics.e_pv_um, "e_rms_um": r.metrics.e_rms_um,
+                   "e_max_abs_um": r.metrics.e_max_abs_um, "n_samples": int(r.metrics.n_samples), "bag": bag,
+                   "table": ref.get("table"), "flags_seen": int(r.flags_seen)}
+            prog.say("%-18s %-16s e_pv %8.4f um  e_rms %8.4f um" % (ref["name"], controller, row["e_pv_um"],
+                                                                    row["e_rms_um"]), True)
+            return row
+
+        ff_ref = {"name": "sine_40hz", "kind": "sine", "frequencies_hz": [40.0]}
+        ff_row = experiment("feedforward_sine_40hz", "feedforward", ff_ref)
+        for ref in cfg["references"]:
+            for ctrl in cfg["controllers"]:
+                rows.append(experiment("%s_%s" % (ctrl, ref["name"]), ctrl, ref))
+        ident.destroy()
+        exp.destroy()
+        bags = [os.path.join(out, r["bag"]) for r in rows + [ff_row]]
+        end = time.monotonic() + 60
+        while not all(os.path.exists(os.path.join(b, "metadata.yaml")) for b in bags):
+            if time.monotonic() > end:
+                raise RuntimeError("bags not closed by the recorder: %s"
+                                   % [b for b in bags if not os.path.exists(os.path.join(b, "metadata.yaml"))])
+            time.sleep(0.1)
+    finally:
+        spun.close()
+        codes = la.stop(check=False)
+    bad = {k: v for k, v in codes.items() if v != 0}
+    if bad:
+        raise RuntimeError("nodes exited uncleanly: %s (logs in %s)" % (bad, os.path.join(out, "logs")))
+    wall = time.monotonic() - t_start
+    prog.say("experiments done in %.1f s; loop analysis and report" % wall, True)
+    analysis = analyse_design(model)
+    write_report(out, cfg, profile, model, analysis, rows, ff_row, wall)
+    latest = os.path.join(out_root, "latest")
+    if os.path.islink(latest) or os.path.exists(latest):
+        if os.path.isdir(latest) and not os.path.islink(latest):
+            shutil.rmtree(latest)
+        else:
+            os.unlink(latest)
+    os.symlink(stamp, latest)
+    prog.say("report: %s" % os.path.join(out, "report.md"), True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Run the paper's experiment campaign on the simulated stage.")
+    ap.add_argument("--out", default="results", help="parent folder of the results (default: results)")
+    ap.add_argument("--config", default=None, help="campaign YAML (default: piezo_bringup config/campaign.yaml)")
+    ap.add_argument("--params-file", default=None, help="node parameter YAML (default: config/graph.yaml)")
+    ap.add_argument("--stage-profile", default=None, help="stage profile name or YAML (default: the config's)")
+    a = ap.parse_args(argv)
+    cfg = load_campaign_config(a.config)
+    out = run_campaign(a.out, cfg, a.params_file, a.stage_profile)
+    print("campaign: done -> %s" % out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
