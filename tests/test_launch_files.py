@@ -1,0 +1,45 @@
+"""The ros2 launch files (launch_ros is not installable here): each parses, names only executables
+and parameter files that exist, and uses the same YAML as the project's launcher."""
+import ast
+import glob
+import os
+
+import pytest
+
+
+def launch_files():
+    from ament_index_python.packages import get_package_share_directory
+    return sorted(glob.glob(os.path.join(get_package_share_directory("piezo_bringup"), "launch", "*.launch.py")))
+
+
+def test_there_are_launch_files():
+    names = {os.path.basename(p) for p in launch_files()}
+    assert {"sim_composite.launch.py", "multi_process.launch.py", "identification.launch.py"} <= names
+
+
+@pytest.mark.parametrize("path", launch_files(), ids=os.path.basename)
+def test_launch_file_names_real_executables_and_the_shared_yaml(path):
+    from piezo_bringup.launcher import NODES, default_params_file, executable_path
+    tree = ast.parse(open(path).read(), path)
+    fn = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description"]
+    assert fn, "no generate_launch_description()"
+    nodes = [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") == "Node"]
+    assert nodes
+    for call in nodes:
+        kw = {k.arg: k.value for k in call.keywords}
+        pkg, exe = kw["package"].value, kw["executable"].value
+        assert os.access(executable_path(pkg, exe), os.X_OK)
+        assert NODES[kw["name"].value] == (pkg, exe)
+        assert "parameters" in kw
+    # the parameter file: share/piezo_bringup/config/graph.yaml, the launcher's default
+    strings = {c.value for c in ast.walk(tree) if isinstance(c, ast.Constant) and isinstance(c.value, str)}
+    assert {"piezo_bringup", "config", "graph.yaml"} <= strings
+    assert os.path.isfile(default_params_file()) and default_params_file().endswith("config/graph.yaml")
+
+
+def test_graph_yaml_covers_every_node():
+    import yaml
+    from piezo_bringup.launcher import NODES, default_params_file
+    doc = yaml.safe_load(open(default_params_file()))
+    assert set(NODES) <= set(doc)
+    assert all("ros__parameters" in doc[n] for n in NODES)
