@@ -38,4 +38,4 @@ def ros():
     spun.close()
 
 
-from piezo_ros.client import call_action, call_service  # noqa: E402,F401  (one home; re-exported for tests)
+from piezo_ros.client import ActionCaller, call_service  # noqa: E402,F401  (one home; re-exported for tests)

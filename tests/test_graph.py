@@ -6,7 +6,7 @@ import threading
 import numpy as np
 import pytest
 
-from conftest import call_action, wait_for
+from conftest import ActionCaller, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -42,14 +42,13 @@ class Telemetry:
 
 def run_experiment(ros, exp_id, controller="composite", reference=SINE, settle_s=0.5, bag_path=""):
     from piezo_msgs.action import RunExperiment
-    from rclpy.action import ActionClient
-    cli = ActionClient(ros, RunExperiment, "/piezo/run_experiment")
+    cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
     try:
         goal = RunExperiment.Goal(experiment_id=exp_id, controller=controller, reference_json=json.dumps(reference),
                                   settle_s=settle_s, bag_path=bag_path)
-        return call_action(cli, goal, 180)
+        return cli.call(goal, 180)
     finally:
-        cli.destroy()
+        cli.close()
 
 
 def collect(ros, tmp_path, graph, exp_id, **kw):
@@ -114,7 +113,6 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
     from piezo_core.model_file import load_model
     from piezo_msgs.action import Identify
     from piezo_bringup.launcher import Launcher
-    from rclpy.action import ActionClient
     tel = Telemetry(ros)
     model_path = str(tmp_path / "identified.yaml")
     la = Launcher(log_dir=str(tmp_path / "logs"))
@@ -123,10 +121,9 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         la.start("ident_node", {"model_path": model_path})
         la.wait_ready(60)
         fb = []
-        cli = ActionClient(ros, Identify, "/piezo/identify")
-        res = call_action(cli, Identify.Goal(iterations=40), 600,
-                          feedback=lambda m: fb.append(m.feedback.progress))
-        cli.destroy()
+        cli = ActionCaller(Identify, "/piezo/identify", "piezo_test")
+        res = cli.call(Identify.Goal(iterations=40), 600, feedback=lambda m: fb.append(m.feedback.progress))
+        cli.close()
         assert res.success, res.message
         assert fb and max(fb) == pytest.approx(1.0)
         model = load_model(model_path)

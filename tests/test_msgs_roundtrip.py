@@ -12,7 +12,7 @@ import threading
 import numpy as np
 import pytest
 
-from conftest import call_action, call_service, wait_for
+from conftest import ActionCaller, call_service, wait_for
 
 pytestmark = pytest.mark.ros
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -104,16 +104,15 @@ def test_service_round_trip(ros, echo, name):
 @pytest.mark.parametrize("name", ["RunExperiment", "Identify"])
 def test_action_round_trip(ros, echo, name):
     import piezo_msgs.action as A
-    from rclpy.action import ActionClient
     cls = getattr(A, name)
     goal = fill(cls.Goal(), np.random.default_rng(2))
     fb = []
-    cli = ActionClient(ros, cls, "/rt/act/" + name)
+    cli = ActionCaller(cls, "/rt/act/" + name, "piezo_test")
     try:
-        res = call_action(cli, goal, feedback=lambda m: fb.append(m.feedback))
+        res = cli.call(goal, feedback=lambda m: fb.append(m.feedback))
         for part in [res] + ([fb[0]] if wait_for(lambda: fb, 5) else []):
             common = set(goal.get_fields_and_field_types()) & set(part.get_fields_and_field_types())
             assert all(getattr(part, f) == getattr(goal, f) for f in common)
         assert fb, "no feedback received"
     finally:
-        cli.destroy()
+        cli.close()

@@ -60,10 +60,9 @@ class Progress:
 def run_campaign(out_root="results", config=None, params_file=None, stage_profile=None):
     """Run everything; returns the results folder."""
     from piezo_msgs.action import Identify, RunExperiment
-    from rclpy.action import ActionClient
 
     from piezo_core.model_file import load_model
-    from piezo_ros.client import SpunNode, call_action
+    from piezo_ros.client import ActionCaller
 
     from .launcher import Launcher
     from .report import analyse_design, write_report
@@ -79,15 +78,14 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
     model_path = os.path.join(out, "model.yaml")
     la = Launcher(params_file, log_dir=os.path.join(out, "logs"))
     la.start_graph("sim", {"loop_node": {"stage_profile": profile}, "ident_node": {"model_path": model_path}})
-    spun = SpunNode("piezo_campaign")
+    ident = exp = None
     rows = []
     t_start = time.monotonic()
     try:
         la.wait_ready(60)
         prog.say("graph up: %s" % ", ".join(la.procs))
-        node = spun.node
-        ident = ActionClient(node, Identify, "/piezo/identify")
-        exp = ActionClient(node, RunExperiment, "/piezo/run_experiment")
+        ident = ActionCaller(Identify, "/piezo/identify", "piezo_campaign")
+        exp = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_campaign")
         last = [-1.0]
 
         def fb(msg):
@@ -96,7 +94,7 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
                 last[0] = f.progress
                 prog.say("identification: %-20s %3.0f %%  best Eq. 2 fitness %.5f"
                          % (f.stage, 100 * f.progress, f.best_fitness))
-        res = call_action(ident, Identify.Goal(), 900, fb)
+        res = ident.call(Identify.Goal(), 900, fb)
         if not res.success:
             raise RuntimeError("identification failed: %s" % res.message)
         model = load_model(model_path)
@@ -109,7 +107,7 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
                                       reference_json=json.dumps(reference_spec(cfg, ref)),
                                       settle_s=float(reference_spec(cfg, ref)["duration_s"] - cfg["measure_s"]),
                                       bag_path=os.path.join(out, bag))
-            r = call_action(exp, goal, 300)
+            r = exp.call(goal, 300)
             if not r.success:
                 raise RuntimeError("experiment %s failed: %s" % (name, r.message))
             row = {"reference": ref["kind"], "name": ref["name"], "frequencies_hz": list(ref["frequencies_hz"]),
@@ -126,8 +124,6 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
         for ref in cfg["references"]:
             for ctrl in cfg["controllers"]:
                 rows.append(experiment("%s_%s" % (ctrl, ref["name"]), ctrl, ref))
-        ident.destroy()
-        exp.destroy()
         bags = [os.path.join(out, r["bag"]) for r in rows + [ff_row]]
         end = time.monotonic() + 60
         while not all(os.path.exists(os.path.join(b, "metadata.yaml")) for b in bags):
@@ -136,7 +132,9 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
                                    % [b for b in bags if not os.path.exists(os.path.join(b, "metadata.yaml"))])
             time.sleep(0.1)
     finally:
-        spun.close()
+        for c in (ident, exp):
+            if c is not None:
+                c.close()
         codes = la.stop(check=False)
     bad = {k: v for k, v in codes.items() if v != 0}
     if bad:

@@ -26,7 +26,7 @@ import os
 
 import yaml
 
-from .validation import PiezoValueError
+from .validation import PiezoValueError, read_yaml
 
 __all__ = ["SCHEMA_VERSION", "default_model_dict", "validate_model", "load_model", "save_model",
            "DEFAULT_MODEL_PATH"]
@@ -154,14 +154,7 @@ def validate_model(doc, where="model"):
 
 def load_model(path):
     """Read and validate a model YAML file."""
-    try:
-        with open(path, encoding="utf-8") as f:
-            doc = yaml.safe_load(f)
-    except OSError as exc:
-        raise PiezoValueError("cannot read model file %s: %s" % (path, exc)) from None
-    except yaml.YAMLError as exc:
-        raise PiezoValueError("model file %s is not valid YAML: %s" % (path, exc)) from None
-    return validate_model(doc, path)
+    return validate_model(read_yaml(path, "model file"), path)
 
 
 def save_model(model, path):

@@ -24,11 +24,10 @@ from dataclasses import dataclass, field, asdict
 
 import numpy as np
 import scipy.linalg
-import yaml
 
 from .bouc_wen import BoucWenParams, bouc_wen_h_next
 from .jit import hot, kernel, scalar
-from .validation import (PiezoValueError, require_finite, require_finite_array, require_in_range,
+from .validation import (PiezoValueError, read_yaml, require_finite, require_finite_array, require_in_range,
                          require_int_in_range, require_nonnegative, require_positive)
 
 __all__ = [
@@ -243,13 +242,7 @@ def load_stage_profile(name_or_path="paper_stage", **overrides):
         If the file is missing, unreadable or holds invalid values.
     """
     path = stage_profile_path(name_or_path)
-    try:
-        with open(path, encoding="utf-8") as f:
-            doc = yaml.safe_load(f)
-    except OSError as exc:
-        raise PiezoValueError("cannot read stage profile %s: %s" % (path, exc)) from None
-    except yaml.YAMLError as exc:
-        raise PiezoValueError("stage profile %s is not valid YAML: %s" % (path, exc)) from None
+    doc = read_yaml(path, "stage profile")
     if not isinstance(doc, dict) or not isinstance(doc.get("stage"), dict):
         raise PiezoValueError("stage profile %s needs a top-level mapping 'stage'" % path)
     d = dict(doc["stage"])
@@ -403,6 +396,33 @@ def stage_step(p, A, B, x, xt, ring, h, vp, c, head, u):
     return h, v, c, head
 
 
+@hot
+def stage_state_load(p, s, nx):
+    """Views of the vector state (x, delay ring) and the scalar state (k, h, v_prev, creep, head)."""
+    nd = int(p[P_DELAY])
+    return (s[S_X0:S_X0 + nx], s[S_DELAY0:S_DELAY0 + nd], int(s[S_K]), s[S_H], s[S_VP], s[S_CREEP],
+            int(s[S_HEAD]))
+
+
+@hot
+def stage_state_store(s, k, h, vp, c, head):
+    """Write the scalar state back (the vector state was updated in place)."""
+    s[S_K] = k
+    s[S_H] = h
+    s[S_VP] = vp
+    s[S_CREEP] = c
+    s[S_HEAD] = head
+
+
+@hot
+def block_noise(p, k0, noise, n):
+    """The unit sensor noise of samples k0 .. k0+n-1 into ``noise`` (zeros without noise)."""
+    if p[P_NOISE_STD] > 0.0:
+        fill_noise(int(p[P_SEED]), k0, noise, n)
+    else:
+        noise[:n] = 0.0
+
+
 @kernel
 def stage_run(p, A, B, C, s, xt, noise, u, y_out, x_out):
     """Open-loop run of the stage alone: command u (V) in; measurement after each sample out.
@@ -410,28 +430,16 @@ def stage_run(p, A, B, C, s, xt, noise, u, y_out, x_out):
     ``xt`` is scratch of the state's length, ``noise`` scratch of u's length; the vector state
     is updated in place in ``s``.
     """
-    nx = A.shape[0]
-    nd = int(p[P_DELAY])
-    x = s[S_X0:S_X0 + nx]
-    ring = s[S_DELAY0:S_DELAY0 + nd]
-    k = int(s[S_K])
-    h, vp, c, head = s[S_H], s[S_VP], s[S_CREEP], int(s[S_HEAD])
+    x, ring, k, h, vp, c, head = stage_state_load(p, s, A.shape[0])
     n = u.shape[0]
-    if p[P_NOISE_STD] > 0.0:
-        fill_noise(int(p[P_SEED]), k + 1, noise, n)
-    else:
-        noise[:n] = 0.0
+    block_noise(p, k + 1, noise, n)
     for i in range(n):
         h, vp, c, head = stage_step(p, A, B, x, xt, ring, h, vp, c, head, u[i])
         k += 1
         xpos = stage_position(C, x)
         x_out[i] = xpos
         y_out[i] = stage_measure(p, xpos, noise[i])
-    s[S_K] = k
-    s[S_H] = h
-    s[S_VP] = vp
-    s[S_CREEP] = c
-    s[S_HEAD] = head
+    stage_state_store(s, k, h, vp, c, head)
 
 
 class SimulatedStage:

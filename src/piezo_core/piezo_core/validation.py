@@ -15,11 +15,24 @@ __all__ = [
     "require_in_range",
     "require_finite_array",
     "require_int_in_range",
+    "read_yaml",
 ]
 
 
 class PiezoValueError(ValueError):
     """Invalid parameter or input of a piezo_* algorithm."""
+
+
+def read_yaml(path, what):
+    """The document of a YAML file; ``what`` names it in the error ("model file", ...)."""
+    import yaml
+    try:
+        with open(path, encoding="utf-8") as f:
+            return yaml.safe_load(f)
+    except OSError as exc:
+        raise PiezoValueError("cannot read %s %s: %s" % (what, path, exc)) from None
+    except yaml.YAMLError as exc:
+        raise PiezoValueError("%s %s is not valid YAML: %s" % (what, path, exc)) from None
 
 
 def require_finite(name, value):

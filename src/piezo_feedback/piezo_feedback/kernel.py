@@ -16,8 +16,8 @@ target emulator both run :func:`run_loop`.
 import numpy as np
 from piezo_core.jit import kernel
 from piezo_core.sos import sos_step
-from piezo_core.stage import (P_DELAY, P_NOISE_STD, P_SEED, S_CREEP, S_DELAY0, S_H, S_HEAD, S_K, S_VP, S_X0,
-                              SimulatedStage, fill_noise, stage_measure, stage_position, stage_step)
+from piezo_core.stage import (SimulatedStage, block_noise, stage_measure, stage_position, stage_state_load,
+                              stage_state_store, stage_step)
 from piezo_core.validation import PiezoValueError, require_finite_array
 
 from .notch import NotchFilter
@@ -41,22 +41,14 @@ def run_loop(mode, r, uff, sos, zi, pp, ps, sp, A, B, C, ss, xt, noise, u_out, y
     ``xt`` is scratch of the stage state's length, ``noise`` scratch of r's length (the block's
     sensor noise is drawn before the sample loop).  Nothing is allocated.
     """
-    nx = A.shape[0]
-    nd = int(sp[P_DELAY])
-    x = ss[S_X0:S_X0 + nx]
-    ring = ss[S_DELAY0:S_DELAY0 + nd]
-    k = int(ss[S_K])
-    h, vp, c, head = ss[S_H], ss[S_VP], ss[S_CREEP], int(ss[S_HEAD])
+    x, ring, k, h, vp, c, head = stage_state_load(sp, ss, A.shape[0])
     z = zi
     kp, ki, dt, kb = pp[PI_KP], pp[PI_KI], pp[PI_DT], pp[PI_KB]
     u_min, u_max, du = pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX]
     aw = int(pp[PI_AW])
     integral, u_prev = ps[PI_I], ps[PI_UPREV]
     n = r.shape[0]
-    if sp[P_NOISE_STD] > 0.0:
-        fill_noise(int(sp[P_SEED]), k, noise, n)
-    else:
-        noise[:n] = 0.0
+    block_noise(sp, k, noise, n)
     xpos = stage_position(C, x)
     for i in range(n):
         y = stage_measure(sp, xpos, noise[i])
@@ -78,11 +70,7 @@ def run_loop(mode, r, uff, sos, zi, pp, ps, sp, A, B, C, ss, xt, noise, u_out, y
         xpos = stage_position(C, x)
     ps[PI_I] = integral
     ps[PI_UPREV] = u_prev
-    ss[S_K] = k
-    ss[S_H] = h
-    ss[S_VP] = vp
-    ss[S_CREEP] = c
-    ss[S_HEAD] = head
+    stage_state_store(ss, k, h, vp, c, head)
 
 
 class LoopRecord:

@@ -12,11 +12,12 @@ import threading
 import numpy as np
 from piezo_msgs.action import Identify, RunExperiment
 from piezo_msgs.msg import PiezoModel
-from rclpy.action import ActionClient, ActionServer, GoalResponse
+from rclpy.action import ActionServer, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
 from piezo_core.model_file import save_model
+from piezo_ros.client import ActionCaller
 from piezo_ros.common import ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, ParameterSet, as_numpy, to_array_d
 from piezo_ros.conversions import model_to_msg, msg_to_model
 
@@ -25,31 +26,18 @@ from .identify import ExperimentRunner, IdentificationSettings, identify, save_r
 __all__ = ["IdentNode", "GraphRunner", "main"]
 
 
-def _wait(future, timeout):
-    ev = threading.Event()
-    future.add_done_callback(lambda f: ev.set())
-    if not ev.wait(timeout):
-        raise TimeoutError("no answer from the loop node within %.0f s" % timeout)
-    return future.result()
-
-
 class GraphRunner(ExperimentRunner):
     """Runs open-loop voltage waveforms as experiments of the loop node."""
 
-    def __init__(self, node, client, timeout_s=600.0):
-        self.node, self.client, self.timeout = node, client, timeout_s
+    def __init__(self, caller, timeout_s=600.0):
+        self.caller, self.timeout = caller, timeout_s
         self.count = 0
 
     def run_voltage(self, v):
-        if not self.client.wait_for_server(timeout_sec=10.0):
-            raise TimeoutError("loop node action %s not available" % ACTION_EXPERIMENT)
         self.count += 1
         goal = RunExperiment.Goal(experiment_id="ident-%d-%d" % (os.getpid(), self.count), controller="open_loop",
                                   reference_json='{"kind": "samples"}', samples=to_array_d(v), settle_s=0.0)
-        handle = _wait(self.client.send_goal_async(goal), self.timeout)
-        if not handle.accepted:
-            raise RuntimeError("loop node rejected the identification experiment (busy?)")
-        res = _wait(handle.get_result_async(), self.timeout).result
+        res = self.caller.call(goal, self.timeout)
         if not res.success:
             raise RuntimeError("identification experiment failed: %s" % res.message)
         y = as_numpy(res.position_um).copy()
@@ -68,13 +56,16 @@ class IdentNode(Node):
             "target_phase_margin_deg": (45.0, "phase margin of the auto-tuned PI, deg", (5.0, 85.0), None),
         })
         self.cb = ReentrantCallbackGroup()
-        self.client = ActionClient(self, RunExperiment, ACTION_EXPERIMENT, callback_group=self.cb)
+        self.caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "ident_node_client")
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=self.cb)
         self.latest_version = 0
         self.busy = threading.Lock()
         ActionServer(self, Identify, ACTION_IDENTIFY, execute_callback=self._execute, callback_group=self.cb,
                      goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT)
+
+    def close(self):
+        self.caller.close()
 
     def _on_model(self, msg):
         try:
@@ -106,7 +97,7 @@ class IdentNode(Node):
                 def progress(stage, fraction, best):
                     goal_handle.publish_feedback(Identify.Feedback(stage=stage, progress=float(fraction),
                                                                    best_fitness=float(best)))
-                model, report = identify(GraphRunner(self, self.client), s, progress, self.latest_version + 1,
+                model, report = identify(GraphRunner(self.caller), s, progress, self.latest_version + 1,
                                          "identification by %s" % self.get_fully_qualified_name())
                 path = goal.model_path or self.params["model_path"]
                 save_model(model, path)

@@ -1,31 +1,61 @@
-"""Blocking calls to actions and services from a node that an executor spins in another thread."""
+"""Blocking calls to actions and services, and a node spun in the background.
+
+rclpy's action client is not safe when its node is spun by an executor in another thread:
+the goal response can be processed before ``send_goal_async`` has registered its future, and
+is then dropped -- the caller waits forever (seen here under load).  :class:`ActionCaller`
+therefore owns a private node that nothing else spins, and spins it itself, in the calling
+thread, only while a call is in progress.
+"""
+import itertools
 import os
 import threading
 
-__all__ = ["call_action", "call_service", "SpunNode"]
+__all__ = ["ActionCaller", "call_service", "SpunNode"]
+
+_ids = itertools.count()
 
 
-def call_action(client, goal, timeout_s=120.0, feedback=None):
-    """Send ``goal`` and wait for the result message; raises TimeoutError / RuntimeError."""
-    if not client.wait_for_server(timeout_sec=30.0):
-        raise TimeoutError("action server not available")
-    ev = threading.Event()
-    fut = client.send_goal_async(goal, feedback_callback=feedback)
-    fut.add_done_callback(lambda f: ev.set())
-    if not ev.wait(timeout_s):
-        raise TimeoutError("goal not answered within %.0f s" % timeout_s)
-    handle = fut.result()
-    if not handle.accepted:
-        raise RuntimeError("goal rejected")
-    ev2 = threading.Event()
-    rf = handle.get_result_async()
-    rf.add_done_callback(lambda f: ev2.set())
-    if not ev2.wait(timeout_s):
-        raise TimeoutError("no result within %.0f s" % timeout_s)
-    return rf.result().result
+class ActionCaller:
+    """A private node with one action client, spun by the caller during :meth:`call`."""
+
+    def __init__(self, action_type, action_name, node_name="piezo_action_caller"):
+        import rclpy
+        from rclpy.action import ActionClient
+        from rclpy.executors import SingleThreadedExecutor
+        if not rclpy.ok():
+            rclpy.init()
+        self.node = rclpy.create_node("%s_%d_%d" % (node_name, os.getpid(), next(_ids)))
+        self.client = ActionClient(self.node, action_type, action_name)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.lock = threading.Lock()
+
+    def _spin_until(self, future, timeout_s, what):
+        self.executor.spin_until_future_complete(future, timeout_sec=timeout_s)
+        if not future.done():
+            raise TimeoutError("%s: no answer within %.0f s" % (what, timeout_s))
+        return future.result()
+
+    def call(self, goal, timeout_s=120.0, feedback=None):
+        """Send ``goal``; the result message.  Feedback callbacks run in this thread."""
+        with self.lock:
+            if not self.client.wait_for_server(timeout_sec=30.0):
+                raise TimeoutError("action server not available")
+            handle = self._spin_until(self.client.send_goal_async(goal, feedback_callback=feedback), timeout_s,
+                                      "goal")
+            if not handle.accepted:
+                raise RuntimeError("goal rejected")
+            return self._spin_until(handle.get_result_async(), timeout_s, "result").result
+
+    def close(self):
+        self.executor.shutdown()
+        self.client.destroy()
+        self.node.destroy_node()
 
 
 def call_service(client, req, timeout_s=30.0):
+    """Call a service of a node spun elsewhere (rclpy's service client registers its future
+    under a lock, so unlike actions this is safe)."""
     if not client.wait_for_service(timeout_sec=30.0):
         raise TimeoutError("service not available")
     ev = threading.Event()
