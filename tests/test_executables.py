@@ -16,7 +16,7 @@ pytestmark = pytest.mark.ros
 PARAM = {  # one real parameter per executable, set on the command line
     "loop_node": "block_size:=500", "reference_node": "blocks_per_tick:=20", "feedforward_node": "model_file:=''",
     "monitor_node": "diagnostics_period_s:=0.5", "recorder_node": "close_after_s:=1.0",
-    "ident_node": "loop_delay_samples:=2", "launch_graph": None,
+    "ident_node": "loop_delay_samples:=2", "target_emulator": "port:=47950", "launch_graph": None,
 }
 
 
@@ -33,8 +33,7 @@ def console_scripts():
 
 def test_every_package_declares_what_it_should():
     found = {exe for _, exe in console_scripts()}
-    assert {"loop_node", "reference_node", "feedforward_node", "monitor_node", "recorder_node", "ident_node",
-            "launch_graph"} <= found
+    assert found == set(PARAM), "an executable without a test parameter, or a parameter without executable"
 
 
 @pytest.mark.parametrize("pkg, exe", console_scripts())
@@ -42,7 +41,7 @@ def test_executable_starts_and_exits_cleanly_on_sigint(ros, tmp_path, pkg, exe):
     from piezo_bringup.launcher import default_params_file, executable_path
     path = executable_path(pkg, exe)
     assert path.endswith(os.path.join("lib", pkg, exe))
-    if PARAM.get(exe) is None:
+    if exe == "launch_graph":
         cmd = [path, "--graph", "sim", "--log-dir", str(tmp_path)]
         node_name = "loop_node"
     else:

@@ -23,5 +23,6 @@ setup(
     description=open("package.xml").read().split("<description>")[1].split("</description>")[0],
     license="Apache-2.0",
     entry_points={"console_scripts": [
+        "target_emulator = piezo_plant_sim.target_emulator:main",
     ]},
 )

@@ -12,6 +12,9 @@ loop_node:
     feedforward_timeout_s: 10.0
     min_telemetry_subscribers: 0  # the launcher sets it to the listeners it starts
     subscriber_timeout_s: 10.0
+    plant: sim                     # sim | bridge
+    bridge_host: 127.0.0.1
+    bridge_port: 47800
 reference_node:
   ros__parameters:
     blocks_per_tick: 50
@@ -30,3 +33,12 @@ ident_node:
     model_path: identified_model.yaml
     loop_delay_samples: 2
     target_phase_margin_deg: 45.0
+target_emulator:
+  ros__parameters:
+    stage_profile: paper_stage
+    stage_seed: -1
+    port: 47800
+    heartbeat_timeout_s: 0.5
+    safe_voltage_v: 0.0
+    safe_slew_v_per_s: 2000.0
+    telemetry_samples: 200

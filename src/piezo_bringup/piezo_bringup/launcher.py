@@ -23,6 +23,7 @@ NODES = {
     "monitor_node": ("piezo_bringup", "monitor_node"),
     "recorder_node": ("piezo_bringup", "recorder_node"),
     "ident_node": ("piezo_ident", "ident_node"),
+    "target_emulator": ("piezo_plant_sim", "target_emulator"),
 }
 TELEMETRY_LISTENERS = ("monitor_node", "recorder_node")
 GRAPHS = {
@@ -31,6 +32,8 @@ GRAPHS = {
     # reference and feed-forward nodes in processes of their own, blocks over DDS
     "multi": {"loop_node": {"feedforward_source": "topic"}, "reference_node": {}, "feedforward_node": {},
               "monitor_node": {}, "recorder_node": {}, "ident_node": {}},
+    # the loop closed by a real-time target over the UDP bridge (here: the emulator process)
+    "bridge": {"target_emulator": {}, "loop_node": {"plant": "bridge"}, "monitor_node": {}, "recorder_node": {}},
 }
 
 

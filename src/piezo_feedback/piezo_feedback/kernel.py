@@ -15,7 +15,7 @@ target emulator both run :func:`run_loop`.
 """
 import numpy as np
 from piezo_core.jit import kernel
-from piezo_core.sos import sos_step
+from piezo_core.sos import SosFilter, sos_step
 from piezo_core.stage import (SimulatedStage, block_noise, stage_measure, stage_position, stage_state_load,
                               stage_state_store, stage_step)
 from piezo_core.validation import PiezoValueError, require_finite_array
@@ -108,15 +108,15 @@ class ClosedLoop:
 
     Parameters
     ----------
-    notch : NotchFilter
+    notch : NotchFilter (or any SosFilter, e.g. coefficients received by a target)
         Cascade in the error path (zero sections: no notch).
     pi : PIController
     stage : SimulatedStage
     """
 
     def __init__(self, notch, pi, stage):
-        if not isinstance(notch, NotchFilter) or not isinstance(pi, PIController) or not isinstance(stage, SimulatedStage):
-            raise PiezoValueError("ClosedLoop needs a NotchFilter, a PIController and a SimulatedStage")
+        if not isinstance(notch, SosFilter) or not isinstance(pi, PIController) or not isinstance(stage, SimulatedStage):
+            raise PiezoValueError("ClosedLoop needs a NotchFilter (SosFilter), a PIController and a SimulatedStage")
         if abs(notch.sample_rate_hz - stage.params.sample_rate_hz) > 1e-9 or \
                 abs(pi.params.sample_rate_hz - stage.params.sample_rate_hz) > 1e-9:
             raise PiezoValueError("notch, PI and stage must share one sample rate")

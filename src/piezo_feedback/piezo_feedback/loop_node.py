@@ -61,6 +61,10 @@ class LoopNode(Node):
             "stage_seed": (-1, "sensor-noise seed of the stage (-1 = the profile's)", (-1, 2 ** 31 - 1), None),
             "block_size": (1000, "samples per block (telemetry message)", (10, 100000), None),
             "feedforward_source": ("inprocess", "inprocess | topic", None, _one_of("inprocess", "topic")),
+            "plant": ("sim", "sim (in-process simulated stage) | bridge (a real-time target over UDP)", None,
+                      _one_of("sim", "bridge")),
+            "bridge_host": ("127.0.0.1", "bridge target address", None, None),
+            "bridge_port": (47800, "bridge target UDP port", (1, 65535), None),
             "realtime": (False, "pace blocks by the wall clock (else as fast as possible)", None, None),
             "publish_clock": (True, "publish /clock (simulated time)", None, None),
             "publish_model": (True, "publish the loaded model on /piezo/model at start", None, None),
@@ -77,6 +81,13 @@ class LoopNode(Node):
         if abs(self.stage_params.sample_rate_hz - self.model["sample_rate_hz"]) > 1e-9:
             raise ValueError("stage runs at %g Hz, model at %g Hz" % (self.stage_params.sample_rate_hz,
                                                                       self.model["sample_rate_hz"]))
+        if self.params["plant"] == "bridge" and self.params["feedforward_source"] != "inprocess":
+            raise ValueError("plant: bridge streams the feed-forward computed in process (feedforward_source: "
+                             "inprocess)")
+        self.bridge = None
+        if self.params["plant"] == "bridge":
+            from .bridge import BridgeClient
+            self.bridge = BridgeClient(self.params["bridge_host"], self.params["bridge_port"])
         self.pending_model = None
         self.servo_on = True
         self.busy = threading.Lock()
@@ -176,7 +187,7 @@ class LoopNode(Node):
         with self.busy:
             try:
                 return self._run(goal_handle)
-            except (ValueError, TimeoutError) as exc:
+            except (ValueError, TimeoutError, RuntimeError) as exc:
                 self.get_logger().error("experiment aborted: %s" % exc)
                 goal_handle.abort()
                 return RunExperiment.Result(success=False, message=str(exc))
@@ -196,6 +207,8 @@ class LoopNode(Node):
         topic = self.params["feedforward_source"] == "topic"
         realtime = bool(self.params["realtime"])
         local = None if topic else ExperimentFeedForward(spec, self.model)
+        if self.bridge is not None:
+            return self._run_bridge(goal_handle, spec, cfg, mode, local)
         need = self.params["min_telemetry_subscribers"]
         end = time.monotonic() + self.params["subscriber_timeout_s"]
         while self.pub_tel.get_subscription_count() < need:
@@ -255,6 +268,57 @@ class LoopNode(Node):
         if position is not None:
             res.position_um = to_array_d(position)
         return res
+
+
+    def _run_bridge(self, goal_handle, spec, cfg, mode, local):
+        """The experiment on a real-time target: it closes the loop; this node streams and relays."""
+        from .notch import notch_sos
+        from .kernel import LoopRecord
+        exp_id, total, bs = spec["experiment_id"], spec["total_samples"], spec["block_size"]
+        fs = self.stage_params.sample_rate_hz
+        r, uff = local.block(0, total)
+        self.bridge.configure(fs, notch_sos(cfg.notches, fs), cfg.pi.param_vector())
+        self.pub_spec.publish(spec_msg(spec))
+        error = np.empty(total)
+        acc = {"u": [], "y": [], "f": [], "first": 0, "seq": 0, "flags": 0}
+
+        def flush(final):
+            if not acc["u"]:
+                return
+            u, y, f = (np.concatenate(acc[k]) for k in ("u", "y", "f"))
+            a = acc["first"]
+            rec = LoopRecord(a, r[a:a + u.size], uff[a:a + u.size], u, y, None, f)
+            error[a:a + u.size] = rec.error_um
+            self.pub_tel.publish(telemetry_msg(rec, exp_id, acc["seq"], total, 1.0 / fs, final,
+                                               stamp=self.get_clock().now().to_msg()))
+            acc.update(u=[], y=[], f=[], first=a + u.size, seq=acc["seq"] + 1, flags=acc["flags"] | int(np.bitwise_or.reduce(f)))
+            goal_handle.publish_feedback(RunExperiment.Feedback(samples_done=a + u.size, samples_total=total))
+
+        def on_samples(first, u, y, f):
+            acc["u"].append(u)
+            acc["y"].append(y)
+            acc["f"].append(f)
+            if sum(x.size for x in acc["u"]) >= bs:
+                flush(first + u.size >= total)
+
+        stats = self.bridge.run(r, uff, mode, on_samples)
+        flush(True)
+        met = compute_metrics(error, settle_samples=spec["settle_samples"])
+        goal_handle.succeed()
+        msg = "ok (bridge: %d telemetry frames, %d lost, %d late samples, %d dropped here, %d dropped by the target)" % (
+            stats.frames_received, stats.lost_frames, stats.late_samples, stats.dropped_frames, stats.target_dropped)
+        res = RunExperiment.Result(success=True, message=msg, n_samples=total, lost_blocks=stats.lost_frames,
+                                   flags_seen=acc["flags"])
+        res.metrics = TrackingMetrics(experiment_id=exp_id, controller=spec["controller"], e_pv_um=met.e_pv_um,
+                                      e_rms_um=met.e_rms_um, e_max_abs_um=met.e_max_abs_um,
+                                      first_sample=met.first_sample, n_samples=met.n_samples, samples_received=total,
+                                      lost_blocks=stats.lost_frames, complete=stats.lost_frames == 0)
+        self.last_bridge_stats = stats
+        return res
+
+    def close(self):
+        if self.bridge is not None:
+            self.bridge.close()
 
 
 def main(args=None):

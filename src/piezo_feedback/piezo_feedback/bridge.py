@@ -1,0 +1,133 @@
+"""Bridge client: the PC side of the hardware bridge (protocol: piezo_core.bridge_protocol).
+
+A PC cannot close a 20 kHz loop over a network in Python, so, as real digital piezo
+controllers do, the target closes it: the client downloads the discretised notch/PI and limits
+(CONFIG), starts an experiment (START), streams reference + u_ff frames ``lookahead_s`` ahead
+of the target's progress (STREAM), sends heartbeats, and reassembles the TELEMETRY frames.
+It reports lost telemetry frames (sequence gaps), late samples (the target's underruns) and
+dropped frames; a missing target is a TimeoutError, a target FAULT a RuntimeError.
+"""
+import socket
+import struct
+import time
+
+import numpy as np
+
+from piezo_core import bridge_protocol as bp
+
+__all__ = ["BridgeClient", "BridgeRun"]
+
+
+class BridgeRun:
+    """Counters of one bridge experiment."""
+
+    def __init__(self):
+        self.lost_frames = 0
+        self.late_samples = 0
+        self.dropped_frames = 0
+        self.target_dropped = 0
+        self.frames_received = 0
+
+
+class BridgeClient:
+    def __init__(self, host="127.0.0.1", port=47800, frame_samples=200, lookahead_s=0.25, heartbeat_s=0.05,
+                 timeout_s=2.0):
+        self.target = (host, int(port))
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.005)
+        self.frame_samples = int(frame_samples)
+        self.lookahead_s = float(lookahead_s)
+        self.heartbeat_s = float(heartbeat_s)
+        self.timeout_s = float(timeout_s)
+        self.seq = {}
+        self.experiment = 0
+
+    def _send(self, ftype, payload=b""):
+        s = self.seq.get(ftype, 0)
+        self.sock.sendto(bp.encode(ftype, s, payload), self.target)
+        self.seq[ftype] = s + 1
+
+    def _recv(self, stats=None):
+        """One decoded frame from the target, or None (dropping and counting anything malformed)."""
+        try:
+            data, addr = self.sock.recvfrom(65536)
+        except socket.timeout:
+            return None
+        try:
+            if addr[1] != self.target[1]:
+                raise bp.FrameError("foreign source %s" % (addr,))
+            return bp.decode(data)
+        except bp.FrameError:
+            if stats is not None:
+                stats.dropped_frames += 1
+            return None
+
+    def _wait_status(self, what):
+        end = time.monotonic() + self.timeout_s
+        while time.monotonic() < end:
+            f = self._recv()
+            if f is not None and f[0] == bp.STATUS:
+                return struct.unpack("<QQQII", f[2])
+            if f is not None and f[0] == bp.FAULT:
+                raise RuntimeError("target fault: %s" % f[2][4:].decode(errors="replace"))
+        raise TimeoutError("target %s:%d did not answer %s within %.1f s" % (self.target + (what, self.timeout_s)))
+
+    def configure(self, sample_rate_hz, sos, pi_vector):
+        self.fs = float(sample_rate_hz)
+        self._send(bp.CONFIG, bp.config_payload(sample_rate_hz, sos, pi_vector))
+        self._wait_status("CONFIG")
+
+    def run(self, r, uff, mode, on_samples):
+        """Run one experiment; ``on_samples(first, u, y, flags)`` gets telemetry in order.  Returns BridgeRun."""
+        self.experiment += 1
+        total = r.size
+        stats = BridgeRun()
+        self._send(bp.START, bp.start_payload(self.experiment, total, mode))
+        status0 = self._wait_status("START")
+        t0 = time.monotonic()
+        sent = 0
+        received = 0
+        last_seq = None
+        last_hb = 0.0
+        held = {}
+        deadline = t0 + total / self.fs + 10.0
+        while received < total:
+            now = time.monotonic()
+            if now > deadline:
+                raise TimeoutError("bridge: %d of %d samples received" % (received, total))
+            ahead = min(total, int((now - t0 + self.lookahead_s) * self.fs))
+            while sent < ahead:
+                n = min(self.frame_samples, total - sent)
+                self._send(bp.STREAM, bp.stream_payload(self.experiment, sent, r[sent:sent + n], uff[sent:sent + n]))
+                sent += n
+            if now - last_hb >= self.heartbeat_s:
+                self._send(bp.HEARTBEAT, struct.pack("<d", now))
+                last_hb = now
+            f = self._recv(stats)
+            if f is None:
+                continue
+            ftype, seq, payload = f
+            if ftype == bp.FAULT:
+                raise RuntimeError("target fault: %s" % payload[4:].decode(errors="replace"))
+            if ftype != bp.TELEMETRY:
+                continue
+            exp, first, u, y, flags = bp.parse_telemetry(payload)
+            if exp != self.experiment:
+                continue
+            if last_seq is not None and seq != last_seq + 1:
+                stats.lost_frames += max(seq - last_seq - 1, 0)
+            last_seq = seq
+            stats.frames_received += 1
+            held[first] = (u, y, flags)
+            while received in held:
+                u, y, flags = held.pop(received)
+                on_samples(received, u, y, flags)
+                received += u.size
+        status = self._wait_status("the end of the experiment")
+        stats.late_samples = int(status[2] - status0[2])
+        stats.target_dropped = int(status[1] - status0[1])
+        return stats
+
+    def close(self):
+        self.sock.close()

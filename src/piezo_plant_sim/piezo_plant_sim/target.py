@@ -1,0 +1,229 @@
+"""A real-time target emulator: the far end of the hardware bridge, on the simulated stage.
+
+It does what a digital piezo controller does: takes the discretised notch/PI coefficients and
+limits (CONFIG), buffers reference + feed-forward frames streamed ahead (STREAM), closes the
+loop at the sample rate with the same compiled kernel as the loop node, paced by the wall
+clock, and sends TELEMETRY frames back.  Malformed, wrong-CRC, duplicated, out-of-order and
+foreign-source frames are dropped and counted.  Without a frame from the client for
+``heartbeat_timeout_s`` it stops the experiment, ramps the output to ``safe_voltage_v`` at
+``safe_slew_v_per_s`` and reports a FAULT; it never resumes by itself (a new START does).
+A START resets the simulated stage to rest -- a simulation convenience, so that bridge and
+simulation runs start alike; real hardware cannot.
+"""
+import collections
+import socket
+import struct
+import time
+
+import numpy as np
+
+from piezo_core import bridge_protocol as bp
+from piezo_core.sos import SosFilter
+from piezo_core.stage import SimulatedStage
+from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
+from piezo_feedback.pi import PIController, PIParams
+
+__all__ = ["TargetEmulator", "pi_params_from_vector"]
+
+FLAG_FF_UNDERRUN = 4
+FLAG_SAFE_RAMP = 64
+
+
+def pi_params_from_vector(pp, sample_rate_hz):
+    """PIParams from the wire's 8-value PI vector (inverse of PIParams.param_vector)."""
+    modes = {0: "none", 1: "conditional", 2: "back_calculation"}
+    dt = 1.0 / sample_rate_hz
+    slew = pp[5] / dt if np.isfinite(pp[5]) else float("inf")
+    return PIParams(kp=float(pp[0]), ki=float(pp[1]), sample_rate_hz=sample_rate_hz, u_min_v=float(pp[3]),
+                    u_max_v=float(pp[4]), slew_rate_v_per_s=slew, anti_windup=modes.get(int(pp[6]), "conditional"),
+                    kb=float(pp[7]))
+
+
+class TargetEmulator:
+    """UDP target on ``host:port`` (loopback only).  Call :meth:`serve` in a thread."""
+
+    def __init__(self, stage="paper_stage", host="127.0.0.1", port=0, telemetry_samples=200,
+                 heartbeat_timeout_s=0.5, safe_voltage_v=0.0, safe_slew_v_per_s=2000.0, chunk_samples=20):
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            raise ValueError("the target emulator binds to loopback only, got host %r" % host)
+        self.stage = stage if isinstance(stage, SimulatedStage) else SimulatedStage(stage)
+        self.fs = self.stage.params.sample_rate_hz
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", int(port)))
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+        self.telemetry_samples = int(telemetry_samples)
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.safe_voltage_v = float(safe_voltage_v)
+        self.safe_slew = float(safe_slew_v_per_s)
+        self.chunk = int(chunk_samples)
+        self.client = None
+        self.loop = None
+        self.running = False
+        self.fault = 0
+        self.servo_on = True
+        self.last_rx = time.monotonic()
+        self.rx_seq = {}
+        self.tx_seq = collections.Counter()
+        self.counts = collections.Counter()
+        self.buffer = {}
+        self.u_last = self.stage.params.dac_range_v[0]
+
+    # ---- frames in ---------------------------------------------------------------------------
+    def _send(self, ftype, payload=b""):
+        if self.client is not None:
+            self.sock.sendto(bp.encode(ftype, self.tx_seq[ftype], payload), self.client)
+            self.tx_seq[ftype] += 1
+
+    def _status(self):
+        self._send(bp.STATUS, struct.pack("<QQQII", self.counts["ok"], self.counts["dropped"],
+                                          self.counts["underrun_samples"], int(self.servo_on), self.fault))
+
+    def poll(self):
+        """Handle every datagram waiting on the socket."""
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            try:
+                ftype, seq, payload = bp.decode(data)
+                if self.client is not None and addr != self.client and ftype != bp.CONFIG:
+                    raise bp.FrameError("foreign source %s" % (addr,))
+                last = self.rx_seq.get(ftype)
+                if last is not None and seq <= last and ftype != bp.CONFIG:
+                    raise bp.FrameError("duplicate or out-of-order frame %d after %d" % (seq, last))
+                self._handle(ftype, payload, addr)
+                self.rx_seq[ftype] = seq
+                self.counts["ok"] += 1
+                self.last_rx = time.monotonic()
+            except bp.FrameError as exc:
+                self.counts["dropped"] += 1
+                self.counts["dropped: " + str(exc).split(":")[0][:40]] += 1
+
+    def _handle(self, ftype, payload, addr):
+        if ftype == bp.CONFIG:
+            fs, sos, pp = bp.parse_config(payload)
+            if abs(fs - self.fs) > 1e-9:
+                raise bp.FrameError("CONFIG at %g Hz, the target runs at %g Hz" % (fs, self.fs))
+            if self.running:
+                raise bp.FrameError("CONFIG during an experiment")
+            self.client = addr
+            self.rx_seq = {}
+            self.loop = ClosedLoop(SosFilter(sos, fs), PIController(pi_params_from_vector(pp, fs)), self.stage)
+            self._status()
+        elif self.loop is None:
+            raise bp.FrameError("frame before CONFIG")
+        elif ftype == bp.START:
+            exp, total, mode = bp.parse_start(payload)
+            self.loop.reset()
+            self.experiment, self.total, self.mode = exp, total, mode
+            self.done = 0
+            self.buffer = {}
+            self.pending = []
+            self.fault = 0
+            self.running = True
+            self.t_start = None
+            self._status()
+        elif ftype == bp.STREAM:
+            exp, first, r, uff = bp.parse_stream(payload)
+            if not self.running or exp != self.experiment:
+                raise bp.FrameError("STREAM for experiment %d, running %s" % (exp, getattr(self, "experiment", None)))
+            self.buffer[first] = (r, uff)
+        elif ftype == bp.SERVO:
+            (on,) = struct.unpack("<I", payload[:4])
+            self.servo_on = bool(on)
+            self._status()
+        elif ftype == bp.HEARTBEAT:
+            pass
+
+    # ---- the real-time loop ------------------------------------------------------------------
+    def _take(self, n):
+        """Reference and u_ff for the next n samples from the stream buffer; missing ones are underruns."""
+        r = np.empty(n)
+        uff = np.empty(n)
+        flags = np.zeros(n, dtype=np.uint32)
+        i = 0
+        while i < n:
+            k = self.done + i
+            blk = None
+            for first in list(self.buffer):
+                br, bu = self.buffer[first]
+                if first <= k < first + br.size:
+                    blk = (first, br, bu)
+                    break
+            if blk is None:
+                m = n - i
+                r[i:] = getattr(self, "r_last", 0.0)
+                uff[i:] = getattr(self, "uff_last", 0.0)
+                flags[i:] = FLAG_FF_UNDERRUN
+                self.counts["underrun_samples"] += m
+                break
+            first, br, bu = blk
+            m = min(n - i, first + br.size - k)
+            r[i:i + m] = br[k - first:k - first + m]
+            uff[i:i + m] = bu[k - first:k - first + m]
+            if k - first + m >= br.size:
+                del self.buffer[first]
+            i += m
+        self.r_last, self.uff_last = r[-1], uff[-1]
+        return r, uff, flags
+
+    def _run_chunk(self, n):
+        r, uff, extra = self._take(n)
+        rec = self.loop.run(r, uff, self.mode if self.servo_on else MODE_OPEN)
+        self.u_last = float(rec.u_v[-1])
+        self.pending.append((rec.u_v, rec.position_um, rec.flags | extra))
+        self.done += n
+        buffered = sum(p[0].size for p in self.pending)
+        if buffered >= self.telemetry_samples or self.done >= self.total:
+            u, y, f = (np.concatenate([p[i] for p in self.pending]) for i in range(3))
+            first = self.done - u.size
+            m = self.telemetry_samples
+            cut = u.size if self.done >= self.total else (u.size // m) * m    # whole frames, the rest waits
+            for a in range(0, cut, m):
+                b = min(a + m, cut)
+                self._send(bp.TELEMETRY, bp.telemetry_payload(self.experiment, first + a, u[a:b], y[a:b], f[a:b]))
+            self.pending = [(u[cut:], y[cut:], f[cut:])] if cut < u.size else []
+        if self.done >= self.total:
+            self.running = False
+            self._status()
+
+    def _safe_ramp(self):
+        """Heartbeat lost: stop, ramp the output to the safe voltage at a bounded slew, report."""
+        self.running = False
+        self.fault = bp.FAULT_HEARTBEAT_LOST
+        step = self.safe_slew / self.fs
+        u = self.u_last
+        n = int(np.ceil(abs(u - self.safe_voltage_v) / step))
+        hold = self.stage.params.delay_samples + 2          # until the delayed command reaches the amplifier
+        ramp = np.clip(u + np.sign(self.safe_voltage_v - u) * step * np.arange(1, n + hold + 1),
+                       min(u, self.safe_voltage_v), max(u, self.safe_voltage_v))
+        self.loop.run(np.zeros(ramp.size), ramp, MODE_OPEN)
+        self.u_last = float(ramp[-1])
+        self.counts["safe_ramps"] += 1
+        self._send(bp.FAULT, struct.pack("<I", self.fault) + b"heartbeat lost: output ramped to the safe voltage")
+
+    def serve(self, stop, idle_sleep_s=0.0005):
+        """Run until ``stop.is_set()``."""
+        while not stop.is_set():
+            self.poll()
+            now = time.monotonic()
+            if self.running:
+                if self.t_start is None:
+                    self.t_start = now
+                if now - self.last_rx > self.heartbeat_timeout_s:
+                    self._safe_ramp()
+                    continue
+                due = min(int((now - self.t_start) * self.fs), self.total) - self.done
+                while due > 0:
+                    n = min(self.chunk, due)
+                    self._run_chunk(n)
+                    due -= n
+                next_t = self.t_start + (self.done + self.chunk) / self.fs
+                time.sleep(max(0.0, min(next_t - time.monotonic(), 0.002)))
+            else:
+                time.sleep(idle_sleep_s)
+
+    def close(self):
+        self.sock.close()
