@@ -14,7 +14,8 @@ def launch_files():
 
 def test_there_are_launch_files():
     names = {os.path.basename(p) for p in launch_files()}
-    assert {"sim_composite.launch.py", "multi_process.launch.py", "identification.launch.py"} <= names
+    assert {"sim_composite.launch.py", "multi_process.launch.py", "identification.launch.py",
+            "bridge.launch.py"} <= names
 
 
 @pytest.mark.parametrize("path", launch_files(), ids=os.path.basename)
