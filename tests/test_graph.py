@@ -170,3 +170,34 @@ def test_recorder_writes_one_complete_bag_per_experiment(ros, tmp_path):
     assert n == res.n_samples == 20000 and seqs == list(range(20))
     e = np.concatenate(errs)[10000:]
     assert float(np.sqrt(np.mean(e ** 2))) == pytest.approx(res.metrics.e_rms_um, abs=1e-12)
+
+
+def test_four_processes_in_lockstep_give_the_kernels_samples(ros, tmp_path):
+    """Reference, feed-forward, feedback and plant nodes as four processes, one exchange per sample."""
+    from piezo_bringup.launcher import Launcher
+    from piezo_msgs.msg import ExperimentSpec
+    from piezo_ros.common import SPEC_QOS
+    from piezo_ros.conversions import spec_msg
+    ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 0.1, "ramp_s": 0.03,
+           "fade_s": 0.02}
+    tel = Telemetry(ros)
+    la = Launcher(log_dir=str(tmp_path))
+    pub = ros.create_publisher(ExperimentSpec, "/piezo/experiment", SPEC_QOS)
+    try:
+        for n in ("reference_node", "feedforward_node", "feedback_node", "plant_node"):
+            la.start(n)
+        la.wait_ready(60)
+        assert wait_for(lambda: ros.count_subscribers("/piezo/experiment") >= 4, 20)
+        pub.publish(spec_msg({"experiment_id": "lockstep", "controller": "composite", "reference_json": json.dumps(ref),
+                              "total_samples": 2000, "sample_period_s": 5e-5, "block_size": 500}))
+        assert wait_for(lambda: any(b[6] for b in tel.of("lockstep")), 120), "lockstep run did not finish"
+        blocks = tel.of("lockstep")
+    finally:
+        ros.destroy_publisher(pub)
+        tel.close()
+        la.stop()
+    pos = np.concatenate([b[3] for b in blocks])
+    u = np.concatenate([b[5] for b in blocks])
+    rec = bare_kernel(ref)
+    assert pos.size == 2000
+    assert np.array_equal(pos, rec.position_um) and np.array_equal(u, rec.u_v)

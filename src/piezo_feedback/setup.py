@@ -24,5 +24,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "loop_node = piezo_feedback.loop_node:main",
+        "feedback_node = piezo_feedback.feedback_node:main",
     ]},
 )

@@ -24,5 +24,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "target_emulator = piezo_plant_sim.target_emulator:main",
+        "plant_node = piezo_plant_sim.plant_node:main",
     ]},
 )

@@ -42,3 +42,12 @@ target_emulator:
     safe_voltage_v: 0.0
     safe_slew_v_per_s: 2000.0
     telemetry_samples: 200
+feedback_node:
+  ros__parameters:
+    model_file: ""
+    block_size: 1000
+    v0_v: 0.0
+plant_node:
+  ros__parameters:
+    stage_profile: paper_stage
+    stage_seed: -1

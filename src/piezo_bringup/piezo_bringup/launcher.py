@@ -24,6 +24,8 @@ NODES = {
     "recorder_node": ("piezo_bringup", "recorder_node"),
     "ident_node": ("piezo_ident", "ident_node"),
     "target_emulator": ("piezo_plant_sim", "target_emulator"),
+    "feedback_node": ("piezo_feedback", "feedback_node"),
+    "plant_node": ("piezo_plant_sim", "plant_node"),
 }
 TELEMETRY_LISTENERS = ("monitor_node", "recorder_node")
 GRAPHS = {

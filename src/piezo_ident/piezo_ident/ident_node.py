@@ -56,16 +56,12 @@ class IdentNode(Node):
             "target_phase_margin_deg": (45.0, "phase margin of the auto-tuned PI, deg", (5.0, 85.0), None),
         })
         self.cb = ReentrantCallbackGroup()
-        self.caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "ident_node_client")
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=self.cb)
         self.latest_version = 0
         self.busy = threading.Lock()
         ActionServer(self, Identify, ACTION_IDENTIFY, execute_callback=self._execute, callback_group=self.cb,
                      goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT)
-
-    def close(self):
-        self.caller.close()
 
     def _on_model(self, msg):
         try:
@@ -97,8 +93,14 @@ class IdentNode(Node):
                 def progress(stage, fraction, best):
                     goal_handle.publish_feedback(Identify.Feedback(stage=stage, progress=float(fraction),
                                                                    best_fitness=float(best)))
-                model, report = identify(GraphRunner(self.caller), s, progress, self.latest_version + 1,
-                                         "identification by %s" % self.get_fully_qualified_name())
+                # a private client node for the loop's action, only while identifying (a second
+                # executor alive at SIGINT made rclpy's teardown crash now and then)
+                caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "ident_node_client")
+                try:
+                    model, report = identify(GraphRunner(caller), s, progress, self.latest_version + 1,
+                                             "identification by %s" % self.get_fully_qualified_name())
+                finally:
+                    caller.close()
                 path = goal.model_path or self.params["model_path"]
                 save_model(model, path)
                 save_report(report, os.path.splitext(path)[0] + "_records.npz")

@@ -7,7 +7,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MODEL", "TOPIC_EXPERIMENT",
-           "TOPIC_METRICS", "ACTION_EXPERIMENT", "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
+           "TOPIC_METRICS", "TOPIC_LOCKSTEP_MEASUREMENT", "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT", "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "ParameterSet"]
 
 TOPIC_REFERENCE = "/piezo/reference"
@@ -16,6 +16,8 @@ TOPIC_TELEMETRY = "/piezo/telemetry"
 TOPIC_MODEL = "/piezo/model"
 TOPIC_EXPERIMENT = "/piezo/experiment"
 TOPIC_METRICS = "/piezo/metrics"
+TOPIC_LOCKSTEP_MEASUREMENT = "/piezo/lockstep/measurement"   # plant -> feedback, one sample each
+TOPIC_LOCKSTEP_COMMAND = "/piezo/lockstep/command"           # feedback -> plant, one sample each
 ACTION_EXPERIMENT = "/piezo/run_experiment"
 ACTION_IDENTIFY = "/piezo/identify"
 SERVICE_SERVO = "/piezo/set_servo"

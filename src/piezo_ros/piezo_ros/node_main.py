@@ -2,20 +2,24 @@
 import sys
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
 __all__ = ["run_nodes"]
 
 
 def run_nodes(factories, args=None, threads=4):
-    """Create the nodes from ``factories`` (callables) in one executor and spin until shutdown."""
+    """Create the nodes from ``factories`` (callables) in one executor and spin until shutdown.
+
+    ``threads=1`` spins a SingleThreadedExecutor: the lowest latency per callback, for nodes
+    whose callbacks never block (the lockstep feedback and plant nodes).
+    """
     rclpy.init(args=args)
     nodes = []
     code = 0
     try:
         for f in factories:
             nodes.append(f())
-        ex = MultiThreadedExecutor(num_threads=threads)
+        ex = SingleThreadedExecutor() if threads == 1 else MultiThreadedExecutor(num_threads=threads)
         for n in nodes:
             ex.add_node(n)
         try:

@@ -1,0 +1,114 @@
+"""Feedback node: notch + PI as a node of its own, in lockstep with a plant node over topics.
+
+For inspecting, re-tuning or replacing the feedback stage, not for speed (one DDS exchange per
+sample).  Takes reference and u_ff from ``/piezo/feedforward``, the measurement y_k from
+``/piezo/lockstep/measurement``; computes u_k = limits(u_ff,k + PI(N_f(r_k - y_k))) with the
+same compiled primitives as the loop kernel (so the samples equal the kernel's), sends it on
+``/piezo/lockstep/command``, and publishes TelemetryBlocks of ``block_size`` samples.
+The controller comes from the model (``model_file``) and the experiment's controller name;
+parameter changes apply from the next experiment.
+"""
+import numpy as np
+from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, TelemetryBlock
+from rclpy.node import Node
+
+from piezo_core.model_file import default_model_dict, load_model
+from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_LOCKSTEP_COMMAND,
+                              TOPIC_LOCKSTEP_MEASUREMENT, TOPIC_TELEMETRY, ParameterSet, as_numpy, to_array_d)
+from piezo_ros.conversions import telemetry_msg
+
+from .controllers import controller_config
+from .kernel import LoopRecord
+from .notch import NotchFilter
+from .pi import PI_DUMAX, PI_UMAX, PI_UMIN, PI_UPREV, PIController, limit_command, pi_reset_bumpless
+
+__all__ = ["FeedbackNode", "main"]
+
+
+class FeedbackNode(Node):
+    def __init__(self, **kw):
+        super().__init__("feedback_node", **kw)
+        self.params = ParameterSet(self, {
+            "model_file": ("", "model YAML ('' = the paper's stated model)", None, None),
+            "block_size": (1000, "samples per telemetry block", (1, 100000), None),
+            "v0_v": (0.0, "amplifier voltage of the stage at rest, V (bumpless start)", (-1000.0, 1000.0), None),
+        })
+        path = self.params["model_file"]
+        self.model = load_model(path) if path else default_model_dict()
+        self.pub_cmd = self.create_publisher(TelemetryBlock, TOPIC_LOCKSTEP_COMMAND, BLOCK_QOS)
+        self.pub_tel = self.create_publisher(TelemetryBlock, TOPIC_TELEMETRY, BLOCK_QOS)
+        self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
+        self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS)
+        self.create_subscription(TelemetryBlock, TOPIC_LOCKSTEP_MEASUREMENT, self._on_measurement, BLOCK_QOS)
+        self.experiment = None
+
+    def _on_spec(self, msg):
+        if msg.experiment_id == self.experiment:
+            return
+        cfg = controller_config(self.model, msg.controller)
+        self.experiment, self.total = msg.experiment_id, int(msg.total_samples)
+        self.period = msg.sample_period_s
+        self.closed = cfg.feedback
+        self.notch = NotchFilter(cfg.notches, cfg.pi.sample_rate_hz)
+        self.pi = PIController(cfg.pi)
+        v0 = self.params["v0_v"]
+        pi_reset_bumpless(self.pi.pp, self.pi.ps, v0, 0.0, 0.0)
+        self.r = np.full(self.total, np.nan)
+        self.uff = np.full(self.total, np.nan)
+        self.waiting = {}
+        self.acc = []
+        self.seq = 0
+
+    def _on_ff(self, msg):
+        if msg.experiment_id != self.experiment:
+            return
+        a = int(msg.first_sample)
+        r = as_numpy(msg.reference_um)
+        self.r[a:a + r.size] = r
+        self.uff[a:a + r.size] = as_numpy(msg.u_ff_v)
+        self._advance()
+
+    def _on_measurement(self, msg):
+        if msg.experiment_id != self.experiment:
+            return
+        self.waiting[int(msg.first_sample)] = float(as_numpy(msg.position_um)[0])
+        self._advance()
+
+    def _advance(self):
+        for k in sorted(self.waiting):
+            if np.isnan(self.uff[k]):
+                return            # its feed-forward has not arrived yet
+            y = self.waiting.pop(k)
+            if self.closed:
+                u = self.pi.step(self.notch.step(self.r[k] - y), self.uff[k])
+                f = self.pi.last_flags
+            else:                 # open loop: the kernel's limits on u_ff alone
+                pp, ps = self.pi.pp, self.pi.ps
+                u, f = limit_command(pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX], ps[PI_UPREV], self.uff[k])
+                ps[PI_UPREV] = u
+                f |= 16
+            cmd = TelemetryBlock(experiment_id=self.experiment, seq=k, first_sample=k, total_samples=self.total,
+                                 sample_period_s=self.period)
+            cmd.u_v = to_array_d([u])
+            self.pub_cmd.publish(cmd)
+            self.acc.append((k, y, u, f))
+            if len(self.acc) >= self.params["block_size"] or k + 1 >= self.total:
+                self._flush(k + 1 >= self.total)
+
+    def _flush(self, last):
+        ks, ys, us, fs = (np.array(x) for x in zip(*self.acc))
+        a = int(ks[0])
+        rec = LoopRecord(a, self.r[a:a + ks.size], self.uff[a:a + ks.size], us, ys, None, fs.astype(np.uint32))
+        self.pub_tel.publish(telemetry_msg(rec, self.experiment, self.seq, self.total, self.period, last,
+                                           stamp=self.get_clock().now().to_msg()))
+        self.seq += 1
+        self.acc = []
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([FeedbackNode], args, threads=1)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,74 @@
+"""Plant node: the simulated stage as a node of its own, stepped in lockstep over topics.
+
+For inspecting or replacing a stage, not for speed (one DDS exchange per sample).  When an
+experiment is announced (``/piezo/experiment``) the stage is reset to rest and publishes the
+measurement y_0 on ``/piezo/lockstep/measurement``; each command u_k arriving on
+``/piezo/lockstep/command`` is applied for one sample and answered with y_{k+1}.
+Messages are one-sample TelemetryBlocks (``first_sample`` = k).
+"""
+from piezo_msgs.msg import ExperimentSpec, TelemetryBlock
+from rclpy.node import Node
+
+from piezo_core.stage import SimulatedStage, load_stage_profile
+from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_LOCKSTEP_COMMAND,
+                              TOPIC_LOCKSTEP_MEASUREMENT, ParameterSet, as_numpy, to_array_d)
+
+__all__ = ["PlantNode", "main"]
+
+
+class PlantNode(Node):
+    def __init__(self, **kw):
+        super().__init__("plant_node", **kw)
+        self.params = ParameterSet(self, {
+            "stage_profile": ("paper_stage", "simulated stage profile name or YAML path", None, None),
+            "stage_seed": (-1, "sensor-noise seed (-1 = the profile's)", (-1, 2 ** 31 - 1), None),
+        })
+        seed = self.params["stage_seed"]
+        self.stage = SimulatedStage(load_stage_profile(self.params["stage_profile"],
+                                                       **({"seed": seed} if seed >= 0 else {})))
+        self.pub = self.create_publisher(TelemetryBlock, TOPIC_LOCKSTEP_MEASUREMENT, BLOCK_QOS)
+        self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
+        self.create_subscription(TelemetryBlock, TOPIC_LOCKSTEP_COMMAND, self._on_command, BLOCK_QOS)
+        self.experiment = None
+        self.total = 0
+        self.first_pending = False
+        self.create_timer(0.005, self._start_when_matched)
+
+    def _publish(self, y):
+        m = TelemetryBlock(experiment_id=self.experiment, seq=self.stage.sample_index,
+                           first_sample=self.stage.sample_index, total_samples=self.total,
+                           sample_period_s=self.stage.params.dt_s)
+        m.position_um = to_array_d([y])
+        self.pub.publish(m)
+
+    def _on_spec(self, msg):
+        if msg.experiment_id == self.experiment:
+            return
+        self.experiment, self.total = msg.experiment_id, int(msg.total_samples)
+        self.stage.reset()
+        self.first_pending = True
+        self._start_when_matched()
+
+    def _start_when_matched(self):
+        # y_0 starts the lockstep: sent before the feedback node is matched, it would be lost
+        if self.first_pending and self.pub.get_subscription_count() > 0:
+            self.first_pending = False
+            self._publish(self.stage.measure())
+
+    def _on_command(self, msg):
+        if msg.experiment_id != self.experiment or int(msg.first_sample) != self.stage.sample_index:
+            self.get_logger().error("command for %s sample %d ignored (at %s sample %d)"
+                                    % (msg.experiment_id, msg.first_sample, self.experiment, self.stage.sample_index))
+            return
+        y = self.stage.step(float(as_numpy(msg.u_v)[0]))
+        if self.stage.sample_index < self.total:
+            self._publish(y)
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([PlantNode], args, threads=1)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
