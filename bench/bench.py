@@ -231,6 +231,84 @@ def bench_pso(swarm, iters, repeat):
     ]
 
 
+# ---- the graph ------------------------------------------------------------------------------
+def _graph_experiment(graph, overrides, goal_ref, exp_id, log_dir, bag_dir=None):
+    """Run one experiment on a launched graph; returns (result, wall seconds, telemetry of the bag or None)."""
+    from piezo_bringup.bags import read_telemetry
+    from piezo_bringup.launcher import Launcher
+    from piezo_msgs.action import RunExperiment
+    from piezo_ros.client import ActionCaller
+    la = Launcher(log_dir=log_dir)
+    la.start_graph(graph, overrides)
+    caller = None
+    try:
+        la.wait_ready(60)
+        caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_bench")
+        bag = os.path.join(bag_dir, exp_id) if bag_dir else ""
+        goal = RunExperiment.Goal(experiment_id=exp_id, controller="composite", reference_json=json.dumps(goal_ref),
+                                  settle_s=0.5, bag_path=bag)
+        t = time.perf_counter()
+        res = caller.call(goal, 600)
+        wall = time.perf_counter() - t
+        tel = None
+        if bag:
+            end = time.monotonic() + 60
+            while not os.path.exists(os.path.join(bag, "metadata.yaml")) and time.monotonic() < end:
+                time.sleep(0.05)
+            tel = read_telemetry(bag)
+    finally:
+        if caller is not None:
+            caller.close()
+        la.stop(check=False)
+    return res, wall, tel
+
+
+def bench_graph(tmp):
+    """Multi-process graph in simulation (reference, feed-forward, loop, monitor, recorder processes,
+    full telemetry recorded) as x real time; the bridge run against the emulator process."""
+    import tempfile
+    rows = []
+    sim_s = 20.0
+    ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": sim_s,
+           "ramp_s": 0.2, "fade_s": 0.1}
+    res, wall, tel = _graph_experiment("multi", {"ident_node": {"model_path": os.path.join(tmp, "m.yaml")}}, ref,
+                                       "bench-graph", os.path.join(tmp, "graph"), os.path.join(tmp, "bags"))
+    n = int(sim_s * FS)
+    lost = n - (tel["position_um"].size if tel is not None else 0)
+    rows.append(row("graph_multiprocess_x_realtime", sim_s / wall, "x real time (sim, 5 processes, recorded)",
+                    "real time (1.0)", 1.0, n, higher_is_better=True))
+    rows.append(row("graph_lost_samples", float(lost + (0 if res.success else n)), "samples missing in the bag",
+                    None, None, n))
+    bsec = 10.5
+    bref = dict(ref, duration_s=bsec)
+    res_b, wall_b, _ = _graph_experiment("bridge", {"target_emulator": {"port": 47990},
+                                                    "loop_node": {"bridge_port": 47990}},
+                                         bref, "bench-bridge", os.path.join(tmp, "bridge"))
+    nb = int(bsec * FS)
+    rows.append(row("bridge_lost_frames", float(res_b.lost_blocks if res_b.success else -1), "telemetry frames lost",
+                    None, None, nb))
+    import re
+    late = re.search(r"(\d+) late samples", res_b.message)
+    rows.append(row("bridge_late_samples", float(late.group(1)) if late else -1.0, "samples the target lacked in time",
+                    None, None, nb))
+    rows.append(row("bridge_realtime_pacing", bsec / wall_b, "x real time (must be ~1: the target is paced)",
+                    "real time (1.0)", 1.0, nb, higher_is_better=True))
+    return rows
+
+
+def bench_campaign(tmp):
+    """`make run` as a user runs it, everything included, against the 2-minute goal."""
+    import subprocess
+    t = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "piezo_bringup.campaign", "--out", os.path.join(tmp, "campaign")],
+                       capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if p.returncode != 0:
+        print(p.stdout[-2000:], p.stderr[-2000:])
+    return [row("campaign_wall_time", wall if p.returncode == 0 else None, "s (the whole make run job)",
+                "goal: 2 minutes", 120.0, None)]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=20000, help="samples per kernel run (default 1 s at 20 kHz)")
@@ -238,6 +316,8 @@ def main(argv=None):
     ap.add_argument("--swarm", type=int, default=40)
     ap.add_argument("--iterations", type=int, default=80)
     ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench"))
+    ap.add_argument("--skip-graph", action="store_true", help="skip the ROS graph and bridge rows")
+    ap.add_argument("--skip-campaign", action="store_true", help="skip the campaign row")
     a = ap.parse_args(argv)
     n = a.samples
     rows = []
@@ -266,6 +346,14 @@ def main(argv=None):
     ]
     print("bench: PSO identification", flush=True)
     rows += bench_pso(a.swarm, a.iterations, 3)
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        if not a.skip_graph:
+            print("bench: multi-process graph (20 s simulated, recorded) and bridge (10.5 s real time)", flush=True)
+            rows += bench_graph(tmp)
+        if not a.skip_campaign:
+            print("bench: campaign (make run)", flush=True)
+            rows += bench_campaign(tmp)
     os.makedirs(a.out, exist_ok=True)
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     doc = json.dumps(rows, indent=1)
@@ -276,7 +364,8 @@ def main(argv=None):
     for r_ in rows:
         ratio = "" if r_["ratio"] is None else "ratio %8.1f" % r_["ratio"]
         base = "" if r_["baseline_value"] is None else "(baseline %.4g)" % r_["baseline_value"]
-        print("%-*s %12.5g %-22s %-24s %s" % (w, r_["name"], r_["value"], r_["unit"][:22], base, ratio))
+        val = "%12.5g" % r_["value"] if r_["value"] is not None else "%12s" % "failed"
+        print("%-*s %s %-22s %-24s %s" % (w, r_["name"], val, r_["unit"][:22], base, ratio))
     print("bench: wrote %s" % os.path.join(a.out, "latest.json"))
 
 

@@ -91,7 +91,7 @@ class FeedForwardNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([FeedForwardNode], args)
+    return run_nodes([FeedForwardNode], args, threads=1)   # callbacks never block: the fastest executor
 
 
 if __name__ == "__main__":
