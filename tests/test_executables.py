@@ -16,7 +16,7 @@ pytestmark = pytest.mark.ros
 PARAM = {  # one real parameter per executable, set on the command line
     "loop_node": "block_size:=500", "reference_node": "blocks_per_tick:=20", "feedforward_node": "model_file:=''",
     "monitor_node": "diagnostics_period_s:=0.5", "recorder_node": "close_after_s:=1.0",
-    "ident_node": "loop_delay_samples:=2", "target_emulator": "port:=47950",
+    "ident_node": "loop_delay_samples:=2", "target_emulator": "port:=47950", "piezo_replay": None,
     "feedback_node": "block_size:=200", "plant_node": "stage_seed:=3", "launch_graph": None,
 }
 
@@ -42,6 +42,10 @@ def test_executable_starts_and_exits_cleanly_on_sigint(ros, tmp_path, pkg, exe):
     from piezo_bringup.launcher import default_params_file, executable_path
     path = executable_path(pkg, exe)
     assert path.endswith(os.path.join("lib", pkg, exe))
+    if exe == "piezo_replay":      # a CLI, not a node
+        p = subprocess.run([path, "--help"], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0 and "analyse" in p.stdout
+        return
     if exe == "launch_graph":
         cmd = [path, "--graph", "sim", "--log-dir", str(tmp_path)]
         node_name = "loop_node"
@@ -50,6 +54,12 @@ def test_executable_starts_and_exits_cleanly_on_sigint(ros, tmp_path, pkg, exe):
         node_name = exe
     p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
+        if exe == "launch_graph":     # SIGINT only once the whole graph is up, as a user would
+            line = ""
+            end = time.monotonic() + 90
+            while "graph up" not in line and p.poll() is None and time.monotonic() < end:
+                line = p.stdout.readline()
+            assert "graph up" in line, line
         assert wait_for(lambda: node_name in ros.get_node_names() or p.poll() is not None, 60)
         assert p.poll() is None, p.stdout.read()
         if PARAM.get(exe):

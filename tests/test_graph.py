@@ -115,10 +115,12 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
     from piezo_bringup.launcher import Launcher
     tel = Telemetry(ros)
     model_path = str(tmp_path / "identified.yaml")
+    bag_dir = tmp_path / "ident_bags"
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
-        la.start("loop_node")
-        la.start("ident_node", {"model_path": model_path})
+        la.start("loop_node", {"min_telemetry_subscribers": 2})        # the recorder and this test
+        la.start("recorder_node")
+        la.start("ident_node", {"model_path": model_path, "bag_dir": str(bag_dir)})
         la.wait_ready(60)
         fb = []
         cli = ActionCaller(Identify, "/piezo/identify", "piezo_test")
@@ -137,9 +139,19 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         spec = [s for s in tel.specs if s.experiment_id == "after-ident"]
         assert spec[0].model_version == model["model_version"]
         assert r.metrics.e_rms_um < 0.05
+        bags = sorted(bag_dir.iterdir(), key=lambda p: int(p.name.rsplit("-", 1)[1]))
+        assert len(bags) == 6 and wait_for(lambda: all((b / "metadata.yaml").exists() for b in bags), 30)
     finally:
         tel.close()
         la.stop()
+    # re-identify from the bags alone: the first 1 Hz record and the last white-noise record
+    from piezo_bringup.replay import reidentify
+    again = reidentify(str(bags[0]), str(bags[-1]))
+    for k in ("alpha", "beta", "gamma", "d"):
+        assert again["bouc_wen"][k] == pytest.approx(load_model(model_path)["bouc_wen"][k], rel=0.15)
+    assert again["bouc_wen"]["fitness"] <= 0.02
+    assert again["linear"]["f_n_hz"] == pytest.approx(95.76, rel=0.01)
+    assert again["linear"]["zeta"] == pytest.approx(0.0296, rel=0.15)
 
 
 def test_recorder_writes_one_complete_bag_per_experiment(ros, tmp_path):

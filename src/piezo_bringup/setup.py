@@ -26,5 +26,6 @@ setup(
         "monitor_node = piezo_bringup.monitor_node:main",
         "recorder_node = piezo_bringup.recorder_node:main",
         "launch_graph = piezo_bringup.launcher:main",
+        "piezo_replay = piezo_bringup.replay:main",
     ]},
 )

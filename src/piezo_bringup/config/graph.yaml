@@ -33,6 +33,7 @@ ident_node:
     model_path: identified_model.yaml
     loop_delay_samples: 2
     target_phase_margin_deg: 45.0
+    bag_dir: ""                    # record the identification experiments (replay: reidentify)
 target_emulator:
   ros__parameters:
     stage_profile: paper_stage

@@ -29,14 +29,19 @@ __all__ = ["IdentNode", "GraphRunner", "main"]
 class GraphRunner(ExperimentRunner):
     """Runs open-loop voltage waveforms as experiments of the loop node."""
 
-    def __init__(self, caller, timeout_s=600.0):
-        self.caller, self.timeout = caller, timeout_s
+    def __init__(self, caller, timeout_s=600.0, bag_dir=""):
+        self.caller, self.timeout, self.bag_dir = caller, timeout_s, bag_dir
         self.count = 0
+        self.bags = []
 
     def run_voltage(self, v):
         self.count += 1
-        goal = RunExperiment.Goal(experiment_id="ident-%d-%d" % (os.getpid(), self.count), controller="open_loop",
-                                  reference_json='{"kind": "samples"}', samples=to_array_d(v), settle_s=0.0)
+        exp_id = "ident-%d-%d" % (os.getpid(), self.count)
+        bag = os.path.join(self.bag_dir, exp_id) if self.bag_dir else ""
+        goal = RunExperiment.Goal(experiment_id=exp_id, controller="open_loop", reference_json='{"kind": "samples"}',
+                                  samples=to_array_d(v), settle_s=0.0, bag_path=bag)
+        if bag:
+            self.bags.append(bag)
         res = self.caller.call(goal, self.timeout)
         if not res.success:
             raise RuntimeError("identification experiment failed: %s" % res.message)
@@ -54,6 +59,7 @@ class IdentNode(Node):
                            lambda v: None if v else "must not be empty"),
             "loop_delay_samples": (2, "loop delay of the hardware (DAC + amplifier + ADC), samples", (0, 32), None),
             "target_phase_margin_deg": (45.0, "phase margin of the auto-tuned PI, deg", (5.0, 85.0), None),
+            "bag_dir": ("", "record every identification experiment into a bag here ('' = do not)", None, None),
         })
         self.cb = ReentrantCallbackGroup()
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
@@ -97,7 +103,8 @@ class IdentNode(Node):
                 # executor alive at SIGINT made rclpy's teardown crash now and then)
                 caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "ident_node_client")
                 try:
-                    model, report = identify(GraphRunner(caller), s, progress, self.latest_version + 1,
+                    model, report = identify(GraphRunner(caller, bag_dir=self.params["bag_dir"]), s, progress,
+                                             self.latest_version + 1,
                                              "identification by %s" % self.get_fully_qualified_name())
                 finally:
                     caller.close()

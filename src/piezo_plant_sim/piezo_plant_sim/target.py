@@ -211,6 +211,11 @@ class TargetEmulator:
             now = time.monotonic()
             if self.running:
                 if self.t_start is None:
+                    if 0 not in self.buffer:      # the sample clock starts with the first streamed samples
+                        time.sleep(idle_sleep_s)
+                        if now - self.last_rx > self.heartbeat_timeout_s:
+                            self._safe_ramp()
+                        continue
                     self.t_start = now
                 if now - self.last_rx > self.heartbeat_timeout_s:
                     self._safe_ramp()
