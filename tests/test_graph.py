@@ -29,7 +29,7 @@ class Telemetry:
         from piezo_ros.common import as_numpy
         with self.lock:
             self.blocks.append((m.experiment_id, m.seq, m.first_sample, as_numpy(m.position_um).copy(),
-                                as_numpy(m.error_um).copy(), as_numpy(m.u_v).copy(), m.last))
+                                as_numpy(m.error).copy(), as_numpy(m.u_v).copy(), m.last))
 
     def of(self, exp_id):
         with self.lock:
@@ -178,7 +178,7 @@ def test_recorder_writes_one_complete_bag_per_experiment(ros, tmp_path):
             m = reader.deserialize(raw, conn.msgtype)
             n += len(m.position_um)
             seqs.append(m.seq)
-            errs.append(np.asarray(m.error_um))
+            errs.append(np.asarray(m.error))
     assert n == res.n_samples == 20000 and seqs == list(range(20))
     e = np.concatenate(errs)[10000:]
     assert float(np.sqrt(np.mean(e ** 2))) == pytest.approx(res.metrics.e_rms_um, abs=1e-12)

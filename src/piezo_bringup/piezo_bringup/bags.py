@@ -73,15 +73,16 @@ def read_telemetry(path):
     import numpy as np
     from pathlib import Path
     from rosbags.highlevel import AnyReader
-    fields = ("reference_um", "u_ff_v", "u_fb_v", "u_v", "position_um", "error_um", "flags")
+    fields = {"reference_um": "reference_um", "u_ff_v": "u_ff_v", "u_fb_v": "u_fb_v", "u_v": "u_v",
+              "position_um": "position_um", "error_um": "error", "flags": "flags"}     # key -> message field
     parts = {f: [] for f in fields}
     seqs, firsts, total, last, exp_id = [], [], 0, False, ""
     with AnyReader([Path(path)]) as reader:
         conns = [c for c in reader.connections if c.topic == "/piezo/telemetry"]
         for conn, _, raw in reader.messages(conns):
             m = reader.deserialize(raw, conn.msgtype)
-            for f in fields:
-                parts[f].append(np.asarray(getattr(m, f)))
+            for f, field in fields.items():
+                parts[f].append(np.asarray(getattr(m, field)))
             seqs.append(int(m.seq))
             firsts.append(int(m.first_sample))
             total, last, exp_id = int(m.total_samples), bool(m.last), m.experiment_id

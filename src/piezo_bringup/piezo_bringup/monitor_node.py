@@ -5,7 +5,7 @@ blocks arrive with consecutive ``seq`` and contiguous ``first_sample`` -- a miss
 an alarm at once (log ERROR + diagnostics ERROR) -- accumulates ``error_um`` after the settle
 window, and on the last block publishes TrackingMetrics (e_pv, e_rms, max |e|) on
 ``/piezo/metrics``.  ``/diagnostics`` (1 Hz): telemetry completeness, saturation, slew
-limiting, feed-forward underruns, sensor faults.
+limiting, feed-forward underruns, loop overruns (real-time mode), sensor faults.
 """
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -34,7 +34,8 @@ class ExperimentTally:
         self.received = 0
         self.lost_blocks = 0
         self.errors = []
-        self.flag_counts = {F.FLAG_SATURATED: 0, F.FLAG_SLEW_LIMITED: 0, F.FLAG_FF_UNDERRUN: 0, F.FLAG_SENSOR_FAULT: 0}
+        self.flag_counts = {F.FLAG_SATURATED: 0, F.FLAG_SLEW_LIMITED: 0, F.FLAG_FF_UNDERRUN: 0, F.FLAG_SENSOR_FAULT: 0,
+                            F.FLAG_OVERRUN: 0}
         self.done = False
 
     def add(self, seq, first, error, flags, last):
@@ -94,7 +95,7 @@ class MonitorNode(Node):
                                                                   spec.get("settle_samples", 0))
             while len(self.tallies) > 256:
                 self.tallies.pop(next(iter(self.tallies)))
-        gap = t.add(int(msg.seq), int(msg.first_sample), as_numpy(msg.error_um), as_numpy(msg.flags, np.uint32),
+        gap = t.add(int(msg.seq), int(msg.first_sample), as_numpy(msg.error), as_numpy(msg.flags, np.uint32),
                     msg.last)
         if gap:
             self.alarm = "experiment %s: telemetry block missing: %s" % (msg.experiment_id, gap)
@@ -134,9 +135,11 @@ class MonitorNode(Node):
                          KeyValue(key="saturated_samples", value=str(t.flag_counts[F.FLAG_SATURATED])),
                          KeyValue(key="slew_limited_samples", value=str(t.flag_counts[F.FLAG_SLEW_LIMITED])),
                          KeyValue(key="ff_underrun_samples", value=str(t.flag_counts[F.FLAG_FF_UNDERRUN])),
-                         KeyValue(key="sensor_fault_samples", value=str(t.flag_counts[F.FLAG_SENSOR_FAULT]))]
-            if st.level == DiagnosticStatus.OK and (t.flag_counts[F.FLAG_SATURATED] or t.flag_counts[F.FLAG_FF_UNDERRUN]):
-                st.level, st.message = DiagnosticStatus.WARN, st.message + " (saturation or underruns)"
+                         KeyValue(key="sensor_fault_samples", value=str(t.flag_counts[F.FLAG_SENSOR_FAULT])),
+                         KeyValue(key="loop_overrun_samples", value=str(t.flag_counts[F.FLAG_OVERRUN]))]
+            if st.level == DiagnosticStatus.OK and (t.flag_counts[F.FLAG_SATURATED] or t.flag_counts[F.FLAG_FF_UNDERRUN]
+                                                    or t.flag_counts[F.FLAG_OVERRUN]):
+                st.level, st.message = DiagnosticStatus.WARN, st.message + " (saturation, underruns or overruns)"
         arr.status = [st]
         self.pub_diag.publish(arr)
 

@@ -236,6 +236,8 @@ class LoopNode(Node):
             else:
                 r, uff = local.block(first, n)
             rec = loop.run(r, uff, mode)
+            if realtime and time.monotonic() - (t0 + (first + n) / fs) > bs / fs:
+                extra |= TelemetryBlock.FLAG_OVERRUN        # more than one block behind the wall clock
             self.pub_tel.publish(telemetry_msg(rec, exp_id, seq, total, 1.0 / fs, first + n >= total, extra,
                                                self.get_clock().now().to_msg()))
             error[first:first + n] = rec.error_um

@@ -7,6 +7,7 @@ uint32 FLAG_SENSOR_FAULT = 8     # measured position NaN, stuck or out of range
 uint32 FLAG_SERVO_OFF = 16       # feedback disabled (open loop or servo off)
 uint32 FLAG_SOFT_LIMIT = 32      # position soft limit reached
 uint32 FLAG_SAFE_RAMP = 64       # output ramping to the safe voltage after a fault
+uint32 FLAG_OVERRUN = 128        # real-time mode: this block finished later than one block behind its time
 
 std_msgs/Header header
 string experiment_id
@@ -19,6 +20,6 @@ float64[] u_ff_v              # feed-forward, V
 float64[] u_fb_v              # feedback (notch + PI), V
 float64[] u_v                 # command written to the amplifier after limits, V
 float64[] position_um         # measured position x (strain gauge, after ADC), um
-float64[] error_um            # x - x_d, um (the paper's error(k))
+float64[] error               # x - x_d, um (the paper's error(k))
 uint32[] flags                # per-sample FLAG_* bits
 bool last

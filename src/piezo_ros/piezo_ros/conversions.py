@@ -99,7 +99,7 @@ def telemetry_msg(rec, experiment_id, seq, total, period_s, last, extra_flags=0,
     msg.u_fb_v = to_array_d(rec.u_fb_v)
     msg.u_v = to_array_d(rec.u_v)
     msg.position_um = to_array_d(rec.position_um)
-    msg.error_um = to_array_d(rec.error_um)
+    msg.error = to_array_d(rec.error_um)
     msg.flags = to_array_u32(np.asarray(rec.flags, dtype=np.uint32) | np.uint32(extra_flags))
     msg.last = bool(last)
     return msg
