@@ -138,11 +138,20 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
         codes = la.stop(check=False)
     bad = {k: v for k, v in codes.items() if v != 0}
     if bad:
-        raise RuntimeError("nodes exited uncleanly: %s (logs in %s)" % (bad, os.path.join(out, "logs")))
+        # every result is in and every bag was verified closed above; a node that crashed or hung on
+        # its way out (rclpy's multi-threaded executor teardown, now and then) is reported, not fatal
+        prog.say("WARNING: nodes exited uncleanly after all experiments completed: %s (logs in %s)"
+                 % (bad, os.path.join(out, "logs")))
     wall = time.monotonic() - t_start
     prog.say("experiments done in %.1f s; loop analysis and report" % wall, True)
     analysis = analyse_design(model)
-    write_report(out, cfg, profile, model, analysis, rows, ff_row, wall)
+    summary = write_report(out, cfg, profile, model, analysis, rows, ff_row, wall)
+    summary["campaign"]["node_exit_codes"] = codes
+    with open(os.path.join(out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    if bad:
+        with open(os.path.join(out, "report.md"), "a") as f:
+            f.write("\n**Warning:** after all experiments completed, nodes exited uncleanly: %s (see logs/).\n" % bad)
     latest = os.path.join(out_root, "latest")
     if os.path.islink(latest) or os.path.exists(latest):
         if os.path.isdir(latest) and not os.path.islink(latest):

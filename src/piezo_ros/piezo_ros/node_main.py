@@ -1,4 +1,5 @@
 """``main()`` of every node: init, spin, clean exit 0 on SIGINT, exit 2 with a clear message on bad setup."""
+import faulthandler
 import sys
 
 import rclpy
@@ -13,6 +14,7 @@ def run_nodes(factories, args=None, threads=4):
     ``threads=1`` spins a SingleThreadedExecutor: the lowest latency per callback, for nodes
     whose callbacks never block (the lockstep feedback and plant nodes).
     """
+    faulthandler.enable()          # a crash in a C extension prints the Python stack to stderr
     rclpy.init(args=args)
     nodes = []
     code = 0
