@@ -12,6 +12,7 @@ import numpy as np
 from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, TelemetryBlock
 from rclpy.node import Node
 
+from piezo_core.flags import SERVO_OFF
 from piezo_core.model_file import default_model_dict, load_model
 from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_LOCKSTEP_COMMAND,
                               TOPIC_LOCKSTEP_MEASUREMENT, TOPIC_TELEMETRY, ParameterSet, as_numpy, to_array_d)
@@ -86,7 +87,7 @@ class FeedbackNode(Node):
                 pp, ps = self.pi.pp, self.pi.ps
                 u, f = limit_command(pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX], ps[PI_UPREV], self.uff[k])
                 ps[PI_UPREV] = u
-                f |= 16
+                f |= SERVO_OFF
             cmd = TelemetryBlock(experiment_id=self.experiment, seq=k, first_sample=k, total_samples=self.total,
                                  sample_period_s=self.period)
             cmd.u_v = to_array_d([u])

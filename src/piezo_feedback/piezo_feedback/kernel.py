@@ -14,6 +14,7 @@ Nothing allocates per sample (numba-compiled).  The combined executor node and t
 target emulator both run :func:`run_loop`.
 """
 import numpy as np
+from piezo_core import flags
 from piezo_core.jit import kernel
 from piezo_core.sos import SosFilter, sos_step
 from piezo_core.stage import (SimulatedStage, block_noise, stage_measure, stage_position, stage_state_load,
@@ -28,7 +29,7 @@ __all__ = ["run_loop", "ClosedLoop", "LoopRecord", "MODE_CLOSED", "MODE_OPEN", "
 
 MODE_CLOSED = 0
 MODE_OPEN = 1
-FLAG_SERVO_OFF = 16     # piezo_msgs/TelemetryBlock.FLAG_SERVO_OFF
+FLAG_SERVO_OFF = flags.SERVO_OFF
 
 
 @kernel

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass, asdict
 
 import numpy as np
+from piezo_core import flags
 from piezo_core.jit import hot, kernel
 from piezo_core.validation import (PiezoValueError, require_finite, require_finite_array, require_nonnegative,
                                    require_positive)
@@ -28,8 +29,8 @@ __all__ = ["PIParams", "PIController", "limit_command", "pi_integral_next", "pi_
            "FLAG_SATURATED", "FLAG_SLEW_LIMITED"]
 
 ANTI_WINDUP_MODES = {"none": 0, "conditional": 1, "back_calculation": 2}
-FLAG_SATURATED = 1      # same bit values as piezo_msgs/TelemetryBlock
-FLAG_SLEW_LIMITED = 2
+FLAG_SATURATED = flags.SATURATED
+FLAG_SLEW_LIMITED = flags.SLEW_LIMITED
 
 # parameter vector layout
 PI_KP, PI_KI, PI_DT, PI_UMIN, PI_UMAX, PI_DUMAX, PI_AW, PI_KB = range(8)

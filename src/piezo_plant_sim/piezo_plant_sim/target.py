@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from piezo_core import bridge_protocol as bp
+from piezo_core.flags import FF_UNDERRUN
 from piezo_core.sos import SosFilter
 from piezo_core.stage import SimulatedStage
 from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
@@ -25,8 +26,6 @@ from piezo_feedback.pi import PIController, PIParams
 
 __all__ = ["TargetEmulator", "pi_params_from_vector"]
 
-FLAG_FF_UNDERRUN = 4
-FLAG_SAFE_RAMP = 64
 
 
 def pi_params_from_vector(pp, sample_rate_hz):
@@ -156,7 +155,7 @@ class TargetEmulator:
                 m = n - i
                 r[i:] = getattr(self, "r_last", 0.0)
                 uff[i:] = getattr(self, "uff_last", 0.0)
-                flags[i:] = FLAG_FF_UNDERRUN
+                flags[i:] = FF_UNDERRUN
                 self.counts["underrun_samples"] += m
                 break
             first, br, bu = blk
