@@ -232,8 +232,10 @@ def bench_pso(swarm, iters, repeat):
 
 
 # ---- the graph ------------------------------------------------------------------------------
-def _graph_experiment(graph, overrides, goal_ref, exp_id, log_dir, bag_dir=None):
-    """Run one experiment on a launched graph; returns (result, wall seconds, telemetry of the bag or None)."""
+def _graph_experiments(graph, overrides, refs, exp_id, log_dir, bag_dir=None):
+    """Run experiments one after another on one launched graph.
+
+    Returns a list of (result, wall seconds, telemetry read back from the bag or None)."""
     from piezo_bringup.bags import read_telemetry
     from piezo_bringup.launcher import Launcher
     from piezo_msgs.action import RunExperiment
@@ -241,49 +243,63 @@ def _graph_experiment(graph, overrides, goal_ref, exp_id, log_dir, bag_dir=None)
     la = Launcher(log_dir=log_dir)
     la.start_graph(graph, overrides)
     caller = None
+    out = []
     try:
         la.wait_ready(60)
         caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_bench")
-        bag = os.path.join(bag_dir, exp_id) if bag_dir else ""
-        goal = RunExperiment.Goal(experiment_id=exp_id, controller="composite", reference_json=json.dumps(goal_ref),
-                                  settle_s=0.5, bag_path=bag)
-        t = time.perf_counter()
-        res = caller.call(goal, 600)
-        wall = time.perf_counter() - t
-        tel = None
-        if bag:
-            end = time.monotonic() + 60
-            while not os.path.exists(os.path.join(bag, "metadata.yaml")) and time.monotonic() < end:
-                time.sleep(0.05)
-            tel = read_telemetry(bag)
+        for i, (ref, settle_s) in enumerate(refs):
+            eid = "%s-%d" % (exp_id, i)
+            bag = os.path.join(bag_dir, eid) if bag_dir else ""
+            goal = RunExperiment.Goal(experiment_id=eid, controller="composite", reference_json=json.dumps(ref),
+                                      settle_s=settle_s, bag_path=bag)
+            t = time.perf_counter()
+            res = caller.call(goal, 600)
+            wall = time.perf_counter() - t
+            tel = None
+            if bag:
+                end = time.monotonic() + 60
+                while not os.path.exists(os.path.join(bag, "metadata.yaml")) and time.monotonic() < end:
+                    time.sleep(0.05)
+                tel = read_telemetry(bag)
+            out.append((res, wall, tel))
     finally:
         if caller is not None:
             caller.close()
         la.stop(check=False)
-    return res, wall, tel
+    return out
 
 
-def bench_graph(tmp):
+def bench_graph(tmp, repeat=3):
     """Multi-process graph in simulation (reference, feed-forward, loop, monitor, recorder processes,
-    full telemetry recorded) as x real time; the bridge run against the emulator process."""
-    import tempfile
+    full telemetry recorded) as x real time; the bridge run against the emulator process.
+
+    The first experiment after start-up also waits for DDS to finish matching endpoints (about
+    2 s here); it is reported on its own row, and the speed row is the median of ``repeat``
+    experiments that follow it."""
     rows = []
     sim_s = 20.0
     ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": sim_s,
            "ramp_s": 0.2, "fade_s": 0.1}
-    res, wall, tel = _graph_experiment("multi", {"ident_node": {"model_path": os.path.join(tmp, "m.yaml")}}, ref,
-                                       "bench-graph", os.path.join(tmp, "graph"), os.path.join(tmp, "bags"))
+    runs = _graph_experiments("multi", {"ident_node": {"model_path": os.path.join(tmp, "m.yaml")}},
+                              [(ref, 0.5)] * (1 + repeat), "bench-graph", os.path.join(tmp, "graph"),
+                              os.path.join(tmp, "bags"))
     n = int(sim_s * FS)
-    lost = n - (tel["position_um"].size if tel is not None else 0)
-    rows.append(row("graph_multiprocess_x_realtime", sim_s / wall, "x real time (sim, 5 processes, recorded)",
+    lost = sum(n - (tel["position_um"].size if tel is not None else 0) + (0 if res.success else n)
+               for res, _, tel in runs)
+    walls = [w for _, w, _ in runs[1:]]
+    rows.append(row("graph_multiprocess_x_realtime", sim_s / float(np.median(walls)),
+                    "x real time (sim, 5 processes, recorded; median of %d)" % len(walls),
                     "real time (1.0)", 1.0, n, higher_is_better=True))
-    rows.append(row("graph_lost_samples", float(lost + (0 if res.success else n)), "samples missing in the bag",
-                    None, None, n))
+    rows.append(row("graph_first_experiment_x_realtime", sim_s / runs[0][1],
+                    "x real time (the first experiment after start-up)", "real time (1.0)", 1.0, n,
+                    higher_is_better=True))
+    rows.append(row("graph_lost_samples", float(lost), "samples missing in the bags (%d experiments)" % len(runs),
+                    None, None, n * len(runs)))
     bsec = 10.5
     bref = dict(ref, duration_s=bsec)
-    res_b, wall_b, _ = _graph_experiment("bridge", {"target_emulator": {"port": 47990},
-                                                    "loop_node": {"bridge_port": 47990}},
-                                         bref, "bench-bridge", os.path.join(tmp, "bridge"))
+    res_b, wall_b, _ = _graph_experiments("bridge", {"target_emulator": {"port": 47990},
+                                                     "loop_node": {"bridge_port": 47990}},
+                                          [(bref, 0.5)], "bench-bridge", os.path.join(tmp, "bridge"))[0]
     nb = int(bsec * FS)
     rows.append(row("bridge_lost_frames", float(res_b.lost_blocks if res_b.success else -1), "telemetry frames lost",
                     None, None, nb))

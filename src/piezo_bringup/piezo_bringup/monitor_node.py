@@ -146,7 +146,7 @@ class MonitorNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([MonitorNode], args, threads=1)   # callbacks never block: the fastest executor
+    return run_nodes([MonitorNode], args)
 
 
 if __name__ == "__main__":

@@ -131,7 +131,7 @@ class RecorderNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([RecorderNode], args, threads=1)   # callbacks never block: the fastest executor
+    return run_nodes([RecorderNode], args)
 
 
 if __name__ == "__main__":

@@ -137,8 +137,11 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
             known = node.get_subscriptions_info_by_topic(TOPIC_TELEMETRY)
             names = {i.node_name for i in known}
             want = max(subscribers, len(known))
-            if set(wait_for_nodes) <= names and pub.get_subscription_count() >= want:
-                break
+            spec_names = {i.node_name for i in node.get_subscriptions_info_by_topic(TOPIC_EXPERIMENT)}
+            if (set(wait_for_nodes) <= names and pub.get_subscription_count() >= want
+                    and set(wait_for_nodes) <= spec_names
+                    and pubs[TOPIC_EXPERIMENT].get_subscription_count() >= len(spec_names)):
+                break      # the announcement must reach the same nodes, or they use the wrong settle window
             if time.monotonic() > end:
                 raise TimeoutError("telemetry subscribers not ready: %d of %d matched, waiting for %s"
                                    % (pub.get_subscription_count(), want, sorted(set(wait_for_nodes) - names)))

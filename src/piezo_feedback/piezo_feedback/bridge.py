@@ -78,8 +78,16 @@ class BridgeClient:
         self._send(bp.CONFIG, bp.config_payload(sample_rate_hz, sos, pi_vector))
         self._wait_status("CONFIG")
 
-    def run(self, r, uff, mode, on_samples):
-        """Run one experiment; ``on_samples(first, u, y, flags)`` gets telemetry in order.  Returns BridgeRun."""
+    def servo(self, on):
+        """SERVO on/off; off makes the target ramp its output to the safe voltage."""
+        self._send(bp.SERVO, struct.pack("<I", 1 if on else 0))
+
+    def run(self, r, uff, mode, on_samples, should_stop=None):
+        """Run one experiment; ``on_samples(first, u, y, flags)`` gets telemetry in order.  Returns BridgeRun.
+
+        ``should_stop()`` true aborts the run: the target is told servo off (it ramps to its
+        safe output) and a RuntimeError says at which sample.
+        """
         self.experiment += 1
         total = r.size
         stats = BridgeRun()
@@ -93,6 +101,9 @@ class BridgeClient:
         held = {}
         deadline = t0 + total / self.fs + 10.0
         while received < total:
+            if should_stop is not None and should_stop():
+                self.servo(False)
+                raise RuntimeError("bridge run stopped at sample %d of %d: target told servo off" % (received, total))
             now = time.monotonic()
             if now > deadline:
                 raise TimeoutError("bridge: %d of %d samples received" % (received, total))

@@ -108,7 +108,7 @@ class FeedbackNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([FeedbackNode], args, threads=1)
+    return run_nodes([FeedbackNode], args)
 
 
 if __name__ == "__main__":

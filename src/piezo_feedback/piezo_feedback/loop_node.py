@@ -34,11 +34,12 @@ from rosgraph_msgs.msg import Clock
 from piezo_core.metrics import compute_metrics
 from piezo_core.model_file import default_model_dict, load_model
 from piezo_core.stage import SimulatedStage, load_stage_profile
-from piezo_feedforward.experiment import ExperimentFeedForward, signal_from_spec
+from piezo_feedforward.experiment import ExperimentFeedForward, signal_from_spec, warm_up
 from piezo_ros.common import (ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SERVICE_RESET, SERVICE_SERVO, SPEC_QOS,
                               TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_TELEMETRY, ParameterSet,
                               as_numpy, to_array_d)
 from piezo_ros.conversions import model_to_msg, msg_to_model, spec_msg, telemetry_msg
+from piezo_ros.node_main import StopRequested, Worker
 
 from .controllers import controller_config
 from .kernel import MODE_CLOSED, MODE_OPEN, ClosedLoop
@@ -91,6 +92,7 @@ class LoopNode(Node):
         self.pending_model = None
         self.servo_on = True
         self.busy = threading.Lock()
+        self.worker = Worker(self, "experiment")     # experiments block; the executor keeps serving
         self._counter = itertools.count(1)
         self._ff = {}
         self._ff_cv = threading.Condition()
@@ -106,11 +108,19 @@ class LoopNode(Node):
         self.action = ActionServer(self, RunExperiment, ACTION_EXPERIMENT, execute_callback=self._execute,
                                    goal_callback=self._on_goal, cancel_callback=lambda g: CancelResponse.ACCEPT,
                                    callback_group=MutuallyExclusiveCallbackGroup())
+        self._warm_up()
         if self.params["publish_model"]:
             self.pub_model.publish(model_to_msg(self.model, self.get_clock().now().to_msg()))
         self.get_logger().info("loop ready: stage %s, model v%d, feed-forward %s%s"
                                % (self.stage_params.name, self.model["model_version"],
                                   self.params["feedforward_source"], ", real time" if self.params["realtime"] else ""))
+
+    def _warm_up(self):
+        """Load the compiled kernels now, not in the first experiment (which then runs at full speed)."""
+        r, uff = warm_up(self.model)
+        cfg = controller_config(self.model, "composite")
+        for mode in (MODE_CLOSED, MODE_OPEN):
+            ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(self.stage_params)).run(r, uff, mode)
 
     # ---- inputs ------------------------------------------------------------------------------
     def _on_model(self, msg):
@@ -175,19 +185,23 @@ class LoopNode(Node):
                         raise ValueError("feed-forward block at %d has %d samples, expected %d"
                                          % (first, blk[0].size, n))
                     return blk[0], blk[1], 0
+                self.worker.check()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     if realtime:
                         return None, np.zeros(n), FLAG_FF_UNDERRUN
                     raise TimeoutError("no feed-forward block for samples %d.. within %.3g s"
                                        % (first, self.params["feedforward_timeout_s"]))
-                self._ff_cv.wait(left)
+                self._ff_cv.wait(min(left, 0.1))
 
-    def _execute(self, goal_handle):
+    async def _execute(self, goal_handle):
+        return await self.worker.run(self._execute_blocking, goal_handle)
+
+    def _execute_blocking(self, goal_handle):
         with self.busy:
             try:
                 return self._run(goal_handle)
-            except (ValueError, TimeoutError, RuntimeError) as exc:
+            except (ValueError, TimeoutError, RuntimeError) as exc:     # StopRequested included
                 self.get_logger().error("experiment aborted: %s" % exc)
                 goal_handle.abort()
                 return RunExperiment.Result(success=False, message=str(exc))
@@ -212,6 +226,7 @@ class LoopNode(Node):
         need = self.params["min_telemetry_subscribers"]
         end = time.monotonic() + self.params["subscriber_timeout_s"]
         while self.pub_tel.get_subscription_count() < need:
+            self.worker.check()
             if time.monotonic() > end:
                 raise TimeoutError("only %d of %d telemetry subscribers matched after %.3g s"
                                    % (self.pub_tel.get_subscription_count(), need, self.params["subscriber_timeout_s"]))
@@ -226,6 +241,8 @@ class LoopNode(Node):
             if goal_handle.is_cancel_requested:
                 goal_handle.canceled()
                 return RunExperiment.Result(success=False, message="canceled at sample %d" % first)
+            if self.worker.stopping.is_set():
+                raise StopRequested("loop node shutting down: experiment stopped at sample %d" % first)
             n = min(bs, total - first)
             extra = 0
             if topic:
@@ -303,7 +320,7 @@ class LoopNode(Node):
             if sum(x.size for x in acc["u"]) >= bs:
                 flush(first + u.size >= total)
 
-        stats = self.bridge.run(r, uff, mode, on_samples)
+        stats = self.bridge.run(r, uff, mode, on_samples, should_stop=self.worker.stopping.is_set)
         flush(True)
         met = compute_metrics(error, settle_samples=spec["settle_samples"])
         goal_handle.succeed()

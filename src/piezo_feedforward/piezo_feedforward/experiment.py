@@ -16,7 +16,7 @@ from piezo_core.validation import PiezoValueError
 
 from .feedforward import FeedForward
 
-__all__ = ["signal_from_spec", "reference_blocks", "ExperimentFeedForward"]
+__all__ = ["signal_from_spec", "reference_blocks", "ExperimentFeedForward", "warm_up"]
 
 
 def signal_from_spec(spec):
@@ -67,3 +67,15 @@ class ExperimentFeedForward:
         if self.ff is None:
             return r, np.zeros(n)
         return self.ff.compute(self.signal, first, n)
+
+
+def warm_up(model, controller="composite"):
+    """Run a few samples of feed-forward once, so the compiled kernels are loaded before the
+    first experiment (a node calls this at start: its first experiment then runs at full speed)."""
+    fs = float(model["sample_rate_hz"])
+    spec = {"experiment_id": "warm-up", "controller": controller, "samples": np.zeros(0),
+            "reference_json": json.dumps({"kind": "sine", "frequency_hz": 10.0, "amplitude": 1.0, "offset": 5.0,
+                                          "duration_s": 64 / fs}),
+            "sample_period_s": 1.0 / fs, "block_size": 64}
+    exp = ExperimentFeedForward(spec, model)
+    return exp.block(0, exp.signal.n_samples)

@@ -16,7 +16,7 @@ from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, SPEC_QOS, TOPIC_EXPERIMENT
                               TOPIC_REFERENCE, ParameterSet, as_numpy, to_array_d)
 from piezo_ros.conversions import msg_to_model, spec_from_msg
 
-from .experiment import ExperimentFeedForward
+from .experiment import ExperimentFeedForward, warm_up
 
 __all__ = ["FeedForwardNode", "main"]
 
@@ -30,6 +30,7 @@ class FeedForwardNode(Node):
         })
         path = self.params["model_file"]
         self.model = load_model(path) if path else default_model_dict()
+        warm_up(self.model)        # compiled kernels loaded before the first experiment
         self.pub = self.create_publisher(FeedForwardBlock, TOPIC_FEEDFORWARD, BLOCK_QOS)
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
@@ -91,7 +92,7 @@ class FeedForwardNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([FeedForwardNode], args, threads=1)   # callbacks never block: the fastest executor
+    return run_nodes([FeedForwardNode], args)
 
 
 if __name__ == "__main__":

@@ -77,7 +77,7 @@ class ReferenceNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([ReferenceNode], args, threads=1)   # callbacks never block: the fastest executor
+    return run_nodes([ReferenceNode], args)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from piezo_core.model_file import save_model
 from piezo_ros.client import ActionCaller
 from piezo_ros.common import ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, ParameterSet, as_numpy, to_array_d
 from piezo_ros.conversions import model_to_msg, msg_to_model
+from piezo_ros.node_main import Worker
 
 from .identify import ExperimentRunner, IdentificationSettings, identify, save_report
 
@@ -66,6 +67,7 @@ class IdentNode(Node):
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=self.cb)
         self.latest_version = 0
         self.busy = threading.Lock()
+        self.worker = Worker(self, "identification")
         ActionServer(self, Identify, ACTION_IDENTIFY, execute_callback=self._execute, callback_group=self.cb,
                      goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT)
 
@@ -90,13 +92,17 @@ class IdentNode(Node):
                 kw[field] = int(val)
         return IdentificationSettings(**kw)
 
-    def _execute(self, goal_handle):
+    async def _execute(self, goal_handle):
+        return await self.worker.run(self._execute_blocking, goal_handle)
+
+    def _execute_blocking(self, goal_handle):
         with self.busy:
             goal = goal_handle.request
             try:
                 s = self.settings(goal)
 
                 def progress(stage, fraction, best):
+                    self.worker.check()           # shutting down: stop between steps
                     goal_handle.publish_feedback(Identify.Feedback(stage=stage, progress=float(fraction),
                                                                    best_fitness=float(best)))
                 # a private client node for the loop's action, only while identifying (a second

@@ -67,7 +67,7 @@ class PlantNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([PlantNode], args, threads=1)
+    return run_nodes([PlantNode], args)
 
 
 if __name__ == "__main__":

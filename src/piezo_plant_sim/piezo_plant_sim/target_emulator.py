@@ -63,7 +63,7 @@ class TargetEmulatorNode(Node):
 
 def main(args=None):
     from piezo_ros.node_main import run_nodes
-    return run_nodes([TargetEmulatorNode], args, threads=1)   # callbacks never block: the fastest executor
+    return run_nodes([TargetEmulatorNode], args)
 
 
 if __name__ == "__main__":

@@ -1,43 +1,141 @@
-"""``main()`` of every node: init, spin, clean exit 0 on SIGINT, exit 2 with a clear message on bad setup."""
+"""``main()`` of every node: init, spin, clean exit 0 on SIGINT/SIGTERM, exit 2 with a clear message on bad setup.
+
+One loop per process: every node spins in a SingleThreadedExecutor in the main thread.  Work
+that blocks for long (an experiment, an identification) runs in a :class:`Worker` thread of the
+node's own, awaited by an ``async`` action callback, so the executor keeps serving services,
+subscriptions and cancel requests meanwhile.
+
+Shutdown is ordered, never asynchronous: the signal handler only sets an event; the main loop
+then asks every node to stop (``request_stop``: running work aborts with its reason and leaves
+the plant in its safe state), keeps spinning until that work has finished and its results are
+sent, and only then destroys the nodes and the context.  (rclpy's own SIGINT handling raises
+KeyboardInterrupt wherever the main thread happens to be -- inside message conversion, say --
+and shuts the context down under callbacks still running in other threads: the occasional
+SIGSEGV and hang seen with the MultiThreadedExecutor.)
+"""
 import faulthandler
+import signal
 import sys
+import threading
+import time
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
-__all__ = ["run_nodes"]
+__all__ = ["run_nodes", "Worker", "StopRequested"]
 
 
-def run_nodes(factories, args=None, threads=4):
-    """Create the nodes from ``factories`` (callables) in one executor and spin until shutdown.
+class StopRequested(RuntimeError):
+    """Raised inside a worker's function when the node is shutting down."""
 
-    ``threads=1`` spins a SingleThreadedExecutor: the lowest latency per callback, for nodes
-    whose callbacks never block (the lockstep feedback and plant nodes).
+
+class Worker:
+    """Blocking work in a thread of its own, awaited from an ``async`` rclpy callback.
+
+    ``await worker.run(fn, *args)`` inside an async execute callback runs ``fn`` in a new thread
+    and resumes the callback with its result (or exception) once it returns; the node's
+    executor goes on spinning in between.  ``fn`` should poll :meth:`check` (or :attr:`stopping`)
+    and give up cleanly when the node shuts down.
+    """
+
+    def __init__(self, node, name="work"):
+        self.node = node
+        self.name = name
+        self.stopping = threading.Event()
+        self._threads = set()
+        self._lock = threading.Lock()
+
+    def check(self):
+        """Raise :class:`StopRequested` if the node is shutting down."""
+        if self.stopping.is_set():
+            raise StopRequested("%s is shutting down" % self.node.get_name())
+
+    async def run(self, fn, *args):
+        fut = Future()
+
+        def body():
+            try:
+                fut.set_result(fn(*args))
+            except BaseException as exc:          # handed to the awaiting callback
+                fut.set_exception(exc)
+            finally:
+                with self._lock:
+                    self._threads.discard(threading.current_thread())
+                ex = self.node.executor
+                if ex is not None:
+                    ex.wake()                    # resume the awaiting callback now
+
+        t = threading.Thread(target=body, name="%s-%s" % (self.node.get_name(), self.name), daemon=True)
+        with self._lock:
+            self._threads.add(t)
+        t.start()
+        return await fut
+
+    def busy(self):
+        with self._lock:
+            return bool(self._threads)
+
+    def request_stop(self):
+        self.stopping.set()
+
+
+def _workers(node):
+    return [w for w in vars(node).values() if isinstance(w, Worker)]
+
+
+def run_nodes(factories, args=None, stop_timeout_s=10.0):
+    """Create the nodes from ``factories`` (callables) in one executor and spin until SIGINT/SIGTERM.
+
+    Returns the process exit code: 0 after a clean stop, 2 on bad parameters (``ValueError``,
+    message on stderr), 1 if a callback raised.
     """
     faulthandler.enable()          # a crash in a C extension prints the Python stack to stderr
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     nodes = []
     code = 0
+    ex = None
     try:
         for f in factories:
             nodes.append(f())
-        ex = SingleThreadedExecutor() if threads == 1 else MultiThreadedExecutor(num_threads=threads)
+        ex = SingleThreadedExecutor()
         for n in nodes:
             ex.add_node(n)
-        try:
-            ex.spin()
-        finally:
-            ex.shutdown()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.is_set() and rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+        # ordered stop: running work aborts and answers while the executor still spins
+        for n in nodes:
+            for w in _workers(n):
+                w.request_stop()
+            hook = getattr(n, "request_stop", None)
+            if hook:
+                hook()
+        end = time.monotonic() + stop_timeout_s
+        while any(w.busy() for n in nodes for w in _workers(n)) and time.monotonic() < end and rclpy.ok():
+            ex.spin_once(timeout_sec=0.05)
+        for _ in range(5):         # let the last results and statuses go out
+            ex.spin_once(timeout_sec=0.01)
+    except ExternalShutdownException:
         pass
     except ValueError as exc:          # bad parameters / model / profile: say why, exit non-zero
         print("error: %s" % exc, file=sys.stderr)
         code = 2
+    except Exception:
+        import traceback
+        traceback.print_exc()
+        code = 1
     finally:
+        if ex is not None:
+            ex.shutdown()
         for n in nodes:
             close = getattr(n, "close", None)
             if close:
                 close()
             n.destroy_node()
         rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
     return code
