@@ -7,6 +7,8 @@ import time
 import pytest
 
 os.environ.setdefault("ROS_LOCALHOST_ONLY", "1")
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", os.path.join(os.path.dirname(__file__), "..", "src",
+                                                                     "piezo_bringup", "config", "fastdds_profile.xml"))
 if "ROS_DOMAIN_ID" not in os.environ:
     for _id in range(100, 200):
         _f = open("/tmp/piezo-ros-domain-%d.lock" % _id, "w")

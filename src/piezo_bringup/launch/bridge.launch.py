@@ -21,6 +21,7 @@ def generate_launch_description():
              condition=IfCondition(LaunchConfiguration("emulator"))),
         Node(package="piezo_feedback", executable="loop_node", name="loop_node",
              parameters=[params, {"plant": "bridge"}]),
-        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
+             parameters=[params, {"watch_nodes": "target_emulator,loop_node,recorder_node"}]),
         Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),
     ])

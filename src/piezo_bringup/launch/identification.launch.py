@@ -14,5 +14,6 @@ def generate_launch_description():
     return LaunchDescription([
         Node(package="piezo_feedback", executable="loop_node", name="loop_node", parameters=[params]),
         Node(package="piezo_ident", executable="ident_node", name="ident_node", parameters=[params]),
-        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
+             parameters=[params, {"watch_nodes": "loop_node,ident_node"}]),
     ])

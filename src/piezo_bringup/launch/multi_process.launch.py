@@ -16,6 +16,7 @@ def generate_launch_description():
              parameters=[params, {"feedforward_source": "topic"}]),
         Node(package="piezo_feedforward", executable="reference_node", name="reference_node", parameters=[params]),
         Node(package="piezo_feedforward", executable="feedforward_node", name="feedforward_node", parameters=[params]),
-        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
+             parameters=[params, {"watch_nodes": "loop_node,reference_node,feedforward_node,recorder_node"}]),
         Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),
     ])

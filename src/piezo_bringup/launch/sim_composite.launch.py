@@ -14,6 +14,7 @@ def generate_launch_description():
     params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
     return LaunchDescription([
         Node(package="piezo_feedback", executable="loop_node", name="loop_node", parameters=[params]),
-        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node", parameters=[params]),
+        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
+             parameters=[params, {"watch_nodes": "loop_node,recorder_node"}]),
         Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),
     ])

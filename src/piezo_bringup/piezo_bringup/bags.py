@@ -2,14 +2,23 @@
 
 The project's message types are registered from the .msg files that piezo_msgs installs, so
 every bag stores their full definitions and opens with rosbags' AnyReader alone.
+
+Crash safety: rosbags keeps an MCAP chunk (up to 1 MiB) in memory and writes the summary and
+``metadata.yaml`` only at close.  :meth:`BagWriter.flush` closes the pending chunk and hands it
+to the operating system, so a writer killed with SIGKILL loses only what arrived since its last
+flush (the recorder flushes every ``flush_period_s``).  Such a bag has no summary and no
+metadata.yaml; :func:`recover_bag` (``piezo_replay recover``) reads its complete records and
+writes a complete bag beside it.
 """
 import glob
 import os
+import struct
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-__all__ = ["piezo_typestore", "msg_dir", "BagWriter", "RECORDED_TOPICS", "read_telemetry"]
+__all__ = ["piezo_typestore", "msg_dir", "BagWriter", "RECORDED_TOPICS", "read_telemetry", "scan_mcap",
+           "recover_bag"]
 
 RECORDED_TOPICS = {
     "/piezo/reference": "piezo_msgs/msg/ReferenceBlock",
@@ -56,6 +65,19 @@ class BagWriter:
     def write(self, topic, timestamp_ns, data):
         self.writer.write(self.conns[topic], int(timestamp_ns), data)
         self.count += 1
+        self.unflushed = True
+
+    unflushed = False
+
+    def flush(self):
+        """Write the pending chunk to the file now (what a SIGKILL can then no longer take)."""
+        st = self.writer.storage if self.writer is not None else None
+        if st is None or not self.unflushed:
+            return
+        if st.chunk.bio.tell():
+            st.close_chunk()
+        st.bio.flush()
+        self.unflushed = False
 
     def close(self):
         if self.writer is not None:
@@ -93,3 +115,108 @@ def read_telemetry(path):
                complete=bool(last and seqs == list(range(len(seqs))) and contiguous and n == total and
                              (not firsts or firsts[0] == 0)), total_samples=total)
     return out
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _str(buf, o):
+    (n,) = struct.unpack_from("<I", buf, o)
+    return buf[o + 4:o + 4 + n].decode(), o + 4 + n
+
+
+def scan_mcap(path):
+    """Messages of an MCAP file, in file order, up to its first incomplete record.
+
+    Yields ``(topic, msgtype, log_time_ns, data)``; a file cut short (a writer killed before
+    its close) simply ends early.  Returns (as StopIteration value) the byte offset reached.
+    """
+    with open(path, "rb") as f:
+        buf = f.read()
+    if not buf.startswith(_MCAP_MAGIC):
+        raise ValueError("%s is not an MCAP file" % path)
+    schemas, channels = {}, {}
+
+    def records(b, o, end):
+        while o + 9 <= end:
+            op, n = b[o], struct.unpack_from("<Q", b, o + 1)[0]
+            if o + 9 + n > end:
+                return                      # truncated: the writer died while writing this record
+            yield op, o + 9, o + 9 + n
+            o += 9 + n
+
+    def handle(b, op, a, z):
+        if op == 0x03:                      # schema
+            (sid,) = struct.unpack_from("<H", b, a)
+            name, _ = _str(b, a + 2)
+            schemas[sid] = name
+        elif op == 0x04:                    # channel
+            cid, sid = struct.unpack_from("<HH", b, a)
+            topic, _ = _str(b, a + 4)
+            channels[cid] = (topic, schemas.get(sid, ""))
+        elif op == 0x05:                    # message
+            cid, _seq, log_time = struct.unpack_from("<HIQ", b, a)
+            if cid in channels:
+                return channels[cid] + (log_time, bytes(b[a + 22:z]))
+        return None
+
+    reached = len(_MCAP_MAGIC)
+    for op, a, z in records(buf, reached, len(buf)):
+        if op == 0x06:                      # chunk: its records, uncompressed or zstd
+            o = a + 24 + 4
+            comp, o = _str(buf, o)
+            (clen,) = struct.unpack_from("<Q", buf, o)
+            data = buf[o + 8:o + 8 + clen]
+            if comp == "zstd":
+                try:
+                    import zstandard
+                except ImportError:
+                    raise ValueError("%s has zstd chunks: recovering them needs the zstandard package" % path) from None
+                data = zstandard.ZstdDecompressor().decompress(data, max_output_size=struct.unpack_from("<Q", buf,
+                                                                                                     a + 16)[0])
+            elif comp:
+                raise ValueError("%s: chunk compression %r not supported" % (path, comp))
+            for op2, a2, z2 in records(data, 0, len(data)):
+                m = handle(data, op2, a2, z2)
+                if m is not None:
+                    yield m
+        else:
+            m = handle(buf, op, a, z)
+            if m is not None:
+                yield m
+        reached = z
+    return reached
+
+
+def recover_bag(path, out=None):
+    """Rewrite the complete records of a bag whose writer died (no metadata.yaml) as a complete bag.
+
+    ``out`` defaults to ``<path>-recovered``.  Returns a summary dict: messages per topic and,
+    for telemetry, the blocks and samples recovered and whether sequence numbers are gapless.
+    """
+    import numpy as np
+    files = sorted(glob.glob(os.path.join(path, "*.mcap")))
+    if not files:
+        raise FileNotFoundError("no .mcap file in %s" % path)
+    out = out or path.rstrip("/") + "-recovered"
+    ts = piezo_typestore()
+    w = BagWriter(out, ts)
+    counts = {}
+    seqs, samples, exp_ids = [], 0, set()
+    try:
+        for fn in files:
+            for topic, msgtype, t, data in scan_mcap(fn):
+                if RECORDED_TOPICS.get(topic) != msgtype:
+                    continue                # not a topic this project records
+                w.write(topic, t, data)
+                counts[topic] = counts.get(topic, 0) + 1
+                if topic == "/piezo/telemetry":
+                    m = ts.deserialize_cdr(data, msgtype)
+                    seqs.append(int(m.seq))
+                    samples += len(m.position_um)
+                    exp_ids.add(m.experiment_id)
+    finally:
+        w.close()
+    gapless = seqs == list(range(len(seqs))) if len(exp_ids) <= 1 else None
+    return {"bag": out, "messages": counts, "telemetry_blocks": len(seqs), "telemetry_samples": int(samples),
+            "last_seq": int(np.max(seqs)) if seqs else -1, "seq_gapless": gapless}

@@ -100,7 +100,7 @@ class Launcher:
         """Start the nodes of ``GRAPHS[graph]``; ``overrides`` maps node -> {param: value}.
 
         The loop node is told how many telemetry subscribers of the graph to wait for before
-        an experiment streams (monitor, recorder).
+        an experiment streams (monitor, recorder); the monitor which nodes to watch.
         """
         nodes = GRAPHS[graph]
         listeners = sum(n in nodes for n in TELEMETRY_LISTENERS)
@@ -108,6 +108,8 @@ class Launcher:
             p = dict(params)
             if name == "loop_node":
                 p["min_telemetry_subscribers"] = listeners
+            if name == "monitor_node":
+                p["watch_nodes"] = ",".join(n for n in nodes if n != "monitor_node")
             self.start(name, dict(p, **(overrides or {}).get(name, {})))
 
     def wait_ready(self, timeout_s=60.0, node=None):

@@ -6,6 +6,10 @@ an alarm at once (log ERROR + diagnostics ERROR) -- accumulates ``error_um`` aft
 window, and on the last block publishes TrackingMetrics (e_pv, e_rms, max |e|) on
 ``/piezo/metrics``.  ``/diagnostics`` (1 Hz): telemetry completeness, saturation, slew
 limiting, feed-forward underruns, loop overruns (real-time mode), sensor faults.
+
+A sensor fault (``FLAG_SENSOR_FAULT``) is an alarm at once (ERROR); the metrics then cover the
+samples before it only.  ``watch_nodes`` lists the nodes of the graph (the launcher sets it):
+one that was up and is gone is an ERROR on ``piezo/graph`` naming it, within one period.
 """
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -36,6 +40,7 @@ class ExperimentTally:
         self.errors = []
         self.flag_counts = {F.FLAG_SATURATED: 0, F.FLAG_SLEW_LIMITED: 0, F.FLAG_FF_UNDERRUN: 0, F.FLAG_SENSOR_FAULT: 0,
                             F.FLAG_OVERRUN: 0}
+        self.fault_sample = None     # first sample flagged SENSOR_FAULT
         self.done = False
 
     def add(self, seq, first, error, flags, last):
@@ -49,9 +54,13 @@ class ExperimentTally:
         self.next_seq = seq + 1
         self.next_sample = first + error.size
         self.received += error.size
+        hit = np.flatnonzero(flags & F.FLAG_SENSOR_FAULT)
+        if hit.size and self.fault_sample is None:
+            self.fault_sample = first + int(hit[0])
         lo = max(self.settle - first, 0)
-        if lo < error.size:
-            self.errors.append(error[lo:])
+        hi = error.size if self.fault_sample is None else max(min(self.fault_sample - first, error.size), 0)
+        if lo < hi:
+            self.errors.append(error[lo:hi])
         for bit in self.flag_counts:
             self.flag_counts[bit] += int(np.count_nonzero(flags & bit))
         self.done = bool(last)
@@ -73,7 +82,12 @@ class MonitorNode(Node):
         super().__init__("monitor_node", **kw)
         self.params = ParameterSet(self, {
             "diagnostics_period_s": (1.0, "period of /diagnostics, s", (0.05, 60.0), None),
+            "watch_nodes": ("", "comma-separated nodes of the graph to watch (one that was up and is gone is an "
+                                "ERROR); '' watches none", None, None),
         })
+        self.watch = [n.strip() for n in self.params["watch_nodes"].split(",") if n.strip()]
+        self.seen_nodes = set()
+        self.gone_nodes = set()
         self.pub_metrics = self.create_publisher(TrackingMetrics, TOPIC_METRICS, 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
@@ -95,8 +109,14 @@ class MonitorNode(Node):
                                                                   spec.get("settle_samples", 0))
             while len(self.tallies) > 256:
                 self.tallies.pop(next(iter(self.tallies)))
+        had_fault = t.fault_sample is not None
         gap = t.add(int(msg.seq), int(msg.first_sample), as_numpy(msg.error), as_numpy(msg.flags, np.uint32),
                     msg.last)
+        if t.fault_sample is not None and not had_fault:
+            self.alarm = ("experiment %s: sensor fault at sample %d: servo off, output ramped to the safe voltage"
+                          % (msg.experiment_id, t.fault_sample))
+            self.get_logger().error(self.alarm)
+            self._diagnostics()
         if gap:
             self.alarm = "experiment %s: telemetry block missing: %s" % (msg.experiment_id, gap)
             self.get_logger().error(self.alarm)
@@ -140,8 +160,35 @@ class MonitorNode(Node):
             if st.level == DiagnosticStatus.OK and (t.flag_counts[F.FLAG_SATURATED] or t.flag_counts[F.FLAG_FF_UNDERRUN]
                                                     or t.flag_counts[F.FLAG_OVERRUN]):
                 st.level, st.message = DiagnosticStatus.WARN, st.message + " (saturation, underruns or overruns)"
-        arr.status = [st]
+        arr.status = [st, self._graph_status()]
         self.pub_diag.publish(arr)
+
+    def _graph_status(self):
+        """piezo/graph: which watched nodes are up, which were up and are gone."""
+        g = DiagnosticStatus(name="piezo/graph", hardware_id="ros_graph")
+        if not self.watch:
+            g.level, g.message = DiagnosticStatus.OK, "no nodes watched"
+            return g
+        up = set(self.get_node_names())
+        for n in self.watch:
+            if n in up:
+                self.seen_nodes.add(n)
+                if n in self.gone_nodes:
+                    self.gone_nodes.discard(n)
+                    self.get_logger().warning("node %s is back" % n)
+            elif n in self.seen_nodes and n not in self.gone_nodes:
+                self.gone_nodes.add(n)
+                self.get_logger().error("node %s is gone" % n)
+        waiting = [n for n in self.watch if n not in self.seen_nodes]
+        if self.gone_nodes:
+            g.level, g.message = DiagnosticStatus.ERROR, "node gone: %s" % ", ".join(sorted(self.gone_nodes))
+        elif waiting:
+            g.level, g.message = DiagnosticStatus.WARN, "not up yet: %s" % ", ".join(waiting)
+        else:
+            g.level, g.message = DiagnosticStatus.OK, "all %d nodes up" % len(self.watch)
+        g.values = [KeyValue(key=n, value="gone" if n in self.gone_nodes else "up" if n in up else "not seen")
+                    for n in self.watch]
+        return g
 
 
 def main(args=None):

@@ -8,6 +8,10 @@ callbacks of different topics arrive in any order, so one that comes before its 
 spec is held until the spec arrives -- and model and diagnostics go to every open bag.  A bag
 closes once its last telemetry block and the monitor's metrics are in, or ``close_after_s``
 after that last block.
+
+Every ``flush_period_s`` the open bags hand what they hold to the operating system: killed
+with SIGKILL, the recorder loses at most that much of the latest data; ``piezo_replay recover``
+turns the bag it left into a complete one (see piezo_bringup.bags).
 """
 import time
 import importlib
@@ -41,6 +45,8 @@ class RecorderNode(Node):
             "bag_path": ("", "one bag for the whole run ('' = only per-experiment bags)", None, None),
             "close_after_s": (2.0, "close an experiment's bag this long after its last block, s", (0.0, 600.0), None),
             "max_early_messages": (20000, "messages held per experiment until its spec arrives", (0, 10 ** 7), None),
+            "flush_period_s": (0.5, "open bags are flushed this often: a crash loses at most this much, s",
+                               (0.05, 60.0), None),
         })
         self.ts = piezo_typestore()
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
@@ -54,6 +60,7 @@ class RecorderNode(Node):
             self.create_subscription(cls, topic, lambda data, t=topic: self._on_raw(t, data),
                                      QOS.get(topic, BLOCK_QOS if topic.startswith("/piezo/") else 10), raw=True)
         self.create_timer(0.2, self._maybe_close)
+        self.create_timer(self.params["flush_period_s"], self._flush)
 
     @property
     def open_bags(self):
@@ -109,6 +116,12 @@ class RecorderNode(Node):
         for topic, t, data in self.early.pop(exp_id, []):
             if exp_id in self.bags:
                 self._write(exp_id, bag, topic, t, data, self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic]))
+
+    def _flush(self):
+        for b in self.bags.values():
+            b.writer.flush()
+        if self.run_bag is not None:
+            self.run_bag.flush()
 
     def _maybe_close(self):
         now = time.monotonic()

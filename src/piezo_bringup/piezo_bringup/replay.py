@@ -12,6 +12,9 @@ CLI ``piezo_replay`` (and the functions of the same names):
 * ``play BAG``     -- publish the bag's experiment announcement and telemetry into a running graph
   with their original sample indices, as ``ros2 bag play`` would; the monitor node then
   publishes the same metrics it published live.
+* ``recover BAG``  -- a bag whose recorder was killed (no metadata.yaml, no MCAP summary): its
+  complete records rewritten as a complete bag ``BAG-recovered``; prints what was recovered
+  (telemetry blocks, samples, whether the sequence numbers are gapless).
 """
 import argparse
 import json
@@ -149,15 +152,15 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
         time.sleep(0.1)
         n = 0
         with AnyReader([Path(path)]) as reader:
-            conns = [c for c in reader.connections if c.topic in pubs]
             period = None
+            # the announcement first (latched), then the blocks: the recorder stamps messages as they
+            # arrive, and blocks that came before their announcement are stamped earlier than it
+            for conn, _, raw in reader.messages([c for c in reader.connections if c.topic == TOPIC_EXPERIMENT]):
+                period = reader.deserialize(raw, conn.msgtype).sample_period_s
+                pubs[TOPIC_EXPERIMENT].publish(bytes(raw))
+            time.sleep(0.2)
             t0 = time.monotonic()
-            for conn, _, raw in reader.messages(conns):
-                if conn.topic == TOPIC_EXPERIMENT:
-                    period = reader.deserialize(raw, conn.msgtype).sample_period_s
-                    pubs[conn.topic].publish(bytes(raw))
-                    time.sleep(0.2)           # the announcement first (latched), then the blocks
-                    continue
+            for conn, _, raw in reader.messages([c for c in reader.connections if c.topic == TOPIC_TELEMETRY]):
                 if rate > 0 and period:
                     m = reader.deserialize(raw, conn.msgtype)
                     due = t0 + m.first_sample * period / rate
@@ -196,9 +199,15 @@ def main(argv=None):
     a4.add_argument("--rate", type=float, default=0.0, help="x real time (0 = as fast as possible)")
     a4.add_argument("--subscribers", type=int, default=1, help="telemetry subscribers to wait for")
     a4.add_argument("--wait-for", nargs="*", default=["monitor_node"], help="nodes that must be listening")
+    a5 = sub.add_parser("recover", help="make a complete bag of one whose recorder died (kill -9, power loss)")
+    a5.add_argument("bag")
+    a5.add_argument("--out", default=None, help="recovered bag (default <bag>-recovered)")
     a = ap.parse_args(argv)
     try:
-        if a.cmd == "analyse":
+        if a.cmd == "recover":
+            from .bags import recover_bag
+            print(json.dumps(recover_bag(a.bag, a.out), indent=1))
+        elif a.cmd == "analyse":
             print(json.dumps(analyse(a.bag, a.plot), indent=1))
         elif a.cmd == "rerun":
             r = rerun(a.bag, a.controller, bag_path=a.record)
@@ -210,7 +219,7 @@ def main(argv=None):
         else:
             print("published %d telemetry blocks" % play(a.bag, rate=a.rate, subscribers=a.subscribers,
                                                           wait_for_nodes=tuple(a.wait_for)))
-    except (ValueError, FileNotFoundError, TimeoutError) as exc:
+    except (ValueError, OSError, TimeoutError) as exc:
         print("piezo_replay: %s" % exc, file=sys.stderr)
         return 2
     return 0

@@ -33,7 +33,7 @@ from .validation import (PiezoValueError, read_yaml, require_finite, require_fin
 __all__ = [
     "ModeParams", "StageParams", "SimulatedStage", "load_stage_profile", "stage_profile_path",
     "stage_step", "stage_measure", "fill_noise", "gauss_pair", "stage_position", "stage_run", "quantize", "amplifier", "gauss_noise",
-    "MAX_DELAY_SAMPLES", "PROFILE_DIR",
+    "MAX_DELAY_SAMPLES", "PROFILE_DIR", "SENSOR_FAULT_KINDS",
 ]
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
@@ -49,7 +49,10 @@ P_CREEP_GAIN, P_CREEP_A = 12, 13
 P_NOISE_STD, P_SEED = 14, 15
 P_ADC_MIN, P_ADC_MAX, P_ADC_LSB = 16, 17, 18
 P_NX = 19
-P_LEN = 20
+P_FAULT_KIND, P_FAULT_AT, P_FAULT_VALUE, P_FAULT_HELD = 20, 21, 22, 23   # injected sensor fault
+P_LEN = 24
+# sensor faults a simulated stage can be given (``sensor_fault`` of a profile), kind -> code
+SENSOR_FAULT_KINDS = {"nan": 1, "stuck": 2, "offrange": 3, "dropout": 4}
 # ---- state vector layout --------------------------------------------------------------
 S_K, S_H, S_VP, S_CREEP, S_HEAD = 0, 1, 2, 3, 4
 S_DELAY0 = 5
@@ -93,6 +96,13 @@ class StageParams:
     amp_slew_v_per_s: float = 5000.0
     adc_bits: int = 24
     adc_range_um: tuple = (-25.0, 25.0)
+    sensor_fault: dict = None
+
+    # ``sensor_fault`` injects a sensor failure from time ``at_s`` on, to exercise the safety chain:
+    #   nan       the reading is NaN (a converter error the driver reports as NaN)
+    #   stuck     the reading freezes at its value at ``at_s``
+    #   offrange  the signal jumps to ``value_um`` (default 1000); the ADC rails at its range end
+    #   dropout   the sensor signal is lost: the reading sits at ``value_um`` (default 0) without noise
 
     def __post_init__(self):
         f = object.__setattr__
@@ -118,6 +128,18 @@ class StageParams:
                                       % (nm, getattr(self, nm)))
             f(self, nm, (lo, hi))
         f(self, "amp_slew_v_per_s", require_positive("stage amp_slew_v_per_s [V/s]", self.amp_slew_v_per_s))
+        if self.sensor_fault is not None:
+            sf = self.sensor_fault
+            if not isinstance(sf, dict) or set(sf) - {"kind", "at_s", "value_um"} or "kind" not in sf:
+                raise PiezoValueError("stage sensor_fault must be a mapping {kind, at_s, value_um}, got %r" % (sf,))
+            if sf["kind"] not in SENSOR_FAULT_KINDS:
+                raise PiezoValueError("stage sensor_fault kind must be one of %s, got %r"
+                                      % (", ".join(SENSOR_FAULT_KINDS), sf["kind"]))
+            default_value = {"offrange": 1000.0, "dropout": 0.0}.get(sf["kind"], 0.0)
+            f(self, "sensor_fault", {"kind": sf["kind"],
+                                     "at_s": require_nonnegative("stage sensor_fault at_s [s]", sf.get("at_s", 0.0)),
+                                     "value_um": require_finite("stage sensor_fault value_um",
+                                                                sf.get("value_um", default_value))})
 
     @property
     def dt_s(self):
@@ -126,6 +148,8 @@ class StageParams:
     def to_dict(self):
         d = asdict(self)
         d["modes"] = [asdict(m) for m in self.modes]
+        if d["sensor_fault"] is None:
+            del d["sensor_fault"]
         for nm in ("dac_range_v", "amp_range_v", "adc_range_um"):
             d[nm] = list(d[nm])
         return d
@@ -205,6 +229,10 @@ class StageParams:
         p[P_ADC_MIN], p[P_ADC_MAX] = self.adc_range_um
         p[P_ADC_LSB] = _lsb(self.adc_range_um, self.adc_bits)
         p[P_NX] = 2 * len(self.modes)
+        if self.sensor_fault is not None:
+            p[P_FAULT_KIND] = SENSOR_FAULT_KINDS[self.sensor_fault["kind"]]
+            p[P_FAULT_AT] = round(self.sensor_fault["at_s"] * self.sample_rate_hz)
+            p[P_FAULT_VALUE] = self.sensor_fault["value_um"]
         return p
 
     def initial_state(self, v0_v=None):
@@ -329,9 +357,23 @@ def stage_position(C, x):
 
 
 @hot
-def stage_measure(p, xpos, noise):
-    """Strain gauge + ADC: y_k from the true position and the unit noise deviate of sample k."""
-    return quantize(xpos + p[P_NOISE_STD] * noise, p[P_ADC_MIN], p[P_ADC_MAX], p[P_ADC_LSB])
+def stage_measure(p, xpos, noise, k):
+    """Strain gauge + ADC: y_k from the true position and the unit noise deviate of sample k
+    (and the profile's injected sensor fault, if any, from its sample on)."""
+    y = quantize(xpos + p[P_NOISE_STD] * noise, p[P_ADC_MIN], p[P_ADC_MAX], p[P_ADC_LSB])
+    kind = p[P_FAULT_KIND]
+    if kind != 0.0 and k >= p[P_FAULT_AT]:
+        if kind == 1.0:
+            return math.nan
+        if kind == 2.0:
+            if p[P_FAULT_HELD] == 0.0:          # the reading freezes where it is
+                p[P_FAULT_VALUE] = y
+                p[P_FAULT_HELD] = 1.0
+            return p[P_FAULT_VALUE]
+        if kind == 3.0:
+            return quantize(p[P_FAULT_VALUE], p[P_ADC_MIN], p[P_ADC_MAX], p[P_ADC_LSB])
+        return p[P_FAULT_VALUE]
+    return y
 
 
 @hot
@@ -438,7 +480,7 @@ def stage_run(p, A, B, C, s, xt, noise, u, y_out, x_out):
         k += 1
         xpos = stage_position(C, x)
         x_out[i] = xpos
-        y_out[i] = stage_measure(p, xpos, noise[i])
+        y_out[i] = stage_measure(p, xpos, noise[i], k)
     stage_state_store(s, k, h, vp, c, head)
 
 
@@ -470,6 +512,7 @@ class SimulatedStage:
 
     def reset(self):
         self.s = self.params.initial_state(self.v0_v)
+        self.p[P_FAULT_HELD] = 0.0             # an injected stuck sensor freezes anew
 
     def get_state(self):
         return self.s.copy()
@@ -486,7 +529,7 @@ class SimulatedStage:
 
     def measure(self):
         n = gauss_noise(int(self.p[P_SEED]), self.sample_index) if self.p[P_NOISE_STD] > 0 else 0.0
-        return float(stage_measure(self.p, self.true_position(), n))
+        return float(stage_measure(self.p, self.true_position(), n, self.sample_index))
 
     def true_position(self):
         return float(stage_position(self.C, self.s[S_X0:]))

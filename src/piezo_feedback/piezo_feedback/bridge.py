@@ -5,7 +5,9 @@ controllers do, the target closes it: the client downloads the discretised notch
 (CONFIG), starts an experiment (START), streams reference + u_ff frames ``lookahead_s`` ahead
 of the target's progress (STREAM), sends heartbeats, and reassembles the TELEMETRY frames.
 It reports lost telemetry frames (sequence gaps), late samples (the target's underruns) and
-dropped frames; a missing target is a TimeoutError, a target FAULT a RuntimeError.
+dropped frames; a missing target is a TimeoutError.  A FAULT from the target during a run ends
+it: :meth:`BridgeClient.run` returns with ``fault`` set to the target's reason, after every
+telemetry frame that came before it was delivered (the target sends them first).
 """
 import socket
 import struct
@@ -27,6 +29,7 @@ class BridgeRun:
         self.dropped_frames = 0
         self.target_dropped = 0
         self.frames_received = 0
+        self.fault = ""              # the target's FAULT text, if it ended the run
 
 
 class BridgeClient:
@@ -120,7 +123,9 @@ class BridgeClient:
                 continue
             ftype, seq, payload = f
             if ftype == bp.FAULT:
-                raise RuntimeError("target fault: %s" % payload[4:].decode(errors="replace"))
+                stats.fault = "target fault: %s" % payload[4:].decode(errors="replace")
+                self._drain(stats, last_seq, held, received, on_samples)
+                return stats
             if ftype != bp.TELEMETRY:
                 continue
             exp, first, u, y, flags = bp.parse_telemetry(payload)
@@ -139,6 +144,14 @@ class BridgeClient:
         stats.late_samples = int(status[2] - status0[2])
         stats.target_dropped = int(status[1] - status0[1])
         return stats
+
+    def _drain(self, stats, last_seq, held, received, on_samples):
+        """After a FAULT: deliver the telemetry already held, in order, up to the first gap."""
+        while received in held:
+            u, y, flags = held.pop(received)
+            on_samples(received, u, y, flags)
+            received += u.size
+        stats.samples_received = received
 
     def close(self):
         self.sock.close()

@@ -3,7 +3,8 @@
 Per sample k, in the order of the paper's Fig. 2 and of a real digital controller::
 
     y_k  = stage measurement (strain gauge + ADC)
-    e_k  = y_r,k - y_k                              (control error; telemetry stores x - x_d = -e_k)
+    guard: y_k NaN/inf, out of range or stuck -> latched fault: u ramps to the safe voltage
+    e_k  = sat(y_r,k) - y_k       (sat: optional position soft limits; telemetry error = y_k - y_r,k)
     u_k  = limits(u_ff,k + PI(N_f(e_k)))            (closed loop)
     u_k  = limits(u_ff,k)                           (open loop: a voltage waveform to the stage)
     stage advances one sample with u_k
@@ -21,6 +22,8 @@ from piezo_core.stage import (SimulatedStage, block_noise, stage_measure, stage_
                               stage_state_store, stage_step)
 from piezo_core.validation import PiezoValueError, require_finite_array
 
+from .guard import (GS_AT, GS_COUNT, GS_FAULT, GS_YLAST, GuardParams, SensorGuard, guard_check, safe_ramp,
+                    soft_limit)
 from .notch import NotchFilter
 from .pi import (PI_DT, PI_I, PI_KB, PI_KI, PI_KP, PI_AW, PI_DUMAX, PI_UMAX, PI_UMIN, PI_UPREV, PIController,
                  PIParams, limit_command, pi_integral_next, pi_reset_bumpless)
@@ -33,8 +36,11 @@ FLAG_SERVO_OFF = flags.SERVO_OFF
 
 
 @kernel
-def run_loop(mode, r, uff, sos, zi, pp, ps, sp, A, B, C, ss, xt, noise, u_out, y_out, x_out, flags_out):
+def run_loop(mode, r, uff, sos, zi, pp, ps, gp, gs, sp, A, B, C, ss, xt, noise, u_out, y_out, x_out, flags_out):
     """Run ``r.shape[0]`` samples: r (um), uff (V) in; u (V), y (um), true x (um), flags out.
+
+    ``gp``/``gs`` are the sensor guard's parameters and state (piezo_feedback.guard): once it
+    latches a fault, the command ramps to the safe voltage whatever the mode.
 
     Scalar state (PI integral and last command, stage hysteresis, amplifier voltage, creep,
     delay-line head, sample index) lives in locals and is written back once per call; vector
@@ -48,15 +54,24 @@ def run_loop(mode, r, uff, sos, zi, pp, ps, sp, A, B, C, ss, xt, noise, u_out, y
     u_min, u_max, du = pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX]
     aw = int(pp[PI_AW])
     integral, u_prev = ps[PI_I], ps[PI_UPREV]
+    fault, count, ylast = int(gs[GS_FAULT]), gs[GS_COUNT], gs[GS_YLAST]
     n = r.shape[0]
     block_noise(sp, k, noise, n)
     xpos = stage_position(C, x)
     for i in range(n):
-        y = stage_measure(sp, xpos, noise[i])
-        if mode == MODE_CLOSED:
-            e = sos_step(sos, z, r[i] - y)
+        y = stage_measure(sp, xpos, noise[i], k)
+        if fault == 0:
+            fault, count, ylast = guard_check(gp, fault, count, ylast, y)
+            if fault != 0:
+                gs[GS_AT] = k
+        if fault != 0:
+            u, f = safe_ramp(gp, u_min, u_max, u_prev, fault)
+        elif mode == MODE_CLOSED:
+            ri, fs = soft_limit(gp, r[i])
+            e = sos_step(sos, z, ri - y)
             u_unsat = uff[i] + kp * e + integral
             u, f = limit_command(u_min, u_max, du, u_prev, u_unsat)
+            f |= fs
             integral = pi_integral_next(integral, e, u, u_unsat, ki, kb, dt, aw)
         else:
             u, f = limit_command(u_min, u_max, du, u_prev, uff[i])
@@ -71,6 +86,7 @@ def run_loop(mode, r, uff, sos, zi, pp, ps, sp, A, B, C, ss, xt, noise, u_out, y
         xpos = stage_position(C, x)
     ps[PI_I] = integral
     ps[PI_UPREV] = u_prev
+    gs[GS_FAULT], gs[GS_COUNT], gs[GS_YLAST] = fault, count, ylast
     stage_state_store(ss, k, h, vp, c, head)
 
 
@@ -113,9 +129,11 @@ class ClosedLoop:
         Cascade in the error path (zero sections: no notch).
     pi : PIController
     stage : SimulatedStage
+    guard : GuardParams, optional
+        Sensor checks and safe state (default :meth:`GuardParams.for_stage`).
     """
 
-    def __init__(self, notch, pi, stage):
+    def __init__(self, notch, pi, stage, guard=None):
         if not isinstance(notch, SosFilter) or not isinstance(pi, PIController) or not isinstance(stage, SimulatedStage):
             raise PiezoValueError("ClosedLoop needs a NotchFilter (SosFilter), a PIController and a SimulatedStage")
         if abs(notch.sample_rate_hz - stage.params.sample_rate_hz) > 1e-9 or \
@@ -124,6 +142,15 @@ class ClosedLoop:
         self.notch = notch
         self.pi = pi
         self.stage = stage
+        g = GuardParams.for_stage(stage.params) if guard is None else guard
+        if not isinstance(g, GuardParams):
+            raise PiezoValueError("guard must be GuardParams")
+        if abs(g.sample_rate_hz - stage.params.sample_rate_hz) > 1e-9:
+            raise PiezoValueError("guard and stage must share one sample rate")
+        if not pi.params.u_min_v <= g.safe_voltage_v <= pi.params.u_max_v:
+            raise PiezoValueError("safe voltage %g V is outside the command range [%g, %g] V"
+                                  % (g.safe_voltage_v, pi.params.u_min_v, pi.params.u_max_v))
+        self.guard = SensorGuard(g)
         self.reset()
 
     @property
@@ -137,6 +164,7 @@ class ClosedLoop:
         self.stage.reset()
         self.notch.reset()
         self.pi.reset()
+        self.guard.reset()
         pi_reset_bumpless(self.pi.pp, self.pi.ps, float(self.stage.s[2]), 0.0, 0.0)
 
     def servo_on_bumpless(self, u_ff_v=0.0):
@@ -145,9 +173,17 @@ class ClosedLoop:
         pi_reset_bumpless(self.pi.pp, self.pi.ps, float(self.pi.ps[PI_UPREV]), 0.0, float(u_ff_v))
 
     def get_state(self):
-        return {"notch": self.notch.get_state(), "pi": self.pi.get_state(), "stage": self.stage.get_state()}
+        return {"notch": self.notch.get_state(), "pi": self.pi.get_state(), "stage": self.stage.get_state(),
+                "guard": self.guard.get_state()}
+
+    @property
+    def fault(self):
+        """Latched sensor fault code (0: none); :attr:`guard` describes it."""
+        return self.guard.fault
 
     def set_state(self, state):
+        if "guard" in state:
+            self.guard.set_state(state["guard"])
         self.notch.set_state(state["notch"])
         self.pi.set_state(state["pi"])
         self.stage.set_state(state["stage"])
@@ -170,15 +206,16 @@ class ClosedLoop:
         x = np.empty(n)
         flags = np.zeros(n, dtype=np.uint32)
         st = self.stage
-        run_loop(mode, r, uff, self.notch.sos, self.notch.zi, self.pi.pp, self.pi.ps,
+        run_loop(mode, r, uff, self.notch.sos, self.notch.zi, self.pi.pp, self.pi.ps, self.guard.gp, self.guard.gs,
                  st.p, st.A, st.B, st.C, st.s, st.xt, np.empty(n), u, y, x, flags)
         return LoopRecord(first, r, uff, u, y, x, flags)
 
     @classmethod
-    def from_design(cls, notch_sections, pi_params, stage="paper_stage"):
-        """Build from notch sections (list of NotchParams), PIParams and a stage (or profile name)."""
+    def from_design(cls, notch_sections, pi_params, stage="paper_stage", guard=None):
+        """Build from notch sections (list of NotchParams), PIParams, a stage (or profile name) and
+        optionally GuardParams."""
         st = stage if isinstance(stage, SimulatedStage) else SimulatedStage(stage)
         fs = st.params.sample_rate_hz
         if not isinstance(pi_params, PIParams):
             pi_params = PIParams(**dict(pi_params, sample_rate_hz=fs))
-        return cls(NotchFilter(list(notch_sections), fs), PIController(pi_params), st)
+        return cls(NotchFilter(list(notch_sections), fs), PIController(pi_params), st, guard)

@@ -16,6 +16,14 @@ simulation, ``/clock``.  Feed-forward comes one of two ways, with identical samp
 ``realtime: true`` paces the blocks by the wall clock (otherwise as fast as possible).
 A new model on ``/piezo/model`` applies from the next experiment on; ``/piezo/set_servo``
 switches feedback, ``/piezo/reset`` resets the stage and clears a latched fault.
+
+Safety: the kernel's sensor guard (piezo_feedback.guard; ``sensor_*`` and ``safe_*``
+parameters) latches a NaN/inf, out-of-range or stuck measurement.  The command then ramps to
+``safe_voltage_v`` at ``safe_slew_v_per_s``; the loop runs until it is there, publishes those
+blocks (the last one flagged ``last``), switches the servo off, latches the fault and aborts
+the experiment with the reason.  Nothing runs again until ``/piezo/reset`` clears the fault
+and ``/piezo/set_servo`` switches the servo back on: never by itself.  On shutdown a running
+experiment stops at the next block (bridge: the target is told servo off).
 """
 import itertools
 import json
@@ -41,7 +49,10 @@ from piezo_ros.common import (ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SERVICE
 from piezo_ros.conversions import model_to_msg, msg_to_model, spec_msg, telemetry_msg
 from piezo_ros.node_main import StopRequested, Worker
 
+from piezo_core.flags import SAFE_RAMP
+
 from .controllers import controller_config
+from .guard import GuardParams
 from .kernel import MODE_CLOSED, MODE_OPEN, ClosedLoop
 
 __all__ = ["LoopNode", "main"]
@@ -74,6 +85,16 @@ class LoopNode(Node):
                                           "telemetry subscribers are matched: a block sent before is lost to them",
                                           (0, 1000), None),
             "subscriber_timeout_s": (10.0, "longest wait for the telemetry subscribers, s", (0.0, 600.0), None),
+            "sensor_min_um": (-24.9, "lowest valid measurement, um (below: sensor fault)", (-1e6, 1e6), None),
+            "sensor_max_um": (24.9, "highest valid measurement, um (above: sensor fault)", (-1e6, 1e6), None),
+            "sensor_stuck_samples": (-1, "identical measurements in a row that make a stuck sensor (0 off, "
+                                         "-1 auto: 200 if the simulated sensor is noisy, else off)", (-1, 10 ** 7),
+                                     None),
+            "safe_voltage_v": (0.0, "command after a fault, V", (-1e4, 1e4), None),
+            "safe_slew_v_per_s": (2000.0, "slew of the ramp to the safe voltage, V/s", (1.0, 1e7), None),
+            "soft_min_um": (-1000.0, "position soft limit, um: a reference below is refused (the kernel "
+                                     "clips and flags SOFT_LIMIT as a last line)", (-1e6, 1e6), None),
+            "soft_max_um": (1000.0, "position soft limit, um: a reference above is refused", (-1e6, 1e6), None),
         })
         path = self.params["model_file"]
         self.model = load_model(path) if path else default_model_dict()
@@ -85,6 +106,14 @@ class LoopNode(Node):
         if self.params["plant"] == "bridge" and self.params["feedforward_source"] != "inprocess":
             raise ValueError("plant: bridge streams the feed-forward computed in process (feedforward_source: "
                              "inprocess)")
+        stuck = self.params["sensor_stuck_samples"]
+        self.guard = GuardParams(y_min_um=self.params["sensor_min_um"], y_max_um=self.params["sensor_max_um"],
+                                 stuck_samples=GuardParams.for_stage(self.stage_params).stuck_samples if stuck < 0
+                                 else stuck, safe_voltage_v=self.params["safe_voltage_v"],
+                                 safe_slew_v_per_s=self.params["safe_slew_v_per_s"],
+                                 sample_rate_hz=self.stage_params.sample_rate_hz,
+                                 soft_min_um=self.params["soft_min_um"], soft_max_um=self.params["soft_max_um"])
+        self.fault_reason = ""           # a latched fault: nothing runs until /piezo/reset
         self.bridge = None
         if self.params["plant"] == "bridge":
             from .bridge import BridgeClient
@@ -102,7 +131,8 @@ class LoopNode(Node):
         self.pub_clock = self.create_publisher(Clock, "/clock", 10)
         io = ReentrantCallbackGroup()
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
-        self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS, callback_group=io)
+        self.sub_ff = self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS,
+                                               callback_group=io)
         self.create_service(SetServo, SERVICE_SERVO, self._on_servo, callback_group=io)
         self.create_service(ResetLoop, SERVICE_RESET, self._on_reset, callback_group=io)
         self.action = ActionServer(self, RunExperiment, ACTION_EXPERIMENT, execute_callback=self._execute,
@@ -120,7 +150,7 @@ class LoopNode(Node):
         r, uff = warm_up(self.model)
         cfg = controller_config(self.model, "composite")
         for mode in (MODE_CLOSED, MODE_OPEN):
-            ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(self.stage_params)).run(r, uff, mode)
+            ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(self.stage_params), self.guard).run(r, uff, mode)
 
     # ---- inputs ------------------------------------------------------------------------------
     def _on_model(self, msg):
@@ -140,6 +170,10 @@ class LoopNode(Node):
             self._ff_cv.notify_all()
 
     def _on_servo(self, req, res):
+        if req.enable and self.fault_reason:
+            res.success, res.servo_on = False, self.servo_on
+            res.message = "fault latched (%s): call /piezo/reset first" % self.fault_reason
+            return res
         self.servo_on = bool(req.enable)
         res.success, res.servo_on = True, self.servo_on
         res.message = "servo %s" % ("on (bumpless from the next experiment)" if self.servo_on else "off")
@@ -149,8 +183,18 @@ class LoopNode(Node):
         if self.busy.locked():
             res.success, res.message = False, "an experiment is running: reset refused"
         else:
-            res.success, res.message = True, "loop reset: stage at rest, filters and integrator zero"
+            cleared = self.fault_reason
+            self.fault_reason = ""
+            res.success, res.message = True, "loop reset: stage at rest, filters and integrator zero" + (
+                "; fault cleared (%s); servo stays off until /piezo/set_servo" % cleared if cleared else "")
         return res
+
+    def latch_fault(self, reason):
+        """Servo off and the fault latched: digital piezo controllers never switch back on by themselves."""
+        self.fault_reason = reason
+        self.servo_on = False
+        self.get_logger().error("FAULT: %s; servo off, output at %g V; /piezo/reset clears it"
+                                % (reason, self.guard.safe_voltage_v))
 
     def _on_goal(self, goal):
         return GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT
@@ -168,6 +212,11 @@ class LoopNode(Node):
             raise ValueError("goal samples hold non-finite values")
         sig = signal_from_spec(dict(spec))
         spec["total_samples"] = sig.n_samples
+        pos = sig.evaluate(0, sig.n_samples)[0]
+        lo, hi = self.guard.soft_min_um, self.guard.soft_max_um
+        if pos.size and (pos.min() < lo or pos.max() > hi):
+            raise ValueError("reference spans [%.4g, %.4g] um, beyond the position soft limits [%.4g, %.4g] um"
+                             % (pos.min(), pos.max(), lo, hi))
         if not np.isfinite(goal.settle_s) or goal.settle_s < 0:
             raise ValueError("settle_s must be finite and >= 0, got %r" % goal.settle_s)
         spec["settle_samples"] = int(round(goal.settle_s * fs))
@@ -177,6 +226,7 @@ class LoopNode(Node):
         return spec, sig
 
     def _ff_block(self, exp_id, first, n, deadline, realtime):
+        lost = None
         with self._ff_cv:
             while True:
                 blk = self._ff.get(exp_id, {}).pop(first, None)
@@ -186,6 +236,13 @@ class LoopNode(Node):
                                          % (first, blk[0].size, n))
                     return blk[0], blk[1], 0
                 self.worker.check()
+                if self.sub_ff.get_publisher_count() == 0:
+                    lost = lost or time.monotonic()
+                    if time.monotonic() - lost > 0.5:
+                        raise RuntimeError("feed-forward publisher gone (no /piezo/feedforward publisher for 0.5 s) "
+                                           "at sample %d" % first)
+                else:
+                    lost = None
                 left = deadline - time.monotonic()
                 if left <= 0:
                     if realtime:
@@ -212,9 +269,11 @@ class LoopNode(Node):
             self.model, self.pending_model = self.pending_model, None
         spec, signal = self.make_spec(goal)
         cfg = controller_config(self.model, spec["controller"])
+        if self.fault_reason:
+            raise ValueError("fault latched (%s): call /piezo/reset, then /piezo/set_servo" % self.fault_reason)
         if cfg.feedback and not self.servo_on:
             raise ValueError("servo is off: controller %r needs feedback" % spec["controller"])
-        loop = ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(self.stage_params))
+        loop = ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(self.stage_params), self.guard)
         mode = MODE_CLOSED if cfg.feedback else MODE_OPEN
         exp_id, total, bs = spec["experiment_id"], spec["total_samples"], spec["block_size"]
         fs = self.stage_params.sample_rate_hz
@@ -237,42 +296,74 @@ class LoopNode(Node):
         flags_seen = 0
         t0 = time.monotonic()
         timeout = self.params["feedforward_timeout_s"]
-        for seq, first in enumerate(range(0, total, bs)):
-            if goal_handle.is_cancel_requested:
-                goal_handle.canceled()
-                return RunExperiment.Result(success=False, message="canceled at sample %d" % first)
-            if self.worker.stopping.is_set():
-                raise StopRequested("loop node shutting down: experiment stopped at sample %d" % first)
-            n = min(bs, total - first)
+        stop = None          # why the experiment ends early: the output first ramps to the safe voltage
+        canceled = False
+        seq, first = 0, 0
+        r_hold = 0.0
+        ramped = False
+        while first < total or (loop.fault and not ramped):
+            n = min(bs, total - first) if first < total else bs       # past the end only to finish a ramp
+            if stop is None and goal_handle.is_cancel_requested:
+                stop, canceled = "canceled at sample %d" % first, True
+            elif stop is None and self.worker.stopping.is_set():
+                stop = "loop node shutting down: experiment stopped at sample %d" % first
             extra = 0
-            if topic:
+            if stop is None and topic:
                 deadline = t0 + first / fs if realtime else time.monotonic() + timeout
-                r, uff, extra = self._ff_block(exp_id, first, n, deadline, realtime)
-                if r is None:     # underrun: the reference itself is known from the spec
-                    r = signal.evaluate(first, n)[0]
-            else:
+                try:
+                    r, uff, extra = self._ff_block(exp_id, first, n, deadline, realtime)
+                except (TimeoutError, RuntimeError) as exc:      # feed-forward late or its node gone
+                    stop = str(exc)
+                else:
+                    if r is None:     # underrun: the reference itself is known from the spec
+                        r = signal.evaluate(first, n)[0]
+            elif stop is None:
                 r, uff = local.block(first, n)
+            if stop is not None:
+                loop.guard.trip(loop.sample_index)          # from now on: ramp to the safe voltage, then hold
+                r, uff = np.full(n, r_hold), np.zeros(n)
             rec = loop.run(r, uff, mode)
+            r_hold = float(r[-1])
             if realtime and time.monotonic() - (t0 + (first + n) / fs) > bs / fs:
                 extra |= TelemetryBlock.FLAG_OVERRUN        # more than one block behind the wall clock
-            self.pub_tel.publish(telemetry_msg(rec, exp_id, seq, total, 1.0 / fs, first + n >= total, extra,
-                                               self.get_clock().now().to_msg()))
-            error[first:first + n] = rec.error_um
-            if position is not None:
-                position[first:first + n] = rec.position_um
+            # a fault or a stop ends the experiment once the output is at the safe voltage
+            ramped = loop.fault != 0 and not (int(rec.flags[-1]) & SAFE_RAMP)
+            self.pub_tel.publish(telemetry_msg(rec, exp_id, seq, total, 1.0 / fs, ramped or first + n >= total,
+                                               extra, self.get_clock().now().to_msg()))
+            if first < total:
+                m = min(n, total - first)
+                error[first:first + m] = rec.error_um[:m]
+                if position is not None:
+                    position[first:first + m] = rec.position_um[:m]
             flags_seen |= int(np.bitwise_or.reduce(rec.flags)) | extra
             if self.params["publish_clock"]:
                 c = Clock()
                 c.clock.sec, c.clock.nanosec = divmod(int(round((first + n) / fs * 1e9)), 10 ** 9)
                 self.pub_clock.publish(c)
-            if seq % 20 == 0 or first + n >= total:
-                fb = RunExperiment.Feedback(samples_done=first + n, samples_total=total,
-                                            e_rms_so_far_um=float(np.sqrt(np.mean(error[:first + n] ** 2))))
+            first += n
+            seq += 1
+            if seq % 20 == 1 or first >= total:
+                fb = RunExperiment.Feedback(samples_done=min(first, total), samples_total=total,
+                                            e_rms_so_far_um=float(np.sqrt(np.mean(error[:min(first, total)] ** 2))))
                 goal_handle.publish_feedback(fb)
+            if ramped:
+                break
             if realtime:
-                lag = t0 + (first + n) / fs - time.monotonic()
+                lag = t0 + first / fs - time.monotonic()
                 if lag > 0:
                     time.sleep(lag)
+        if loop.fault:
+            with self._ff_cv:
+                self._ff.pop(exp_id, None)
+            how = "output ramped to %g V at %g V/s (%d samples recorded)" % (
+                self.guard.safe_voltage_v, self.guard.safe_slew_v_per_s, first)
+            if stop is None:                                   # the sensor guard: latched until reset
+                self.latch_fault(loop.guard.describe())
+                raise RuntimeError("%s; servo off, %s" % (self.fault_reason, how))
+            if canceled:
+                goal_handle.canceled()
+                return RunExperiment.Result(success=False, message="%s; %s" % (stop, how))
+            raise StopRequested("%s; %s" % (stop, how))
         with self._ff_cv:
             self._ff.pop(exp_id, None)
         met = compute_metrics(error, settle_samples=spec["settle_samples"])
@@ -320,8 +411,13 @@ class LoopNode(Node):
             if sum(x.size for x in acc["u"]) >= bs:
                 flush(first + u.size >= total)
 
-        stats = self.bridge.run(r, uff, mode, on_samples, should_stop=self.worker.stopping.is_set)
-        flush(True)
+        try:
+            stats = self.bridge.run(r, uff, mode, on_samples, should_stop=self.worker.stopping.is_set)
+        finally:
+            flush(True)                   # what arrived is published (and recorded), whatever happened
+        if stats.fault:
+            self.latch_fault(stats.fault)
+            raise RuntimeError("%s (%d samples recorded)" % (stats.fault, acc["first"]))
         met = compute_metrics(error, settle_samples=spec["settle_samples"])
         goal_handle.succeed()
         msg = "ok (bridge: %d telemetry frames, %d lost, %d late samples, %d dropped here, %d dropped by the target)" % (

@@ -7,6 +7,10 @@ clock, and sends TELEMETRY frames back.  Malformed, wrong-CRC, duplicated, out-o
 foreign-source frames are dropped and counted.  Without a frame from the client for
 ``heartbeat_timeout_s`` it stops the experiment, ramps the output to ``safe_voltage_v`` at
 ``safe_slew_v_per_s`` and reports a FAULT; it never resumes by itself (a new START does).
+Its sensor guard (piezo_feedback.guard, the target's own safety settings, never configured by
+the PC) latches a NaN, out-of-range or stuck measurement: the output ramps to the same safe
+voltage, the experiment stops once it is there, the telemetry up to that point is sent, then a
+FAULT (code 2) with the reason.
 A START resets the simulated stage to rest -- a simulation convenience, so that bridge and
 simulation runs start alike; real hardware cannot.
 """
@@ -18,9 +22,11 @@ import time
 import numpy as np
 
 from piezo_core import bridge_protocol as bp
-from piezo_core.flags import FF_UNDERRUN
+from piezo_core.flags import FF_UNDERRUN, SAFE_RAMP
+from piezo_core.validation import PiezoValueError
 from piezo_core.sos import SosFilter
 from piezo_core.stage import SimulatedStage
+from piezo_feedback.guard import GuardParams
 from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
 from piezo_feedback.pi import PIController, PIParams
 
@@ -42,7 +48,8 @@ class TargetEmulator:
     """UDP target on ``host:port`` (loopback only).  Call :meth:`serve` in a thread."""
 
     def __init__(self, stage="paper_stage", host="127.0.0.1", port=0, telemetry_samples=200,
-                 heartbeat_timeout_s=0.5, safe_voltage_v=0.0, safe_slew_v_per_s=2000.0, chunk_samples=20):
+                 heartbeat_timeout_s=0.5, safe_voltage_v=0.0, safe_slew_v_per_s=2000.0, chunk_samples=20,
+                 guard=None):
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError("the target emulator binds to loopback only, got host %r" % host)
         self.stage = stage if isinstance(stage, SimulatedStage) else SimulatedStage(stage)
@@ -56,6 +63,8 @@ class TargetEmulator:
         self.safe_voltage_v = float(safe_voltage_v)
         self.safe_slew = float(safe_slew_v_per_s)
         self.chunk = int(chunk_samples)
+        self.guard = guard or GuardParams.for_stage(self.stage.params, safe_voltage_v=self.safe_voltage_v,
+                                                    safe_slew_v_per_s=self.safe_slew)
         self.client = None
         self.loop = None
         self.running = False
@@ -109,7 +118,11 @@ class TargetEmulator:
                 raise bp.FrameError("CONFIG during an experiment")
             self.client = addr
             self.rx_seq = {}
-            self.loop = ClosedLoop(SosFilter(sos, fs), PIController(pi_params_from_vector(pp, fs)), self.stage)
+            try:
+                self.loop = ClosedLoop(SosFilter(sos, fs), PIController(pi_params_from_vector(pp, fs)), self.stage,
+                                       self.guard)
+            except PiezoValueError as exc:
+                raise bp.FrameError("CONFIG refused: %s" % exc) from None
             self._status()
         elif self.loop is None:
             raise bp.FrameError("frame before CONFIG")
@@ -174,6 +187,9 @@ class TargetEmulator:
         self.u_last = float(rec.u_v[-1])
         self.pending.append((rec.u_v, rec.position_um, rec.flags | extra))
         self.done += n
+        sensor_fault = self.loop.fault != 0 and not (int(rec.flags[-1]) & SAFE_RAMP)   # at the safe voltage
+        if sensor_fault:
+            self.total = self.done          # the experiment ends here; what was run is sent
         buffered = sum(p[0].size for p in self.pending)
         if buffered >= self.telemetry_samples or self.done >= self.total:
             u, y, f = (np.concatenate([p[i] for p in self.pending]) for i in range(3))
@@ -184,6 +200,11 @@ class TargetEmulator:
                 b = min(a + m, cut)
                 self._send(bp.TELEMETRY, bp.telemetry_payload(self.experiment, first + a, u[a:b], y[a:b], f[a:b]))
             self.pending = [(u[cut:], y[cut:], f[cut:])] if cut < u.size else []
+        if sensor_fault:
+            self.fault = bp.FAULT_SENSOR
+            self.counts["sensor_faults"] += 1
+            self._send(bp.FAULT, struct.pack("<I", self.fault) + (
+                "%s; output ramped to %g V" % (self.loop.guard.describe(), self.safe_voltage_v)).encode())
         if self.done >= self.total:
             self.running = False
             self._status()

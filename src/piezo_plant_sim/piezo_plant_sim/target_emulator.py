@@ -13,7 +13,12 @@ from rclpy.node import Node
 from piezo_core.stage import load_stage_profile
 from piezo_ros.common import ParameterSet
 
+from piezo_core import bridge_protocol as bp
+
 from .target import TargetEmulator
+
+FAULT_TEXT = {bp.FAULT_HEARTBEAT_LOST: "heartbeat lost: output ramped to the safe voltage",
+              bp.FAULT_SENSOR: "sensor fault: output ramped to the safe voltage", bp.FAULT_UNDERRUN: "underrun"}
 
 __all__ = ["TargetEmulatorNode", "main"]
 
@@ -49,8 +54,10 @@ class TargetEmulatorNode(Node):
     def _diagnostics(self):
         st = DiagnosticStatus(name="piezo/target_emulator", hardware_id="udp:%d" % self.target.address[1])
         st.level = DiagnosticStatus.ERROR if self.target.fault else DiagnosticStatus.OK
-        st.message = "fault %d" % self.target.fault if self.target.fault else "ok"
+        st.message = ("fault %d (%s)" % (self.target.fault, FAULT_TEXT.get(self.target.fault, "?"))
+                      if self.target.fault else "ok")
         st.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(self.target.counts.items())]
+        st.values.append(KeyValue(key="u_v", value=repr(self.target.u_last)))
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub.publish(arr)

@@ -30,10 +30,25 @@ class ActionCaller:
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
 
-    def _spin_until(self, future, timeout_s, what):
-        self.executor.spin_until_future_complete(future, timeout_sec=timeout_s)
-        if not future.done():
-            raise TimeoutError("%s: no answer within %.0f s" % (what, timeout_s))
+    def _spin_until(self, future, timeout_s, what, gone_after_s=2.0):
+        """Spin until ``future`` is done; a server that disappears (its node died) is an error
+        after ``gone_after_s``, not a wait for the whole timeout."""
+        import time
+        end = time.monotonic() + timeout_s
+        gone = None
+        while not future.done():
+            left = end - time.monotonic()
+            if left <= 0:
+                raise TimeoutError("%s: no answer within %.0f s" % (what, timeout_s))
+            self.executor.spin_until_future_complete(future, timeout_sec=min(left, 0.25))
+            if future.done():
+                break
+            if self.client.server_is_ready():
+                gone = None
+            else:
+                gone = gone or time.monotonic()
+                if time.monotonic() - gone > gone_after_s:
+                    raise RuntimeError("%s: the action server is gone (its node died?)" % what)
         return future.result()
 
     def call(self, goal, timeout_s=120.0, feedback=None):

@@ -113,11 +113,14 @@ def run_nodes(factories, args=None, stop_timeout_s=10.0):
             hook = getattr(n, "request_stop", None)
             if hook:
                 hook()
+        aborted = any(w.busy() for n in nodes for w in _workers(n))
         end = time.monotonic() + stop_timeout_s
         while any(w.busy() for n in nodes for w in _workers(n)) and time.monotonic() < end and rclpy.ok():
             ex.spin_once(timeout_sec=0.05)
-        for _ in range(5):         # let the last results and statuses go out
-            ex.spin_once(timeout_sec=0.01)
+        if aborted:                # let the aborted work's results and statuses reach their clients
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end and rclpy.ok():
+                ex.spin_once(timeout_sec=0.05)
     except ExternalShutdownException:
         pass
     except ValueError as exc:          # bad parameters / model / profile: say why, exit non-zero

@@ -1,0 +1,147 @@
+"""Crashes: a node of the graph killed with SIGKILL mid-run (real processes, real DDS, real UDP).
+
+What must hold: the loop goes to its safe state, the monitor names the node that is gone,
+nothing recorded so far is lost (a killed recorder's bag recovers all but its last second).
+"""
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from conftest import wait_for
+from test_graph import SINE, Telemetry, run_experiment
+
+pytestmark = pytest.mark.ros
+
+
+class Diagnostics:
+    def __init__(self, ros):
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.ros, self.msgs = ros, []
+        self.sub = ros.create_subscription(DiagnosticArray, "/diagnostics", self.msgs.append, 100)
+
+    def has(self, name, level, text):
+        return any(s.name == name and s.level == level and text in s.message for a in list(self.msgs)
+                   for s in a.status)
+
+    def close(self):
+        self.ros.destroy_subscription(self.sub)
+
+
+def _in_thread(fn, *a, **kw):
+    out = {}
+
+    def body():
+        try:
+            out["result"] = fn(*a, **kw)
+        except Exception as exc:          # noqa: BLE001 -- handed to the test
+            out["error"] = exc
+    t = threading.Thread(target=body, daemon=True)
+    t.start()
+    return t, out
+
+
+def test_crash_recorder_killed_mid_experiment_bag_recovers_all_but_the_last_second(ros, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from piezo_bringup.bags import read_telemetry
+    from piezo_bringup.launcher import Launcher
+    from piezo_bringup.replay import main as replay_main
+    bag = tmp_path / "bags" / "crash"
+    tel, diag = Telemetry(ros), Diagnostics(ros)
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start("loop_node", {"realtime": True, "min_telemetry_subscribers": 3})
+        la.start("monitor_node", {"watch_nodes": "loop_node,recorder_node", "diagnostics_period_s": 0.2})
+        rec = la.start("recorder_node")
+        la.wait_ready(60)
+        th, out = _in_thread(run_experiment, ros, "crash", "composite", dict(SINE, duration_s=4.0),
+                             bag_path=str(bag))
+        assert wait_for(lambda: len(tel.of("crash")) >= 40, 30)          # 2 s of real-time telemetry
+        os.kill(rec.pid, signal.SIGKILL)
+        killed_at = len(tel.of("crash"))
+        th.join(60)
+        assert out["result"].success                                   # the loop does not depend on the recorder
+        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "node gone: recorder_node"), 10)
+    finally:
+        tel.close()
+        diag.close()
+        codes = la.stop(check=False)
+    assert codes["recorder_node"] == -signal.SIGKILL and codes["loop_node"] == 0 and codes["monitor_node"] == 0
+    assert not (bag / "metadata.yaml").exists()                         # the writer never closed
+    assert replay_main(["recover", str(bag)]) == 0
+    t = read_telemetry(str(bag) + "-recovered")                       # opens with its own definitions
+    k = len(t["seq"])
+    assert list(t["seq"]) == list(range(k))                              # gapless: what is missing is the tail
+    print("recorder killed after %d telemetry blocks; %d recovered" % (killed_at, k))
+    assert k >= killed_at - 20, (k, killed_at)                           # all but at most the last second
+    assert t["position_um"].size == 1000 * k and not t["complete"]
+
+
+def test_crash_feedforward_node_killed_loop_ramps_to_safe_and_monitor_names_it(ros, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from piezo_bringup.bags import read_telemetry
+    from piezo_bringup.launcher import Launcher
+    bag = tmp_path / "bags" / "ffgone"
+    diag = Diagnostics(ros)
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        # the reference node paced at 100 blocks/s (5x real time): the feed-forward comes as the loop runs
+        la.start_graph("multi", {"monitor_node": {"diagnostics_period_s": 0.2},
+                                 "reference_node": {"blocks_per_tick": 1}})
+        la.wait_ready(60)
+        th, out = _in_thread(run_experiment, ros, "ffgone", "composite", dict(SINE, duration_s=60.0),
+                             bag_path=str(bag))
+        assert wait_for(lambda: (bag / "ffgone.mcap").exists(), 30)
+        time.sleep(1.0)
+        la.procs["feedforward_node"].send_signal(signal.SIGKILL)
+        th.join(60)
+        res = out["result"]
+        assert not res.success and "feed-forward publisher gone" in res.message, res.message
+        assert "output ramped to 0 V" in res.message
+        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "feedforward_node"), 10)
+        assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30)
+    finally:
+        diag.close()
+        codes = la.stop(check=False)
+    assert codes["feedforward_node"] == -signal.SIGKILL
+    assert all(c == 0 for n, c in codes.items() if n != "feedforward_node"), codes
+    t = read_telemetry(str(bag))
+    k = len(t["seq"])
+    assert list(t["seq"]) == list(range(k)) and k > 10                  # everything up to the stop, recorded
+    u, f = t["u_v"], t["flags"]
+    stopped = int(np.flatnonzero(f & 16)[0])                             # SERVO_OFF from the stop on
+    print("feed-forward node killed: loop stopped at sample %d, at the safe voltage after %d samples; %s"
+          % (stopped, int(np.argmax(u[stopped:] == 0.0)), res.message))
+    assert np.all(np.abs(np.diff(u[stopped - 1:])) <= 2000.0 / 20000.0 + 1e-12)   # bounded ramp
+    assert u[-1] == 0.0 and not np.any(f & 8)                            # at the safe voltage; no sensor fault
+
+
+def test_crash_loop_node_killed_bridge_target_ramps_to_safe(ros, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from piezo_bringup.launcher import Launcher
+    diag = Diagnostics(ros)
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start_graph("bridge", {"target_emulator": {"port": 47991}, "loop_node": {"bridge_port": 47991},
+                                  "monitor_node": {"diagnostics_period_s": 0.2}})
+        la.wait_ready(60)
+        th, out = _in_thread(run_experiment, ros, "loopgone", "composite", dict(SINE, duration_s=10.0))
+        time.sleep(2.0)
+        la.procs["loop_node"].send_signal(signal.SIGKILL)
+        th.join(30)
+        assert "action server is gone" in str(out.get("error")), out      # the client is not left waiting
+        # heartbeat lost (0.5 s): the target ramps its output to the safe voltage and says so
+        assert wait_for(lambda: diag.has("piezo/target_emulator", DiagnosticStatus.ERROR, "fault 1"), 10)
+        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "node gone: loop_node"), 10)
+        last = [s for a in diag.msgs for s in a.status if s.name == "piezo/target_emulator"][-1]
+        values = {kv.key: kv.value for kv in last.values}
+        assert values.get("safe_ramps") == "1" and float(values["u_v"]) == 0.0, values
+    finally:
+        diag.close()
+        codes = la.stop(check=False)
+    assert codes["loop_node"] == -signal.SIGKILL
+    assert all(c == 0 for n, c in codes.items() if n != "loop_node"), codes
