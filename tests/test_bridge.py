@@ -239,3 +239,69 @@ def test_fault_bridge_reconnects_after_the_target_restarts():
         th1.join(2)
         t1.close()
     assert np.array_equal(runs[0], rec.position_um) and np.array_equal(runs[1], rec.position_um)
+
+
+def test_malformed_frames_dropped_and_counted_by_a_running_target_and_client(target):
+    """Every kind of bad frame reaches a live target (and a live client): each is dropped and
+    counted, and the loop that follows is still exactly the kernel's."""
+    import socket
+    from piezo_feedback.bridge import BridgeClient
+    from piezo_feedback.notch import notch_sos
+    _, m, (r, uff) = _composite_inputs(0.4)
+    cfg, rec = _kernel(m, r, uff)
+    addr = target.address
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    hb = lambda seq: bp.encode(bp.HEARTBEAT, seq, struct.pack("<d", 1.0))   # noqa: E731
+    s.sendto(bp.encode(bp.CONFIG, 0, bp.config_payload(20000.0, notch_sos(cfg.notches, 20000.0),
+                                                          cfg.pi.param_vector())), addr)
+    s.sendto(hb(5), addr)
+    bad = [hb(6)[:10],                                            # truncated
+           hb(7)[:-1] + bytes([hb(7)[-1] ^ 0xFF]),                # wrong CRC
+           b"XXXX" + hb(8)[4:],                                   # wrong magic
+           hb(9)[:4] + struct.pack("<H", 2) + hb(9)[6:],          # wrong version
+           b"\x00" * 64,                                          # garbage
+           hb(5),                                                 # duplicate
+           hb(3)]                                                 # out of order
+    for f in bad:
+        s.sendto(f, addr)
+    foreign = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    foreign.bind(("127.0.0.1", 0))
+    foreign.sendto(hb(100), addr)                                 # foreign source
+    assert wait_for_value(lambda: target.counts["dropped"], len(bad) + 1)
+    # the target still serves: a client takes over and gets the kernel's samples, while the
+    # foreign socket sprays telemetry-looking frames at the client
+    cli = BridgeClient(port=addr[1])
+    stop = threading.Event()
+
+    def spray():
+        i = 0
+        while not stop.is_set():
+            foreign.sendto(bp.encode(bp.TELEMETRY, i, bp.telemetry_payload(1, 0, np.zeros(5), np.zeros(5),
+                                                                           np.zeros(5, np.uint32))),
+                           cli.sock.getsockname())
+            i += 1
+            time.sleep(0.005)
+    th = threading.Thread(target=spray, daemon=True)
+    th.start()
+    try:
+        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+        got = []
+        stats = cli.run(r, uff, 0, lambda first, u, y, f: got.append(y))
+    finally:
+        stop.set()
+        th.join(2)
+        cli.close()
+        s.close()
+        foreign.close()
+    assert stats.dropped_frames > 0 and stats.lost_frames == 0
+    assert np.array_equal(np.concatenate(got), rec.position_um)
+    kinds = {k for k in target.counts if k.startswith("dropped: ")}
+    assert len(kinds) >= 4, target.counts                         # the reasons are told apart
+
+
+def wait_for_value(get, want, timeout_s=5.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and get() < want:
+        time.sleep(0.01)
+    return get() == want

@@ -145,3 +145,26 @@ def test_crash_loop_node_killed_bridge_target_ramps_to_safe(ros, tmp_path):
         codes = la.stop(check=False)
     assert codes["loop_node"] == -signal.SIGKILL
     assert all(c == 0 for n, c in codes.items() if n != "loop_node"), codes
+
+
+def test_crash_sigint_mid_experiment_every_node_exits_0_and_the_loop_ramps(ros, tmp_path):
+    """SIGINT to the whole graph while an experiment runs (what Ctrl-C on a launch does): the
+    loop ramps to its safe voltage, aborts the goal with the reason, and every process exits 0."""
+    from piezo_bringup.launcher import Launcher
+    tel = Telemetry(ros)
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start_graph("multi", {"loop_node": {"min_telemetry_subscribers": 3}})
+        la.wait_ready(60)
+        th, out = _in_thread(run_experiment, ros, "sigint", "composite", dict(SINE, duration_s=120.0))
+        assert wait_for(lambda: len(tel.of("sigint")) >= 20, 30)
+        codes = la.stop(check=False)
+        th.join(30)
+        blocks = tel.of("sigint")
+    finally:
+        tel.close()
+    assert all(c == 0 for c in codes.values()), str(codes)
+    res = out["result"]
+    assert not res.success and "shutting down" in res.message and "ramped to 0 V" in res.message, res.message
+    u = np.concatenate([b[5] for b in blocks])
+    assert blocks[-1][6] and u[-1] == 0.0                               # the last block: at the safe voltage

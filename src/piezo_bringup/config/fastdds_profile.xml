@@ -1,15 +1,31 @@
 <?xml version="1.0" encoding="UTF-8" ?>
 <!--
-  Fast DDS profile of every process the project starts (tools/with-env.sh exports it).
-  Discovery stays on loopback through ROS_LOCALHOST_ONLY; this profile only shortens the
-  participant lease, so that a process killed without a goodbye (SIGKILL, a crash, power loss)
-  is dropped from the ROS graph -- node names, publisher and subscriber counts -- after 2 s
-  instead of Fast DDS's default 20 s.  The monitor node and the loop node rely on that to name a
-  node that is gone and to stop safely.
+  Fast DDS profile of every process the project starts (tools/with-env.sh exports it as
+  FASTRTPS_DEFAULT_PROFILES_FILE).
+
+  * Transport: UDPv4 on the loopback interface only, no shared-memory transport.  Traffic never
+    leaves the machine (as with ROS_LOCALHOST_ONLY, which stays set too), and a process killed
+    with SIGKILL cannot leave a shared-memory port behind that breaks the next process which
+    reuses its participant id (Fast DDS 2.14 issues #5053, #5469; seen here: a graph started
+    after a crash test lost its messages).
+  * Participant lease 2 s instead of 20 s: a killed process leaves the ROS graph (node names,
+    publisher and subscriber counts) after about 2 s; the monitor node and the loop node rely on
+    that to name a node that is gone and to stop safely.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>piezo_loopback_udp</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
+      <sendBufferSize>4194304</sendBufferSize>
+      <receiveBufferSize>4194304</receiveBufferSize>
+    </transport_descriptor>
+  </transport_descriptors>
   <participant profile_name="piezo_participant" is_default_profile="true">
     <rtps>
+      <userTransports><transport_id>piezo_loopback_udp</transport_id></userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
       <builtin>
         <discovery_config>
           <leaseDuration><sec>2</sec><nanosec>0</nanosec></leaseDuration>

@@ -97,9 +97,9 @@ class LoopNode(Node):
             "soft_max_um": (1000.0, "position soft limit, um: a reference above is refused", (-1e6, 1e6), None),
         })
         path = self.params["model_file"]
-        self.model = load_model(path) if path else default_model_dict()
         seed = self.params["stage_seed"]
         self.stage_params = load_stage_profile(self.params["stage_profile"], **({"seed": seed} if seed >= 0 else {}))
+        self.model = self.check_limits(load_model(path) if path else default_model_dict())
         if abs(self.stage_params.sample_rate_hz - self.model["sample_rate_hz"]) > 1e-9:
             raise ValueError("stage runs at %g Hz, model at %g Hz" % (self.stage_params.sample_rate_hz,
                                                                       self.model["sample_rate_hz"]))
@@ -153,9 +153,18 @@ class LoopNode(Node):
             ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(self.stage_params), self.guard).run(r, uff, mode)
 
     # ---- inputs ------------------------------------------------------------------------------
+    def check_limits(self, model):
+        """The model, if its command range lies within the amplifier input range; else ValueError."""
+        lim, (lo, hi) = model["limits"], self.stage_params.dac_range_v
+        if lim["u_min_v"] < lo or lim["u_max_v"] > hi:
+            raise ValueError("model v%d commands [%g, %g] V, beyond the amplifier input range [%g, %g] V of stage %s"
+                             % (model["model_version"], lim["u_min_v"], lim["u_max_v"], lo, hi,
+                                self.stage_params.name))
+        return model
+
     def _on_model(self, msg):
         try:
-            m = msg_to_model(msg)
+            m = self.check_limits(msg_to_model(msg))
         except ValueError as exc:
             self.get_logger().error("rejected model message: %s" % exc)
             return
@@ -166,7 +175,8 @@ class LoopNode(Node):
     def _on_ff(self, msg):
         with self._ff_cv:
             buf = self._ff.setdefault(msg.experiment_id, {})
-            buf[int(msg.first_sample)] = (as_numpy(msg.reference_um).copy(), as_numpy(msg.u_ff_v).copy())
+            buf[int(msg.first_sample)] = (as_numpy(msg.reference_um).copy(), as_numpy(msg.u_ff_v).copy(),
+                                          int(msg.model_version))
             self._ff_cv.notify_all()
 
     def _on_servo(self, req, res):
@@ -225,7 +235,7 @@ class LoopNode(Node):
                              % (goal.settle_s, sig.n_samples / fs))
         return spec, sig
 
-    def _ff_block(self, exp_id, first, n, deadline, realtime):
+    def _ff_block(self, exp_id, first, n, deadline, realtime, model_version):
         lost = None
         with self._ff_cv:
             while True:
@@ -234,6 +244,9 @@ class LoopNode(Node):
                     if blk[0].size != n:
                         raise ValueError("feed-forward block at %d has %d samples, expected %d"
                                          % (first, blk[0].size, n))
+                    if blk[2] != model_version:
+                        raise ValueError("feed-forward block at %d comes from model v%d, the experiment runs model "
+                                         "v%d" % (first, blk[2], model_version))
                     return blk[0], blk[1], 0
                 self.worker.check()
                 if self.sub_ff.get_publisher_count() == 0:
@@ -311,8 +324,8 @@ class LoopNode(Node):
             if stop is None and topic:
                 deadline = t0 + first / fs if realtime else time.monotonic() + timeout
                 try:
-                    r, uff, extra = self._ff_block(exp_id, first, n, deadline, realtime)
-                except (TimeoutError, RuntimeError) as exc:      # feed-forward late or its node gone
+                    r, uff, extra = self._ff_block(exp_id, first, n, deadline, realtime, spec["model_version"])
+                except (TimeoutError, RuntimeError, ValueError) as exc:   # feed-forward late, wrong or gone
                     stop = str(exc)
                 else:
                     if r is None:     # underrun: the reference itself is known from the spec

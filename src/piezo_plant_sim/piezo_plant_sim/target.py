@@ -118,6 +118,10 @@ class TargetEmulator:
                 raise bp.FrameError("CONFIG during an experiment")
             self.client = addr
             self.rx_seq = {}
+            lo, hi = self.stage.params.dac_range_v
+            if not lo <= pp[3] < pp[4] <= hi:
+                raise bp.FrameError("CONFIG refused: command range [%g, %g] V beyond the amplifier input range "
+                                    "[%g, %g] V" % (pp[3], pp[4], lo, hi))
             try:
                 self.loop = ClosedLoop(SosFilter(sos, fs), PIController(pi_params_from_vector(pp, fs)), self.stage,
                                        self.guard)
