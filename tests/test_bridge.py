@@ -305,3 +305,23 @@ def wait_for_value(get, want, timeout_s=5.0):
     while time.monotonic() < end and get() < want:
         time.sleep(0.01)
     return get() == want
+
+
+def test_fault_bridge_client_stop_makes_the_target_ramp_to_safe(target):
+    """The PC stops a run early (its node shutting down): SERVO off, the target ramps its output
+    to the safe voltage at the bounded slew and ends the experiment; no wait for the watchdog."""
+    from piezo_feedback.bridge import BridgeClient
+    from piezo_feedback.notch import notch_sos
+    _, m, (r, uff) = _composite_inputs(2.0)
+    cfg, _ = _kernel(m, r, uff)
+    cli = BridgeClient(port=target.address[1])
+    got = []
+    try:
+        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+        with pytest.raises(RuntimeError, match="stopped at sample"):
+            cli.run(r, uff, 0, lambda first, u, y, f: got.append(first),
+                    should_stop=lambda: len(got) >= 20)             # after 4000 samples
+        assert wait_for_value(lambda: int(not target.running), 1)
+    finally:
+        cli.close()
+    assert target.u_last == 0.0 and target.fault == 0 and target.counts["safe_ramps"] == 0

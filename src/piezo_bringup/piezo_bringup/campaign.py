@@ -77,7 +77,8 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
     prog.say("results in %s" % out)
     model_path = os.path.join(out, "model.yaml")
     la = Launcher(params_file, log_dir=os.path.join(out, "logs"))
-    la.start_graph("sim", {"loop_node": {"stage_profile": profile}, "ident_node": {"model_path": model_path}})
+    la.start_graph("sim", {"loop_node": dict(cfg.get("loop_node", {}), stage_profile=profile),
+                           "ident_node": {"model_path": model_path}})
     ident = exp = None
     rows = []
     t_start = time.monotonic()

@@ -295,7 +295,10 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s):
            "an identified model of a stage that really is Bouc-Wen + second order, with the loop delay compensated by a "
            "%.1f-sample preview of the known reference; on real hardware model error is larger." % model["inverse"]["preview_samples"],
            "- `pi` (paper gains without the notch) is unstable in the discrete loop with delay (see above)%s."
-           % ("" if not pi_row else "; its errors are those of a loop in a limit cycle at the voltage limits"),
+           % ("" if not pi_row else "; its errors are those of a loop in a limit cycle at the voltage limits, which "
+              "drives the reading to the ADC rail. The loop's sensor guard would trip on that (at about sample 14,800: "
+              "measurement out of the sensor range, output ramped to 0 V); the campaign widens the guard's range to the "
+              "whole ADC range (campaign.yaml, loop_node) so that the row can be recorded"),
            "- Loop-analysis numbers with the notch differ from the paper's 39 deg / 72 Hz as explained above.", ""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(md))

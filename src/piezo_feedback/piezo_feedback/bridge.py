@@ -82,7 +82,8 @@ class BridgeClient:
         self._wait_status("CONFIG")
 
     def servo(self, on):
-        """SERVO on/off; off makes the target ramp its output to the safe voltage."""
+        """SERVO on/off; off during an experiment makes the target ramp its output to the safe
+        voltage and end the experiment there."""
         self._send(bp.SERVO, struct.pack("<I", 1 if on else 0))
 
     def run(self, r, uff, mode, on_samples, should_stop=None):

@@ -10,7 +10,8 @@ foreign-source frames are dropped and counted.  Without a frame from the client 
 Its sensor guard (piezo_feedback.guard, the target's own safety settings, never configured by
 the PC) latches a NaN, out-of-range or stuck measurement: the output ramps to the same safe
 voltage, the experiment stops once it is there, the telemetry up to that point is sent, then a
-FAULT (code 2) with the reason.
+FAULT (code 2) with the reason.  SERVO off during an experiment ramps the output to the safe
+voltage the same way and ends the experiment there (no FAULT: the PC asked for it).
 A START resets the simulated stage to rest -- a simulation convenience, so that bridge and
 simulation runs start alike; real hardware cannot.
 """
@@ -26,7 +27,7 @@ from piezo_core.flags import FF_UNDERRUN, SAFE_RAMP
 from piezo_core.validation import PiezoValueError
 from piezo_core.sos import SosFilter
 from piezo_core.stage import SimulatedStage
-from piezo_feedback.guard import GuardParams
+from piezo_feedback.guard import FAULT_STOP, GuardParams
 from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
 from piezo_feedback.pi import PIController, PIParams
 
@@ -149,6 +150,8 @@ class TargetEmulator:
         elif ftype == bp.SERVO:
             (on,) = struct.unpack("<I", payload[:4])
             self.servo_on = bool(on)
+            if self.running and not on:          # stop now: ramp to the safe voltage, then end the experiment
+                self.loop.guard.trip(self.loop.sample_index)
             self._status()
         elif ftype == bp.HEARTBEAT:
             pass
@@ -191,8 +194,9 @@ class TargetEmulator:
         self.u_last = float(rec.u_v[-1])
         self.pending.append((rec.u_v, rec.position_um, rec.flags | extra))
         self.done += n
-        sensor_fault = self.loop.fault != 0 and not (int(rec.flags[-1]) & SAFE_RAMP)   # at the safe voltage
-        if sensor_fault:
+        at_safe = self.loop.fault != 0 and not (int(rec.flags[-1]) & SAFE_RAMP)   # faulted/stopped, ramp done
+        sensor_fault = at_safe and self.loop.fault != FAULT_STOP
+        if at_safe:
             self.total = self.done          # the experiment ends here; what was run is sent
         buffered = sum(p[0].size for p in self.pending)
         if buffered >= self.telemetry_samples or self.done >= self.total:
