@@ -92,12 +92,12 @@ def test_many_equals_single_and_fitness():
     (dict(alpha=1, beta=0.01, gamma=0.02, d=2), "gamma"),
     (dict(alpha=1, beta=0.01, gamma=0, d=0), "d"),
 ])
-def test_bad_parameters_raise(kw, msg):
+def test_malformed_parameters_raise(kw, msg):
     with pytest.raises(ValueError, match=msg):
         BoucWenParams(**kw)
 
 
-def test_bad_records_raise():
+def test_malformed_records_raise():
     with pytest.raises(ValueError, match="non-finite"):
         BoucWen(PAPER).process([0.0, np.nan])
     with pytest.raises(ValueError, match="differ in length"):

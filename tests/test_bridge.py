@@ -325,3 +325,33 @@ def test_fault_bridge_client_stop_makes_the_target_ramp_to_safe(target):
     finally:
         cli.close()
     assert target.u_last == 0.0 and target.fault == 0 and target.counts["safe_ramps"] == 0
+
+
+def test_fault_bridge_target_dies_mid_run_is_a_prompt_timeout_with_the_data_so_far():
+    from piezo_feedback.bridge import BridgeClient
+    from piezo_feedback.notch import notch_sos
+    from piezo_plant_sim.target import TargetEmulator
+    _, m, (r, uff) = _composite_inputs(10.0)
+    cfg, rec = _kernel(m, r, uff)
+    t = TargetEmulator("paper_stage", port=0)
+    stop = threading.Event()
+    th = threading.Thread(target=t.serve, args=(stop,), daemon=True)
+    th.start()
+    cli = BridgeClient(port=t.address[1], timeout_s=0.5)
+    got = []
+
+    def on_samples(first, u, y, f):
+        got.append(y)
+        if len(got) == 50:                       # 10,000 samples in: the target process dies
+            stop.set()
+    try:
+        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+        with pytest.raises(TimeoutError, match="silent for 0.5 s at sample"):
+            cli.run(r, uff, 0, on_samples)
+    finally:
+        cli.close()
+        stop.set()
+        th.join(2)
+        t.close()
+    y = np.concatenate(got)
+    assert 10000 <= y.size < r.size and np.array_equal(y, rec.position_um[:y.size])   # what came is exact

@@ -85,7 +85,7 @@ def _param(ros, node, name):
         ros.destroy_client(cli)
 
 
-def test_bad_parameter_is_refused_with_a_reason(ros, tmp_path):
+def test_malformed_parameter_is_refused_with_a_reason(ros, tmp_path):
     from piezo_bringup.launcher import executable_path
     p = subprocess.run([executable_path("piezo_feedback", "loop_node"), "--ros-args", "-p",
                         "feedforward_source:=carrier_pigeon"], capture_output=True, text=True, timeout=60)

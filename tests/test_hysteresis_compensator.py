@@ -45,7 +45,7 @@ def test_chunked_equals_one_call_and_state():
     assert np.array_equal(c.process(y_r[100:]), a)
 
 
-def test_ill_posed_model_is_rejected():
+def test_malformed_ill_posed_model_is_rejected():
     with pytest.raises(ValueError, match="ill-posed"):
         DirectInverseCompensator(BoucWenParams(1.0, 0.01, 0.0, 1.5))
 

@@ -101,7 +101,7 @@ def test_decimated_fit_is_unchanged():
     (lambda v, y: (v, y[:-3]), "differ in length"),
     (lambda v, y: (v.reshape(-1, 2), y), "dimensional"),
 ])
-def test_broken_records_raise_why(bad, msg):
+def test_malformed_records_raise_why(bad, msg):
     v = np.linspace(0, 5, 1000)
     y = 1.2 * v
     with pytest.raises(ValueError, match=msg):
@@ -171,7 +171,7 @@ def test_design_notch_uses_the_model():
     assert isinstance(n, NotchParams) and n.f_n_hz == 95.5 and n.zeta_n == 0.031 and n.f_d_hz == 135.0
 
 
-def test_settings_refuse_a_too_short_noise_record():
+def test_malformed_settings_refuse_a_too_short_noise_record():
     with pytest.raises(ValueError, match="Welch"):
         IdentificationSettings(noise_duration_s=2.0)
     with pytest.raises(ValueError, match="voltage range"):

@@ -62,7 +62,7 @@ def test_chunked_epsilon_equals_one_call():
     assert np.array_equal(np.concatenate([g.process(c) for c in np.array_split(x, [5, 999, 3000])]), one)
 
 
-def test_errors_are_clear():
+def test_malformed_input_errors_are_clear():
     with pytest.raises(ValueError, match="derivative"):
         InverseDynamics(NUM, DEN, "exact").process(np.zeros(3))
     with pytest.raises(ValueError, match="right half plane"):

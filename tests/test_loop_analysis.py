@@ -81,7 +81,7 @@ def test_with_notch_reported_as_it_comes_out():
     assert 55 < a.phase_margin_deg < 70 and 35 < a.bandwidth_hz < 50
 
 
-def test_bad_design_raises():
+def test_malformed_design_raises():
     with pytest.raises(ValueError):
         LoopDesign(NUM, DEN, (), -1.0, 20.0)
     with pytest.raises(ValueError):

@@ -24,14 +24,14 @@ def test_roundtrip(tmp_path):
     (lambda m: m["notches"][0].pop("f_d_hz"), "notches\\[0\\].f_d_hz"),
     (lambda m: m.pop("pi"), "pi"),
 ])
-def test_bad_models_name_the_key(mutate, msg):
+def test_malformed_models_name_the_key(mutate, msg):
     m = copy.deepcopy(default_model_dict())
     mutate(m)
     with pytest.raises(ValueError, match=msg):
         validate_model(m, "test")
 
 
-def test_bad_files(tmp_path):
+def test_malformed_files(tmp_path):
     with pytest.raises(ValueError, match="cannot read"):
         load_model(str(tmp_path / "missing.yaml"))
     bad = tmp_path / "bad.yaml"

@@ -80,7 +80,7 @@ def test_empty_cascade_is_identity():
 @pytest.mark.parametrize("kw", [dict(zeta_n=0.03, f_n_hz=-1, zeta_d=0.39, f_d_hz=135),
                                 dict(zeta_n=0.03, f_n_hz=95, zeta_d=0.0, f_d_hz=135),
                                 dict(zeta_n=float("inf"), f_n_hz=95, zeta_d=0.39, f_d_hz=135)])
-def test_bad_notch_parameters_raise(kw):
+def test_malformed_notch_parameters_raise(kw):
     with pytest.raises(ValueError):
         NotchParams(**kw)
 

@@ -63,7 +63,7 @@ def test_bumpless_reset_continues_the_present_command():
                                      (dict(kp=1, ki=1, u_min_v=5, u_max_v=1), "u_min"),
                                      (dict(kp=1, ki=1, anti_windup="magic"), "anti_windup"),
                                      (dict(kp=1, ki=1, slew_rate_v_per_s=0), "slew")])
-def test_bad_parameters_raise(kw, msg):
+def test_malformed_parameters_raise(kw, msg):
     with pytest.raises(ValueError, match=msg):
         PIParams(**kw)
 

@@ -48,6 +48,6 @@ def test_analyse_rerun_and_play_reproduce_the_live_experiment(ros, tmp_path):
     assert abs(m.e_pv_um - live.metrics.e_pv_um) <= 1e-12 and abs(m.e_rms_um - live.metrics.e_rms_um) <= 1e-12
 
 
-def test_replay_refuses_an_incomplete_or_foreign_bag(tmp_path):
+def test_malformed_bag_replay_refuses_an_incomplete_or_foreign_one(tmp_path):
     from piezo_bringup.replay import main
     assert main(["analyse", str(tmp_path / "no_such_bag")]) == 2

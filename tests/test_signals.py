@@ -58,7 +58,7 @@ def test_other_shapes():
     assert st[0] == 1.0 and st[-1] == 3.0
 
 
-def test_make_signal_roundtrip_and_errors():
+def test_make_signal_roundtrip_and_malformed_specs():
     for sig in (Sine(40.0, 2.0, 6.0, duration_s=0.2), Chirp(1, 50, 1, 0, duration_s=0.2),
                 BandLimitedNoise(0.1, 200.0, seed=1, duration_s=0.2)):
         again = make_signal(sig.describe())

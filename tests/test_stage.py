@@ -99,7 +99,7 @@ def test_deterministic_chunked_and_state_restore():
     assert not np.array_equal(other, a)
 
 
-def test_bad_profiles_raise():
+def test_malformed_profiles_raise():
     with pytest.raises(ValueError, match="delay_samples"):
         PAPER.with_changes(delay_samples=1000)
     with pytest.raises(ValueError, match="unknown stage profile keys"):

@@ -104,6 +104,7 @@ class BridgeClient:
         last_hb = 0.0
         held = {}
         deadline = t0 + total / self.fs + 10.0
+        heard = time.monotonic()                 # the last frame from the target
         while received < total:
             if should_stop is not None and should_stop():
                 self.servo(False)
@@ -121,7 +122,11 @@ class BridgeClient:
                 last_hb = now
             f = self._recv(stats)
             if f is None:
+                if time.monotonic() - heard > self.timeout_s:
+                    raise TimeoutError("bridge: target %s:%d silent for %.1f s at sample %d of %d"
+                                       % (self.target + (self.timeout_s, received, total)))
                 continue
+            heard = time.monotonic()
             ftype, seq, payload = f
             if ftype == bp.FAULT:
                 stats.fault = "target fault: %s" % payload[4:].decode(errors="replace")
