@@ -222,3 +222,32 @@ def test_sensor_fault_through_the_graph_aborts_latches_and_records(ros, tmp_path
     assert list(t["seq"]) == list(range(n // 1000)) and np.all(np.isfinite(t["position_um"][:AT]))
     assert np.all(t["flags"][AT:] & 8) and t["u_v"][-1] == 0.0
 
+
+
+@pytest_ros
+def test_fault_feedforward_starved_in_real_time_is_flagged_then_stops_safely(ros, tmp_path):
+    """Real time, feed-forward over DDS from a reference node too slow for it (0.5x real time):
+    every late block is flagged FF_UNDERRUN (never silently filled); once underruns have lasted
+    feedforward_timeout_s the loop ramps to the safe voltage and aborts with the reason."""
+    from piezo_bringup.launcher import Launcher
+    from test_graph import SINE, Telemetry, run_experiment
+    tel = Telemetry(ros)
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start("loop_node", {"feedforward_source": "topic", "realtime": True, "block_size": 100,
+                               "feedforward_timeout_s": 0.5, "min_telemetry_subscribers": 1})
+        la.start("reference_node", {"blocks_per_tick": 1})        # 100 blocks of 100 samples per second
+        la.start("feedforward_node")
+        la.wait_ready(60)
+        res = run_experiment(ros, "starved", "composite", dict(SINE, duration_s=5.0))
+        assert wait_for(lambda: any(b[6] for b in tel.of("starved")), 20)
+        blocks = tel.of("starved")
+    finally:
+        tel.close()
+        la.stop()
+    assert not res.success and "no feed-forward for 0.5 s" in res.message and "ramped to 0 V" in res.message, \
+        res.message
+    u = np.concatenate([b[5] for b in blocks])
+    f = np.concatenate([b[7] for b in blocks])
+    assert np.count_nonzero(f & 4) >= 0.5 * 20000                    # 0.5 s of underruns, flagged sample by sample
+    assert u[-1] == 0.0 and len(blocks) < 5 * 200                  # stopped early, at the safe voltage

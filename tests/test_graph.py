@@ -29,7 +29,8 @@ class Telemetry:
         from piezo_ros.common import as_numpy
         with self.lock:
             self.blocks.append((m.experiment_id, m.seq, m.first_sample, as_numpy(m.position_um).copy(),
-                                as_numpy(m.error).copy(), as_numpy(m.u_v).copy(), m.last))
+                                as_numpy(m.error).copy(), as_numpy(m.u_v).copy(), m.last,
+                                as_numpy(m.flags, np.uint32).copy()))
 
     def of(self, exp_id):
         with self.lock:

@@ -80,7 +80,8 @@ class LoopNode(Node):
             "realtime": (False, "pace blocks by the wall clock (else as fast as possible)", None, None),
             "publish_clock": (True, "publish /clock (simulated time)", None, None),
             "publish_model": (True, "publish the loaded model on /piezo/model at start", None, None),
-            "feedforward_timeout_s": (10.0, "longest wait for a feed-forward block, s", (0.01, 600.0), None),
+            "feedforward_timeout_s": (10.0, "longest wait for a feed-forward block (simulation), longest run of "
+                                            "feed-forward underruns (real time), s", (0.01, 600.0), None),
             "min_telemetry_subscribers": (0, "an experiment waits (up to subscriber_timeout_s) until this many "
                                           "telemetry subscribers are matched: a block sent before is lost to them",
                                           (0, 1000), None),
@@ -314,6 +315,7 @@ class LoopNode(Node):
         seq, first = 0, 0
         r_hold = 0.0
         ramped = False
+        starved = None       # first sample of a run of feed-forward underruns (real-time mode)
         while first < total or (loop.fault and not ramped):
             n = min(bs, total - first) if first < total else bs       # past the end only to finish a ramp
             if stop is None and goal_handle.is_cancel_requested:
@@ -330,6 +332,12 @@ class LoopNode(Node):
                 else:
                     if r is None:     # underrun: the reference itself is known from the spec
                         r = signal.evaluate(first, n)[0]
+                        starved = starved if starved is not None else first
+                        if (first + n - starved) / fs > timeout:     # not a hiccup: its source is gone
+                            stop = "no feed-forward for %.3g s (samples %d..%d underran)" % (
+                                timeout, starved, first + n - 1)
+                    else:
+                        starved = None
             elif stop is None:
                 r, uff = local.block(first, n)
             if stop is not None:
