@@ -312,6 +312,43 @@ def bench_graph(tmp, repeat=3):
     return rows
 
 
+def bench_shutdowns(tmp, n):
+    """SIGINT to the whole multi-process graph in the middle of an experiment, ``n`` times (what
+    Ctrl-C on a launch does under load): every process must exit 0 and the goal must be answered."""
+    import threading
+    from piezo_bringup.launcher import Launcher
+    from piezo_msgs.action import RunExperiment
+    from piezo_ros.client import ActionCaller
+    bad, unanswered = 0, 0
+    ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 60.0}
+    for i in range(n):
+        la = Launcher(log_dir=os.path.join(tmp, "shutdown-%d" % i))
+        la.start_graph("multi", {})
+        la.wait_ready(60)
+        caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_bench")
+        out = {}
+
+        def go():
+            try:
+                out["r"] = caller.call(RunExperiment.Goal(experiment_id="stop-%d" % i, controller="composite",
+                                                          reference_json=json.dumps(ref), settle_s=0.5), 60)
+            except Exception as exc:         # noqa: BLE001 -- counted
+                out["r"] = exc
+        th = threading.Thread(target=go, daemon=True)
+        th.start()
+        time.sleep(1.0 + 0.3 * (i % 4))
+        codes = la.stop(check=False)
+        th.join(30)
+        caller.close()
+        bad += any(c != 0 for c in codes.values())
+        unanswered += not hasattr(out.get("r"), "message")
+        print("bench: shutdown %d/%d: exit codes %s" % (i + 1, n, codes), flush=True)
+    return [row("graph_sigint_unclean_exits", float(bad), "graphs with a process exiting non-zero (of %d)" % n,
+                None, None, None),
+            row("graph_sigint_unanswered_goals", float(unanswered), "goals left without a result (of %d)" % n,
+                None, None, None)]
+
+
 def bench_campaign(tmp):
     """`make run` as a user runs it, everything included, against the 2-minute goal."""
     import subprocess
@@ -334,6 +371,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench"))
     ap.add_argument("--skip-graph", action="store_true", help="skip the ROS graph and bridge rows")
     ap.add_argument("--skip-campaign", action="store_true", help="skip the campaign row")
+    ap.add_argument("--shutdowns", type=int, default=10, help="SIGINTs to the graph mid-experiment (0: skip)")
     a = ap.parse_args(argv)
     n = a.samples
     rows = []
@@ -367,6 +405,9 @@ def main(argv=None):
         if not a.skip_graph:
             print("bench: multi-process graph (20 s simulated, recorded) and bridge (10.5 s real time)", flush=True)
             rows += bench_graph(tmp)
+        if not a.skip_graph and a.shutdowns > 0:
+            print("bench: %d graph shutdowns (SIGINT) in the middle of experiments" % a.shutdowns, flush=True)
+            rows += bench_shutdowns(tmp, a.shutdowns)
         if not a.skip_campaign:
             print("bench: campaign (make run)", flush=True)
             rows += bench_campaign(tmp)

@@ -160,6 +160,8 @@ def test_crash_sigint_mid_experiment_every_node_exits_0_and_the_loop_ramps(ros, 
         assert wait_for(lambda: len(tel.of("sigint")) >= 20, 30)
         codes = la.stop(check=False)
         th.join(30)
+        # the result and the last block travel on different topics: either may come first
+        assert wait_for(lambda: any(b[6] for b in tel.of("sigint")), 10), "no last (ramp) block"
         blocks = tel.of("sigint")
     finally:
         tel.close()

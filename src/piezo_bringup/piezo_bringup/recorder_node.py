@@ -18,7 +18,7 @@ import importlib
 
 from rclpy.node import Node
 
-from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SPEC_QOS, ParameterSet
+from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SPEC_QOS, EarlyMessages, ParameterSet
 
 from .bags import RECORDED_TOPICS, BagWriter, piezo_typestore
 
@@ -51,7 +51,7 @@ class RecorderNode(Node):
         self.ts = piezo_typestore()
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
         self.bags = {}          # experiment_id -> _ExperimentBag
-        self.early = {}         # experiment_id -> [(topic, t, data)] arrived before the spec
+        self.early = EarlyMessages(self.params["max_early_messages"])   # (topic, t, data) before the spec
         self.unrecorded = set()  # experiments announced without a bag_path
         self.latest_model = None
         for topic, ty in RECORDED_TOPICS.items():
@@ -83,12 +83,12 @@ class RecorderNode(Node):
                 self._open(exp_id, msg.bag_path, now, data)
             elif not msg.bag_path:
                 self.unrecorded.add(exp_id)
-                self.early.pop(exp_id, None)
+                self.early.discard(exp_id)
             return
         bag = self.bags.get(exp_id)
         if bag is None:
-            if exp_id not in self.unrecorded and len(self.early.get(exp_id, ())) < self.params["max_early_messages"]:
-                self.early.setdefault(exp_id, []).append((topic, now, data))
+            if exp_id not in self.unrecorded:
+                self.early.hold(exp_id, (topic, now, data))
             return
         self._write(exp_id, bag, topic, now, data, msg)
 
@@ -113,7 +113,7 @@ class RecorderNode(Node):
         if self.latest_model is not None:
             w.write("/piezo/model", *self.latest_model)
         w.write("/piezo/experiment", now, spec_data)
-        for topic, t, data in self.early.pop(exp_id, []):
+        for topic, t, data in self.early.release(exp_id):
             if exp_id in self.bags:
                 self._write(exp_id, bag, topic, t, data, self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic]))
 

@@ -6,7 +6,11 @@ sample).  Takes reference and u_ff from ``/piezo/feedforward``, the measurement 
 same compiled primitives as the loop kernel (so the samples equal the kernel's), sends it on
 ``/piezo/lockstep/command``, and publishes TelemetryBlocks of ``block_size`` samples.
 The controller comes from the model (``model_file``) and the experiment's controller name;
-parameter changes apply from the next experiment.
+parameter changes apply from the next experiment.  Callbacks of different topics arrive in any
+order: measurements and feed-forward of an experiment whose announcement has not arrived yet are
+held until it does, and commands wait until the plant's subscription is matched.  The plant
+re-sends a measurement that got no answer (plant_node): a repeated measurement of a sample
+already computed is answered with the same command again, never computed twice.
 """
 import numpy as np
 from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, TelemetryBlock
@@ -15,7 +19,8 @@ from rclpy.node import Node
 from piezo_core.flags import SERVO_OFF
 from piezo_core.model_file import default_model_dict, load_model
 from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_LOCKSTEP_COMMAND,
-                              TOPIC_LOCKSTEP_MEASUREMENT, TOPIC_TELEMETRY, ParameterSet, as_numpy, to_array_d)
+                              TOPIC_LOCKSTEP_MEASUREMENT, TOPIC_TELEMETRY, EarlyMessages, ParameterSet, as_numpy,
+                              to_array_d)
 from piezo_ros.conversions import telemetry_msg
 
 from .controllers import controller_config
@@ -42,6 +47,19 @@ class FeedbackNode(Node):
         self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS)
         self.create_subscription(TelemetryBlock, TOPIC_LOCKSTEP_MEASUREMENT, self._on_measurement, BLOCK_QOS)
         self.experiment = None
+        self.early = EarlyMessages()   # (callback, msg) that came before their experiment's spec
+        self.outbox = []           # commands held until the plant is matched
+        self.create_timer(0.005, self._flush_commands)
+
+    def _send(self, cmd):
+        self.outbox.append(cmd)
+        self._flush_commands()
+
+    def _flush_commands(self):
+        if self.outbox and self.pub_cmd.get_subscription_count() > 0:
+            for m in self.outbox:
+                self.pub_cmd.publish(m)
+            self.outbox = []
 
     def _on_spec(self, msg):
         if msg.experiment_id == self.experiment:
@@ -57,11 +75,16 @@ class FeedbackNode(Node):
         self.r = np.full(self.total, np.nan)
         self.uff = np.full(self.total, np.nan)
         self.waiting = {}
+        self.sent = {}             # k -> command, kept for a plant that asks again
+        self.next_k = 0
         self.acc = []
         self.seq = 0
+        for cb, m in self.early.release(msg.experiment_id):
+            cb(m)
 
     def _on_ff(self, msg):
         if msg.experiment_id != self.experiment:
+            self.early.hold(msg.experiment_id, (self._on_ff, msg))
             return
         a = int(msg.first_sample)
         r = as_numpy(msg.reference_um)
@@ -71,8 +94,14 @@ class FeedbackNode(Node):
 
     def _on_measurement(self, msg):
         if msg.experiment_id != self.experiment:
+            self.early.hold(msg.experiment_id, (self._on_measurement, msg))
             return
-        self.waiting[int(msg.first_sample)] = float(as_numpy(msg.position_um)[0])
+        k = int(msg.first_sample)
+        if k < self.next_k:        # asked again: the command got lost on the way
+            if k in self.sent:
+                self._send(self.sent[k])
+            return
+        self.waiting[k] = float(as_numpy(msg.position_um)[0])
         self._advance()
 
     def _advance(self):
@@ -91,7 +120,10 @@ class FeedbackNode(Node):
             cmd = TelemetryBlock(experiment_id=self.experiment, seq=k, first_sample=k, total_samples=self.total,
                                  sample_period_s=self.period)
             cmd.u_v = to_array_d([u])
-            self.pub_cmd.publish(cmd)
+            self._send(cmd)
+            self.sent[k] = cmd
+            self.sent.pop(k - 8, None)
+            self.next_k = k + 1
             self.acc.append((k, y, u, f))
             if len(self.acc) >= self.params["block_size"] or k + 1 >= self.total:
                 self._flush(k + 1 >= self.total)

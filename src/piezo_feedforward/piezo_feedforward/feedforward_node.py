@@ -13,7 +13,7 @@ from rclpy.node import Node
 
 from piezo_core.model_file import default_model_dict, load_model
 from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL,
-                              TOPIC_REFERENCE, ParameterSet, as_numpy, to_array_d)
+                              TOPIC_REFERENCE, EarlyMessages, ParameterSet, as_numpy, to_array_d)
 from piezo_ros.conversions import msg_to_model, spec_from_msg
 
 from .experiment import ExperimentFeedForward, warm_up
@@ -36,6 +36,7 @@ class FeedForwardNode(Node):
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
         self.create_subscription(ReferenceBlock, TOPIC_REFERENCE, self._on_reference, BLOCK_QOS)
         self.experiments = {}
+        self.early = EarlyMessages()   # reference blocks that came before their experiment's spec
         self.pending_model = None
         self.outbox = []           # blocks held until the loop's subscription is matched
         self.create_timer(0.01, self._flush)
@@ -57,11 +58,15 @@ class FeedForwardNode(Node):
             self.get_logger().error("experiment %s: %s" % (msg.experiment_id, exc))
         while len(self.experiments) > 64:
             self.experiments.pop(next(iter(self.experiments)))
+        for m in self.early.release(msg.experiment_id):
+            self._on_reference(m)
 
     def _on_reference(self, msg):
         exp = self.experiments.get(msg.experiment_id)
-        if exp is None:
-            self.get_logger().error("reference block for unknown experiment %s dropped" % msg.experiment_id)
+        if exp is None:         # its announcement is still on the way (another publisher, another order)
+            if not self.early.hold(msg.experiment_id, msg):
+                self.get_logger().error("reference blocks of unannounced experiment %s: too many, dropped"
+                                        % msg.experiment_id)
             return
         pos = as_numpy(msg.position_um)
         try:

@@ -4,8 +4,12 @@ For inspecting or replacing a stage, not for speed (one DDS exchange per sample)
 experiment is announced (``/piezo/experiment``) the stage is reset to rest and publishes the
 measurement y_0 on ``/piezo/lockstep/measurement``; each command u_k arriving on
 ``/piezo/lockstep/command`` is applied for one sample and answered with y_{k+1}.
-Messages are one-sample TelemetryBlocks (``first_sample`` = k).
+Messages are one-sample TelemetryBlocks (``first_sample`` = k).  A measurement that gets no
+command within ``resend_after_s`` is sent again (the feedback node answers a repeat with the
+same command): one lost message must not stall the lockstep for good.
 """
+import time
+
 from piezo_msgs.msg import ExperimentSpec, TelemetryBlock
 from rclpy.node import Node
 
@@ -22,6 +26,7 @@ class PlantNode(Node):
         self.params = ParameterSet(self, {
             "stage_profile": ("paper_stage", "simulated stage profile name or YAML path", None, None),
             "stage_seed": (-1, "sensor-noise seed (-1 = the profile's)", (-1, 2 ** 31 - 1), None),
+            "resend_after_s": (0.2, "re-send an unanswered measurement after this long, s", (0.001, 60.0), None),
         })
         seed = self.params["stage_seed"]
         self.stage = SimulatedStage(load_stage_profile(self.params["stage_profile"],
@@ -32,7 +37,9 @@ class PlantNode(Node):
         self.experiment = None
         self.total = 0
         self.first_pending = False
+        self.last_sent = None      # (time, message) of the measurement awaiting its command
         self.create_timer(0.005, self._start_when_matched)
+        self.create_timer(0.05, self._resend)
 
     def _publish(self, y):
         m = TelemetryBlock(experiment_id=self.experiment, seq=self.stage.sample_index,
@@ -40,6 +47,13 @@ class PlantNode(Node):
                            sample_period_s=self.stage.params.dt_s)
         m.position_um = to_array_d([y])
         self.pub.publish(m)
+        self.last_sent = (time.monotonic(), m)
+
+    def _resend(self):
+        if self.last_sent is not None and time.monotonic() - self.last_sent[0] > self.params["resend_after_s"]:
+            self.get_logger().warning("no command for sample %d: measurement sent again" % self.last_sent[1].first_sample)
+            self.pub.publish(self.last_sent[1])
+            self.last_sent = (time.monotonic(), self.last_sent[1])
 
     def _on_spec(self, msg):
         if msg.experiment_id == self.experiment:
@@ -56,11 +70,14 @@ class PlantNode(Node):
             self._publish(self.stage.measure())
 
     def _on_command(self, msg):
+        if msg.experiment_id == self.experiment and int(msg.first_sample) < self.stage.sample_index:
+            return                 # a repeat of a command already applied
         if msg.experiment_id != self.experiment or int(msg.first_sample) != self.stage.sample_index:
             self.get_logger().error("command for %s sample %d ignored (at %s sample %d)"
                                     % (msg.experiment_id, msg.first_sample, self.experiment, self.stage.sample_index))
             return
         y = self.stage.step(float(as_numpy(msg.u_v)[0]))
+        self.last_sent = None
         if self.stage.sample_index < self.total:
             self._publish(y)
 

@@ -8,7 +8,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MODEL", "TOPIC_EXPERIMENT",
            "TOPIC_METRICS", "TOPIC_LOCKSTEP_MEASUREMENT", "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT", "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
-           "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "ParameterSet"]
+           "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "ParameterSet",
+           "EarlyMessages"]
 
 TOPIC_REFERENCE = "/piezo/reference"
 TOPIC_FEEDFORWARD = "/piezo/feedforward"
@@ -110,3 +111,35 @@ class ParameterSet:
 
     def __getitem__(self, name):
         return self.values[name]
+
+
+class EarlyMessages:
+    """Messages of experiments whose announcement has not arrived yet, held until it does.
+
+    Callbacks of different topics -- and messages from different publishers -- arrive in any
+    order, so a block can come before the ExperimentSpec that gives it meaning; dropping it would
+    leave a hole (or stall a lockstep for good).  At most ``per_experiment`` messages of at most
+    ``experiments`` experiments are held (the oldest experiment goes first).
+    """
+
+    def __init__(self, per_experiment=100000, experiments=8):
+        self.per_experiment = int(per_experiment)
+        self.experiments = int(experiments)
+        self._held = {}
+
+    def hold(self, experiment_id, item):
+        """Keep ``item``; False if the bound for this experiment is reached (the item is dropped)."""
+        q = self._held.setdefault(experiment_id, [])
+        if len(q) >= self.per_experiment:
+            return False
+        q.append(item)
+        while len(self._held) > self.experiments:
+            self._held.pop(next(iter(self._held)))
+        return True
+
+    def release(self, experiment_id):
+        """The held items of an experiment, in arrival order (and forget them)."""
+        return self._held.pop(experiment_id, [])
+
+    def discard(self, experiment_id):
+        self._held.pop(experiment_id, None)
