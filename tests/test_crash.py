@@ -65,7 +65,7 @@ def test_crash_recorder_killed_mid_experiment_bag_recovers_all_but_the_last_seco
         killed_at = len(tel.of("crash"))
         th.join(60)
         assert out["result"].success                                   # the loop does not depend on the recorder
-        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "node gone: recorder_node"), 10)
+        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "node gone: recorder_node"), 30)
     finally:
         tel.close()
         diag.close()
@@ -102,7 +102,7 @@ def test_crash_feedforward_node_killed_loop_ramps_to_safe_and_monitor_names_it(r
         res = out["result"]
         assert not res.success and "feed-forward publisher gone" in res.message, res.message
         assert "output ramped to 0 V" in res.message
-        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "feedforward_node"), 10)
+        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "feedforward_node"), 30)
         assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30)
     finally:
         diag.close()
@@ -136,7 +136,7 @@ def test_crash_loop_node_killed_bridge_target_ramps_to_safe(ros, tmp_path):
         assert "action server is gone" in str(out.get("error")), out      # the client is not left waiting
         # heartbeat lost (0.5 s): the target ramps its output to the safe voltage and says so
         assert wait_for(lambda: diag.has("piezo/target_emulator", DiagnosticStatus.ERROR, "fault 1"), 10)
-        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "node gone: loop_node"), 10)
+        assert wait_for(lambda: diag.has("piezo/graph", DiagnosticStatus.ERROR, "node gone: loop_node"), 30)
         last = [s for a in diag.msgs for s in a.status if s.name == "piezo/target_emulator"][-1]
         values = {kv.key: kv.value for kv in last.values}
         assert values.get("safe_ramps") == "1" and float(values["u_v"]) == 0.0, values

@@ -16,7 +16,8 @@ export VIRTUAL_ENV="$VENV"
 # DDS never leaves loopback (workplace rule; also the only setting under which processes here
 # discover each other, see README).
 export ROS_LOCALHOST_ONLY=1
-# A 2 s participant lease (instead of 20 s): a killed process leaves the graph in 2 s.
+# UDP on loopback only (no shared memory), a 6 s participant lease (instead of 20 s): a killed
+# process leaves the graph in about 6 s.
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$ROOT/src/piezo_bringup/config/fastdds_profile.xml}"
 export PIEZO_NUMBA_CACHE="$ROOT/build/numba-cache"
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"

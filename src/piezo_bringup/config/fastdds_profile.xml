@@ -8,9 +8,11 @@
     with SIGKILL cannot leave a shared-memory port behind that breaks the next process which
     reuses its participant id (Fast DDS 2.14 issues #5053, #5469; seen here: a graph started
     after a crash test lost its messages).
-  * Participant lease 2 s instead of 20 s: a killed process leaves the ROS graph (node names,
-    publisher and subscriber counts) after about 2 s; the monitor node and the loop node rely on
-    that to name a node that is gone and to stop safely.
+  * Participant lease 6 s (announced every 0.5 s) instead of 20 s (every 3 s): a killed process
+    leaves the ROS graph (node names, publisher and subscriber counts) after about 6 s; the monitor
+    node and the loop node rely on that to name a node that is gone and to stop safely.  A 2 s
+    lease was tried: under full load a busy recorder was now and then declared gone by mistake,
+    unmatched and matched again, and the telemetry of one experiment never reached its bag.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -28,8 +30,8 @@
       <useBuiltinTransports>false</useBuiltinTransports>
       <builtin>
         <discovery_config>
-          <leaseDuration><sec>2</sec><nanosec>0</nanosec></leaseDuration>
-          <leaseAnnouncement><sec>0</sec><nanosec>400000000</nanosec></leaseAnnouncement>
+          <leaseDuration><sec>6</sec><nanosec>0</nanosec></leaseDuration>
+          <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
         </discovery_config>
       </builtin>
     </rtps>

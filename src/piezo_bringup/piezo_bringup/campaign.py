@@ -57,6 +57,17 @@ class Progress:
         print("[%5.1f s] [%2d/%d] %s" % (time.monotonic() - self.t0, self.done, self.total, text), flush=True)
 
 
+def _ranges(seq):
+    """'0-17, 19-29' for the sequence numbers present."""
+    out, seq = [], sorted(int(x) for x in seq)
+    for x in seq:
+        if out and x == out[-1][1] + 1:
+            out[-1][1] = x
+        else:
+            out.append([x, x])
+    return ", ".join("%d-%d" % (a, b) if a != b else "%d" % a for a, b in out) or "none"
+
+
 def run_campaign(out_root="results", config=None, params_file=None, stage_profile=None):
     """Run everything; returns the results folder."""
     from piezo_msgs.action import Identify, RunExperiment
@@ -129,9 +140,22 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
         end = time.monotonic() + 60
         while not all(os.path.exists(os.path.join(b, "metadata.yaml")) for b in bags):
             if time.monotonic() > end:
-                raise RuntimeError("bags not closed by the recorder: %s"
-                                   % [b for b in bags if not os.path.exists(os.path.join(b, "metadata.yaml"))])
+                open_ = [b for b in bags if not os.path.exists(os.path.join(b, "metadata.yaml"))]
+                raise RuntimeError("bags not closed by the recorder: %s (%s); see %s"
+                                   % (open_, ", ".join("%s %s" % (os.path.basename(b), "open" if os.path.isdir(b)
+                                                                  else "never opened") for b in open_),
+                                      os.path.join(out, "logs", "recorder_node.log")))
             time.sleep(0.1)
+        from .bags import read_telemetry
+        broken = []
+        for b in bags:                   # every bag must hold its experiment's whole telemetry
+            t = read_telemetry(b)
+            if not t["complete"]:
+                broken.append("%s: %d of %d samples, blocks %s" % (os.path.basename(b), t["position_um"].size,
+                                                                    t["total_samples"], _ranges(t["seq"])))
+        if broken:
+            raise RuntimeError("incomplete bags: %s" % "; ".join(broken))
+        prog.say("all %d bags complete" % len(bags))
     finally:
         for c in (ident, exp):
             if c is not None:

@@ -7,7 +7,8 @@ latest model and the spec are written first).  Messages are routed by their expe
 callbacks of different topics arrive in any order, so one that comes before its experiment's
 spec is held until the spec arrives -- and model and diagnostics go to every open bag.  A bag
 closes once its last telemetry block and the monitor's metrics are in, or ``close_after_s``
-after that last block.
+after that last block -- or, if the last block never comes (its sender died), after
+``idle_close_s`` without a message for it, with a warning: a bag is never left open.
 
 Every ``flush_period_s`` the open bags hand what they hold to the operating system: killed
 with SIGKILL, the recorder loses at most that much of the latest data; ``piezo_replay recover``
@@ -36,6 +37,7 @@ class _ExperimentBag:
         self.telemetry_done = False
         self.metrics_done = False
         self.close_at = None
+        self.last_write = time.monotonic()
 
 
 class RecorderNode(Node):
@@ -44,6 +46,8 @@ class RecorderNode(Node):
         self.params = ParameterSet(self, {
             "bag_path": ("", "one bag for the whole run ('' = only per-experiment bags)", None, None),
             "close_after_s": (2.0, "close an experiment's bag this long after its last block, s", (0.0, 600.0), None),
+            "idle_close_s": (10.0, "close a bag whose last block never came after this long without a message, s",
+                             (0.1, 3600.0), None),
             "max_early_messages": (20000, "messages held per experiment until its spec arrives", (0, 10 ** 7), None),
             "flush_period_s": (0.5, "open bags are flushed this often: a crash loses at most this much, s",
                                (0.05, 60.0), None),
@@ -94,6 +98,7 @@ class RecorderNode(Node):
 
     def _write(self, exp_id, bag, topic, now, data, msg):
         bag.writer.write(topic, now, data)
+        bag.last_write = time.monotonic()
         if topic == "/piezo/telemetry" and msg.last:
             bag.telemetry_done = True
             bag.close_at = time.monotonic() + self.params["close_after_s"]
@@ -126,6 +131,11 @@ class RecorderNode(Node):
     def _maybe_close(self):
         now = time.monotonic()
         for exp_id in [k for k, b in self.bags.items() if b.close_at is not None and now >= b.close_at]:
+            self._close(exp_id)
+        idle = self.params["idle_close_s"]
+        for exp_id in [k for k, b in self.bags.items() if b.close_at is None and now - b.last_write > idle]:
+            self.get_logger().warning("experiment %s: no message for %.3g s and no last telemetry block: bag closed "
+                                      "incomplete" % (exp_id, idle))
             self._close(exp_id)
 
     def _close(self, exp_id):

@@ -118,7 +118,7 @@ def run_nodes(factories, args=None, stop_timeout_s=10.0):
         while any(w.busy() for n in nodes for w in _workers(n)) and time.monotonic() < end and rclpy.ok():
             ex.spin_once(timeout_sec=0.05)
         if aborted:                # let the aborted work's results and statuses reach their clients
-            end = time.monotonic() + 0.3
+            end = time.monotonic() + 1.0
             while time.monotonic() < end and rclpy.ok():
                 ex.spin_once(timeout_sec=0.05)
     except ExternalShutdownException:
