@@ -341,8 +341,11 @@ def bench_shutdowns(tmp, n):
         th.join(30)
         caller.close()
         bad += any(c != 0 for c in codes.values())
-        unanswered += not hasattr(out.get("r"), "message")
-        print("bench: shutdown %d/%d: exit codes %s" % (i + 1, n, codes), flush=True)
+        r = out.get("r")
+        answered = hasattr(r, "success")
+        unanswered += not answered
+        print("bench: shutdown %d/%d: exit codes %s; goal: %s" % (i + 1, n, codes, getattr(r, "message", repr(r))),
+              flush=True)
     return [row("graph_sigint_unclean_exits", float(bad), "graphs with a process exiting non-zero (of %d)" % n,
                 None, None, None),
             row("graph_sigint_unanswered_goals", float(unanswered), "goals left without a result (of %d)" % n,

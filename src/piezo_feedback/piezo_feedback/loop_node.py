@@ -208,7 +208,7 @@ class LoopNode(Node):
                                 % (reason, self.guard.safe_voltage_v))
 
     def _on_goal(self, goal):
-        return GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT
+        return GoalResponse.REJECT if self.busy.locked() or self.worker.stopping.is_set() else GoalResponse.ACCEPT
 
     # ---- the experiment ----------------------------------------------------------------------
     def make_spec(self, goal):

@@ -69,7 +69,8 @@ class IdentNode(Node):
         self.busy = threading.Lock()
         self.worker = Worker(self, "identification")
         ActionServer(self, Identify, ACTION_IDENTIFY, execute_callback=self._execute, callback_group=self.cb,
-                     goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT)
+                     goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() or self.worker.stopping.is_set()
+                     else GoalResponse.ACCEPT)
 
     def _on_model(self, msg):
         try:

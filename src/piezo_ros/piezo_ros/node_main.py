@@ -113,9 +113,16 @@ def run_nodes(factories, args=None, stop_timeout_s=10.0):
             hook = getattr(n, "request_stop", None)
             if hook:
                 hook()
-        aborted = any(w.busy() for n in nodes for w in _workers(n))
-        end = time.monotonic() + stop_timeout_s
-        while any(w.busy() for n in nodes for w in _workers(n)) and time.monotonic() < end and rclpy.ok():
+        # keep spinning: queued callbacks (a goal accepted just before the signal) still run, see the
+        # stop and answer; running work finishes its safe stop
+        t = time.monotonic()
+        grace, end = t + 0.3, t + stop_timeout_s
+        aborted = False
+        while rclpy.ok() and time.monotonic() < end:
+            busy = any(w.busy() for n in nodes for w in _workers(n))
+            aborted = aborted or busy
+            if not busy and time.monotonic() >= grace:
+                break
             ex.spin_once(timeout_sec=0.05)
         if aborted:                # let the aborted work's results and statuses reach their clients
             end = time.monotonic() + 1.0
