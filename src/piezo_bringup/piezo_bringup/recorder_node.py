@@ -56,7 +56,7 @@ class RecorderNode(Node):
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
         self.bags = {}          # experiment_id -> _ExperimentBag
         self.early = EarlyMessages(self.params["max_early_messages"])   # (topic, t, data) before the spec
-        self.unrecorded = set()  # experiments announced without a bag_path
+        self.unrecorded = set()  # experiments announced without a bag_path, or whose bag is closed
         self.latest_model = None
         for topic, ty in RECORDED_TOPICS.items():
             pkg, _, name = ty.split("/")
@@ -83,7 +83,9 @@ class RecorderNode(Node):
         msg = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
         exp_id = msg.experiment_id
         if topic == "/piezo/experiment":
-            if msg.bag_path and exp_id not in self.bags:
+            if exp_id in self.bags or exp_id in self.unrecorded:
+                return                   # announced again (a latched spec re-delivered): nothing new
+            if msg.bag_path:
                 self._open(exp_id, msg.bag_path, now, data)
             elif not msg.bag_path:
                 self.unrecorded.add(exp_id)
@@ -140,6 +142,7 @@ class RecorderNode(Node):
 
     def _close(self, exp_id):
         bag = self.bags.pop(exp_id, None)
+        self.unrecorded.add(exp_id)      # what comes after the close is not held for a bag that will not reopen
         if bag is not None:
             bag.writer.close()
             self.get_logger().info("bag %s closed (%d messages)" % (bag.writer.path, bag.writer.count))
