@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import wait_for
-from test_graph import SINE, Telemetry, run_experiment
+from test_graph import SINE, Telemetry, run_experiment, start_loop_monitor_recorder
 
 pytestmark = pytest.mark.ros
 
@@ -54,10 +54,9 @@ def test_crash_recorder_killed_mid_experiment_bag_recovers_all_but_the_last_seco
     tel, diag = Telemetry(ros), Diagnostics(ros)
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
-        la.start("loop_node", {"realtime": True, "min_telemetry_subscribers": 3})
-        la.start("monitor_node", {"watch_nodes": "loop_node,recorder_node", "diagnostics_period_s": 0.2})
-        rec = la.start("recorder_node")
-        la.wait_ready(60)
+        start_loop_monitor_recorder(la, 3, loop={"realtime": True},
+                                    monitor={"watch_nodes": "loop_node,recorder_node", "diagnostics_period_s": 0.2})
+        rec = la.procs["recorder_node"]
         th, out = _in_thread(run_experiment, ros, "crash", "composite", dict(SINE, duration_s=4.0),
                              bag_path=str(bag))
         assert wait_for(lambda: len(tel.of("crash")) >= 40, 30)          # 2 s of real-time telemetry

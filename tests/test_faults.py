@@ -180,7 +180,7 @@ def test_sensor_fault_through_the_graph_aborts_latches_and_records(ros, tmp_path
     from piezo_bringup.launcher import Launcher
     from piezo_msgs.srv import ResetLoop, SetServo
     from piezo_ros.client import call_service
-    from test_graph import SINE, Telemetry, run_experiment
+    from test_graph import SINE, Telemetry, run_experiment, start_loop_monitor_recorder
     import yaml
     from piezo_core.stage import load_stage_profile
     profile = tmp_path / "faulty_stage.yaml"
@@ -192,10 +192,8 @@ def test_sensor_fault_through_the_graph_aborts_latches_and_records(ros, tmp_path
     la = Launcher(log_dir=str(tmp_path / "logs"))
     bag = tmp_path / "bags" / "faulty"
     try:
-        la.start("loop_node", {"stage_profile": str(profile), "min_telemetry_subscribers": 3, "soft_max_um": 9.0})
-        la.start("monitor_node", {"watch_nodes": "loop_node,recorder_node", "diagnostics_period_s": 0.2})
-        la.start("recorder_node")
-        la.wait_ready(60)
+        start_loop_monitor_recorder(la, 3, loop={"stage_profile": str(profile), "soft_max_um": 9.0},
+                                    monitor={"watch_nodes": "loop_node,recorder_node", "diagnostics_period_s": 0.2})
         beyond = run_experiment(ros, "beyond", "composite", dict(SINE, amplitude=4.0))    # up to 10 um
         assert not beyond.success and "beyond the position soft limits" in beyond.message, beyond.message
         res = run_experiment(ros, "faulty", "composite", dict(SINE, duration_s=1.0), bag_path=str(bag))

@@ -52,6 +52,15 @@ def run_experiment(ros, exp_id, controller="composite", reference=SINE, settle_s
         cli.close()
 
 
+def start_loop_monitor_recorder(la, subscribers=2, loop=None, monitor=None):
+    """Loop, monitor and recorder processes, up; the loop streams once ``subscribers`` telemetry
+    subscribers are matched (monitor, recorder, and the test's own if it listens)."""
+    la.start("loop_node", dict(loop or {}, min_telemetry_subscribers=subscribers))
+    la.start("monitor_node", monitor or {})
+    la.start("recorder_node")
+    la.wait_ready(60)
+
+
 def collect(ros, tmp_path, graph, exp_id, **kw):
     from piezo_bringup.launcher import GRAPHS, Launcher
     tel = Telemetry(ros)
@@ -162,10 +171,7 @@ def test_recorder_writes_one_complete_bag_per_experiment(ros, tmp_path):
     bag = tmp_path / "bags" / "exp-rec"
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
-        la.start("loop_node", {"min_telemetry_subscribers": 2})
-        la.start("monitor_node")
-        la.start("recorder_node")
-        la.wait_ready(60)
+        start_loop_monitor_recorder(la)
         res = run_experiment(ros, "exp-rec", "pi_notch", bag_path=str(bag))
         assert res.success
         assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30), "bag not closed"

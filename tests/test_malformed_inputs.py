@@ -7,7 +7,7 @@ import math
 import pytest
 
 from conftest import call_service, wait_for
-from test_graph import SINE, Telemetry, run_experiment
+from test_graph import SINE, Telemetry, run_experiment, start_loop_monitor_recorder
 
 pytestmark = pytest.mark.ros
 
@@ -47,10 +47,7 @@ def test_malformed_goals_models_and_parameters_are_refused_and_nothing_is_lost(r
     bag = tmp_path / "bags" / "good"
     pub = ros.create_publisher(PiezoModel, "/piezo/model", LATCHED_QOS)
     try:
-        la.start("loop_node", {"min_telemetry_subscribers": 3})
-        la.start("monitor_node")
-        la.start("recorder_node")
-        la.wait_ready(60)
+        start_loop_monitor_recorder(la, subscribers=3)
         caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
         try:
             for controller, ref, settle, words in BAD_GOALS:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from conftest import wait_for
-from test_graph import SINE, Telemetry, run_experiment
+from test_graph import SINE, Telemetry, run_experiment, start_loop_monitor_recorder
 
 pytestmark = pytest.mark.ros
 
@@ -16,10 +16,7 @@ def test_analyse_rerun_and_play_reproduce_the_live_experiment(ros, tmp_path):
     bag = tmp_path / "bags" / "live"
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
-        la.start("loop_node", {"min_telemetry_subscribers": 2})
-        la.start("monitor_node")
-        la.start("recorder_node")
-        la.wait_ready(60)
+        start_loop_monitor_recorder(la)
         live = run_experiment(ros, "live", "pi_notch", bag_path=str(bag))
         assert live.success
         assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30)

@@ -11,8 +11,6 @@ A sensor fault (``FLAG_SENSOR_FAULT``) is an alarm at once (ERROR); the metrics 
 samples before it only.  ``watch_nodes`` lists the nodes of the graph (the launcher sets it):
 one that was up and is gone is an ERROR on ``piezo/graph`` naming it, within one period.
 """
-import time
-
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezo_msgs.msg import ExperimentSpec, TelemetryBlock, TrackingMetrics
@@ -97,7 +95,6 @@ class MonitorNode(Node):
         self.specs = {}
         self.tallies = {}
         self.early = EarlyMessages()   # telemetry that came before its experiment's announcement
-        self.early_since = {}
         self.last = None
         self.alarm = None
         self.create_timer(self.params["diagnostics_period_s"], self._diagnostics)
@@ -105,15 +102,12 @@ class MonitorNode(Node):
 
     def _on_spec(self, msg):
         self.specs[msg.experiment_id] = spec_from_msg(msg)
-        self.early_since.pop(msg.experiment_id, None)
         for m in self.early.release(msg.experiment_id):
             self._on_telemetry(m)
 
     def _unannounced(self, grace_s=2.0):
         """Telemetry whose announcement never came: tallied without a settle window, after a grace."""
-        now = time.monotonic()
-        for exp_id in [k for k, t0 in self.early_since.items() if now - t0 > grace_s]:
-            del self.early_since[exp_id]
+        for exp_id in self.early.waiting_longer_than(grace_s):
             self.specs.setdefault(exp_id, {})
             self.get_logger().warning("experiment %s was never announced: metrics over all its samples" % exp_id)
             for m in self.early.release(exp_id):
@@ -122,7 +116,6 @@ class MonitorNode(Node):
     def _on_telemetry(self, msg):
         if msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies:
             self.early.hold(msg.experiment_id, msg)     # the announcement is on another topic: any order
-            self.early_since.setdefault(msg.experiment_id, time.monotonic())
             return
         t = self.tallies.get(msg.experiment_id)
         if t is None:

@@ -87,7 +87,7 @@ class RecorderNode(Node):
                 return                   # announced again (a latched spec re-delivered): nothing new
             if msg.bag_path:
                 self._open(exp_id, msg.bag_path, now, data)
-            elif not msg.bag_path:
+            else:
                 self.unrecorded.add(exp_id)
                 self.early.discard(exp_id)
             return

@@ -125,12 +125,18 @@ def stream_payload(experiment, first, r, uff):
     return struct.pack("<QQII", experiment, first, r.size, 0) + r.tobytes() + uff.tobytes()
 
 
-def parse_stream(p):
+def _block_header(p, what, bytes_per_sample):
+    """(experiment, first_sample, n) of a STREAM/TELEMETRY payload whose length must match n."""
     if len(p) < 24:
-        raise FrameError("STREAM payload too short")
+        raise FrameError("%s payload too short" % what)
     exp, first, n, _ = struct.unpack_from("<QQII", p)
-    if len(p) != 24 + 16 * n:
-        raise FrameError("STREAM payload of %d bytes for %d samples" % (len(p), n))
+    if len(p) != 24 + bytes_per_sample * n:
+        raise FrameError("%s payload of %d bytes for %d samples" % (what, len(p), n))
+    return exp, first, n
+
+
+def parse_stream(p):
+    exp, first, n = _block_header(p, "STREAM", 16)
     r = np.frombuffer(p, "<f8", n, 24).astype(np.float64)
     uff = np.frombuffer(p, "<f8", n, 24 + 8 * n).astype(np.float64)
     if not (np.all(np.isfinite(r)) and np.all(np.isfinite(uff))):
@@ -145,11 +151,7 @@ def telemetry_payload(experiment, first, u, y, flags):
 
 
 def parse_telemetry(p):
-    if len(p) < 24:
-        raise FrameError("TELEMETRY payload too short")
-    exp, first, n, _ = struct.unpack_from("<QQII", p)
-    if len(p) != 24 + 20 * n:
-        raise FrameError("TELEMETRY payload of %d bytes for %d samples" % (len(p), n))
+    exp, first, n = _block_header(p, "TELEMETRY", 20)
     u = np.frombuffer(p, "<f8", n, 24).astype(np.float64)
     y = np.frombuffer(p, "<f8", n, 24 + 8 * n).astype(np.float64)
     flags = np.frombuffer(p, "<u4", n, 24 + 16 * n).astype(np.uint32)

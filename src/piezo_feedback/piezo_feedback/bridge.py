@@ -129,8 +129,8 @@ class BridgeClient:
             heard = time.monotonic()
             ftype, seq, payload = f
             if ftype == bp.FAULT:
+                # every frame before it was delivered as it came (the target sends them first)
                 stats.fault = "target fault: %s" % payload[4:].decode(errors="replace")
-                self._drain(stats, last_seq, held, received, on_samples)
                 return stats
             if ftype != bp.TELEMETRY:
                 continue
@@ -150,14 +150,6 @@ class BridgeClient:
         stats.late_samples = int(status[2] - status0[2])
         stats.target_dropped = int(status[1] - status0[1])
         return stats
-
-    def _drain(self, stats, last_seq, held, received, on_samples):
-        """After a FAULT: deliver the telemetry already held, in order, up to the first gap."""
-        while received in held:
-            u, y, flags = held.pop(received)
-            on_samples(received, u, y, flags)
-            received += u.size
-        stats.samples_received = received
 
     def close(self):
         self.sock.close()

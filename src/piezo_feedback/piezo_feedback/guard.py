@@ -117,15 +117,6 @@ class GuardParams:
         p[GP_XMIN], p[GP_XMAX] = self.soft_min_um, self.soft_max_um
         return p
 
-    @classmethod
-    def from_vector(cls, p, sample_rate_hz):
-        p = np.asarray(p, dtype=float)
-        if p.shape != (GP_LEN,) or not np.all(np.isfinite(p[:GP_XMIN])):
-            raise PiezoValueError("guard vector must hold %d values, the first %d finite" % (GP_LEN, GP_XMIN))
-        return cls(y_min_um=p[GP_YMIN], y_max_um=p[GP_YMAX], stuck_samples=int(p[GP_STUCK]),
-                   safe_voltage_v=p[GP_SAFE_V], safe_slew_v_per_s=p[GP_SAFE_DU] * sample_rate_hz,
-                   sample_rate_hz=sample_rate_hz, soft_min_um=p[GP_XMIN], soft_max_um=p[GP_XMAX])
-
 
 def describe_fault(code, at_sample):
     """Human-readable reason of a latched fault."""

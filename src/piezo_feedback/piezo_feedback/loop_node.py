@@ -373,9 +373,9 @@ class LoopNode(Node):
                 lag = t0 + first / fs - time.monotonic()
                 if lag > 0:
                     time.sleep(lag)
+        with self._ff_cv:
+            self._ff.pop(exp_id, None)
         if loop.fault:
-            with self._ff_cv:
-                self._ff.pop(exp_id, None)
             how = "output ramped to %g V at %g V/s (%d samples recorded)" % (
                 self.guard.safe_voltage_v, self.guard.safe_slew_v_per_s, first)
             if stop is None:                                   # the sensor guard: latched until reset
@@ -385,8 +385,6 @@ class LoopNode(Node):
                 goal_handle.canceled()
                 return RunExperiment.Result(success=False, message="%s; %s" % (stop, how))
             raise StopRequested("%s; %s" % (stop, how))
-        with self._ff_cv:
-            self._ff.pop(exp_id, None)
         met = compute_metrics(error, settle_samples=spec["settle_samples"])
         goal_handle.succeed()
         res = RunExperiment.Result(success=True, message="ok", n_samples=total, lost_blocks=0, flags_seen=flags_seen)

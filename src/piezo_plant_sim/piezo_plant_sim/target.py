@@ -61,11 +61,9 @@ class TargetEmulator:
         self.address = self.sock.getsockname()
         self.telemetry_samples = int(telemetry_samples)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
-        self.safe_voltage_v = float(safe_voltage_v)
-        self.safe_slew = float(safe_slew_v_per_s)
         self.chunk = int(chunk_samples)
-        self.guard = guard or GuardParams.for_stage(self.stage.params, safe_voltage_v=self.safe_voltage_v,
-                                                    safe_slew_v_per_s=self.safe_slew)
+        self.guard = guard or GuardParams.for_stage(self.stage.params, safe_voltage_v=safe_voltage_v,
+                                                    safe_slew_v_per_s=safe_slew_v_per_s)
         self.client = None
         self.loop = None
         self.running = False
@@ -212,7 +210,7 @@ class TargetEmulator:
             self.fault = bp.FAULT_SENSOR
             self.counts["sensor_faults"] += 1
             self._send(bp.FAULT, struct.pack("<I", self.fault) + (
-                "%s; output ramped to %g V" % (self.loop.guard.describe(), self.safe_voltage_v)).encode())
+                "%s; output ramped to %g V" % (self.loop.guard.describe(), self.guard.safe_voltage_v)).encode())
         if self.done >= self.total:
             self.running = False
             self._status()
@@ -221,14 +219,14 @@ class TargetEmulator:
         """Heartbeat lost: stop, ramp the output to the safe voltage at a bounded slew, report."""
         self.running = False
         self.fault = bp.FAULT_HEARTBEAT_LOST
-        step = self.safe_slew / self.fs
-        u = self.u_last
-        n = int(np.ceil(abs(u - self.safe_voltage_v) / step))
-        hold = self.stage.params.delay_samples + 2          # until the delayed command reaches the amplifier
-        ramp = np.clip(u + np.sign(self.safe_voltage_v - u) * step * np.arange(1, n + hold + 1),
-                       min(u, self.safe_voltage_v), max(u, self.safe_voltage_v))
-        self.loop.run(np.zeros(ramp.size), ramp, MODE_OPEN)
-        self.u_last = float(ramp[-1])
+        self.loop.guard.trip(self.loop.sample_index)     # the guard's ramp, as after any other stop
+        while True:                       # the PC is gone: no pacing to keep, ramp at once
+            rec = self.loop.run(np.zeros(self.chunk), np.zeros(self.chunk), MODE_OPEN)
+            if not int(rec.flags[-1]) & SAFE_RAMP:
+                break
+        # hold until the delayed command has reached the amplifier
+        self.loop.run(np.zeros(self.stage.params.delay_samples + 2), None, MODE_OPEN)
+        self.u_last = float(rec.u_v[-1])
         self.counts["safe_ramps"] += 1
         self._send(bp.FAULT, struct.pack("<I", self.fault) + b"heartbeat lost: output ramped to the safe voltage")
 

@@ -9,6 +9,7 @@ thread, only while a call is in progress.
 import itertools
 import os
 import threading
+import time
 
 __all__ = ["ActionCaller", "call_service", "SpunNode"]
 
@@ -33,7 +34,6 @@ class ActionCaller:
     def _spin_until(self, future, timeout_s, what, gone_after_s=2.0):
         """Spin until ``future`` is done; a server that disappears (its node died) is an error
         after ``gone_after_s``, not a wait for the whole timeout."""
-        import time
         end = time.monotonic() + timeout_s
         gone = None
         while not future.done():

@@ -1,6 +1,7 @@
 """Topic names, QoS profiles, array conversion and validated parameters for the piezo nodes."""
 import array
 import math
+import time
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -126,20 +127,29 @@ class EarlyMessages:
         self.per_experiment = int(per_experiment)
         self.experiments = int(experiments)
         self._held = {}
+        self._since = {}           # experiment_id -> monotonic time its first message was held
 
     def hold(self, experiment_id, item):
         """Keep ``item``; False if the bound for this experiment is reached (the item is dropped)."""
         q = self._held.setdefault(experiment_id, [])
+        self._since.setdefault(experiment_id, time.monotonic())
         if len(q) >= self.per_experiment:
             return False
         q.append(item)
         while len(self._held) > self.experiments:
-            self._held.pop(next(iter(self._held)))
+            self.discard(next(iter(self._held)))
         return True
 
     def release(self, experiment_id):
         """The held items of an experiment, in arrival order (and forget them)."""
+        self._since.pop(experiment_id, None)
         return self._held.pop(experiment_id, [])
 
     def discard(self, experiment_id):
+        self._since.pop(experiment_id, None)
         self._held.pop(experiment_id, None)
+
+    def waiting_longer_than(self, seconds):
+        """Experiments whose first held message is older than ``seconds``."""
+        now = time.monotonic()
+        return [k for k, t in self._since.items() if now - t > seconds]

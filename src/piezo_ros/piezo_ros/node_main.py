@@ -6,8 +6,8 @@ node's own, awaited by an ``async`` action callback, so the executor keeps servi
 subscriptions and cancel requests meanwhile.
 
 Shutdown is ordered, never asynchronous: the signal handler only sets an event; the main loop
-then asks every node to stop (``request_stop``: running work aborts with its reason and leaves
-the plant in its safe state), keeps spinning until that work has finished and its results are
+then tells every :class:`Worker` of the nodes to stop (running work aborts with its reason and
+leaves the plant in its safe state), keeps spinning until that work has finished and its results are
 sent, and only then destroys the nodes and the context.  (rclpy's own SIGINT handling raises
 KeyboardInterrupt wherever the main thread happens to be -- inside message conversion, say --
 and shuts the context down under callbacks still running in other threads: the occasional
@@ -110,9 +110,6 @@ def run_nodes(factories, args=None, stop_timeout_s=10.0):
         for n in nodes:
             for w in _workers(n):
                 w.request_stop()
-            hook = getattr(n, "request_stop", None)
-            if hook:
-                hook()
         # keep spinning: queued callbacks (a goal accepted just before the signal) still run, see the
         # stop and answer; running work finishes its safe stop
         t = time.monotonic()
