@@ -29,7 +29,7 @@ from piezo_core.bouc_wen import bouc_wen_fitness_many  # noqa: E402
 from piezo_core.model_file import default_model_dict  # noqa: E402
 from piezo_core.signals import Sine  # noqa: E402
 from piezo_core.stage import SimulatedStage, load_stage_profile  # noqa: E402
-from piezo_feedback.controllers import controller_config  # noqa: E402
+from piezo_feedback.controller_config import controller_config  # noqa: E402
 from piezo_feedback.kernel import ClosedLoop  # noqa: E402
 from piezo_feedforward.feedforward import FeedForward  # noqa: E402
 from piezo_ident.bouc_wen_fit import DEFAULT_BOUNDS, _to_theta, fit_bouc_wen  # noqa: E402
@@ -96,7 +96,7 @@ def bench_python_control(cfg, stage, r, uff, n):
     ref = reference_impl.RefStage(stage)
     nx = ref.n
     nd = stage.delay_samples
-    Ad, Bd, C = np.array(ref.Ad), np.array(ref.Bd), np.array(ref.C)
+    Ad, Bd = np.array(ref.Ad), np.array(ref.Bd)
     p = cfg.pi
     ns = sos.shape[0]
     # state: notch (2 ns), integral, u_prev, h, v_prev, creep, delay line (nd), x (nx), k

@@ -51,7 +51,7 @@ class RefStage:
         self.p = params
         A, B, C = params.continuous_state_space()
         Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete((A, B[:, None], C[None, :], np.zeros((1, 1))),
-                                                       params.dt_s, method="zoh")
+                                                      params.dt_s, method="zoh")
         self.Ad = Ad.tolist()
         self.Bd = Bd[:, 0].tolist()
         self.C = C.tolist()
@@ -122,20 +122,20 @@ class RefPI:
         self.kp, self.ki, self.dt = kp, ki, dt
         self.umin, self.umax, self.du = umin, umax, slew * dt
         self.aw, self.kb = aw, kb
-        self.I = 0.0
+        self.integral = 0.0
         self.up = u0
 
     def step(self, e, uff):
-        un = uff + self.kp * e + self.I
+        un = uff + self.kp * e + self.integral
         u = min(max(un, self.umin), self.umax)
         u = min(max(u, self.up - self.du), self.up + self.du)
         if self.aw == "back_calculation":
-            self.I += self.dt * (self.ki * e + self.kb * (u - un))
+            self.integral += self.dt * (self.ki * e + self.kb * (u - un))
         elif self.aw == "conditional":
             if not ((un - u > 0 and e > 0) or (un - u < 0 and e < 0)):
-                self.I += self.dt * self.ki * e
+                self.integral += self.dt * self.ki * e
         else:
-            self.I += self.dt * self.ki * e
+            self.integral += self.dt * self.ki * e
         self.up = u
         return u
 
@@ -146,7 +146,7 @@ def reference_closed_loop(stage_params, sos, pi_params, r, uff, v0=None, closed=
     notch = RefNotch(sos)
     p = pi_params
     pi = RefPI(p.kp, p.ki, p.dt_s, p.u_min_v, p.u_max_v, p.slew_rate_v_per_s, p.anti_windup, p.kb, st.vp)
-    pi.I = st.vp  # bumpless: u = kp*0 + I = v0 for zero error and zero u_ff
+    pi.integral = st.vp  # bumpless: u = kp*0 + I = v0 for zero error and zero u_ff
     us, ys = [], []
     for k in range(len(r)):
         y = st.measure()

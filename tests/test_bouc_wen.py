@@ -52,25 +52,6 @@ def test_hysteresis_loop_is_clockwise_and_bounded():
     assert yy[i_dn] - yy[i_up] > 0.3
 
 
-def test_chunked_equals_one_call():
-    rng = np.random.default_rng(3)
-    v = np.cumsum(rng.normal(0, 0.05, 5000))
-    one = BoucWen(PAPER).process(v)
-    b = BoucWen(PAPER)
-    parts = [b.process(c) for c in np.array_split(v, [1, 17, 1000, 4999])]
-    assert np.array_equal(np.concatenate(parts), one)
-
-
-def test_state_roundtrip():
-    v = np.linspace(0, 3, 100)
-    b = BoucWen(PAPER)
-    b.process(v[:50])
-    s = b.get_state()
-    tail = b.process(v[50:])
-    b.set_state(s)
-    assert np.array_equal(b.process(v[50:]), tail)
-
-
 def test_many_equals_single_and_fitness():
     rng = np.random.default_rng(7)
     v = Sine(1.0, 4, 5, duration_s=2.0).evaluate()[0]

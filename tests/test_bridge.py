@@ -20,9 +20,9 @@ def test_frames_round_trip():
     assert np.array_equal(r2, r) and np.array_equal(u2, u)
     sos = np.arange(12.0).reshape(2, 6)
     sos[:, 3] = 1
-    pp = np.array([0.73, 280, 5e-5, 0, 10, 0.5, 1, 0])
+    pp = dict(zip(bp.PI_FIELDS, [0.73, 280, 5e-5, 0, 10, 0.5, 1, 0]))
     fs, s2, p2 = bp.parse_config(bp.decode(bp.encode(bp.CONFIG, 0, bp.config_payload(20000.0, sos, pp)))[2])
-    assert fs == 20000.0 and np.array_equal(s2, sos) and np.array_equal(p2, pp)
+    assert fs == 20000.0 and np.array_equal(s2, sos) and p2 == pp
 
 
 @pytest.mark.parametrize("mutate, why", [
@@ -44,7 +44,7 @@ def test_malformed_payloads_are_rejected():
     with pytest.raises(bp.FrameError, match="bytes for"):
         bp.parse_stream(bp.stream_payload(1, 0, [1.0, 2.0], [0.0, 1.0])[:-8])
     with pytest.raises(bp.FrameError, match="invalid"):
-        bp.parse_config(bp.config_payload(20000.0, np.zeros((0, 6)), [1, 1, 1, 5, 1, 1, 1, 0]))
+        bp.parse_config(bp.config_payload(20000.0, np.zeros((0, 6)), dict(zip(bp.PI_FIELDS, [1, 1, 1, 5, 1, 1, 1, 0]))))
 
 
 @settings(max_examples=300, deadline=None)
@@ -90,7 +90,7 @@ def _composite_inputs(duration_s):
 
 def _kernel(m, r, uff):
     from piezo_core.stage import SimulatedStage
-    from piezo_feedback.controllers import controller_config
+    from piezo_feedback.controller_config import controller_config
     from piezo_feedback.kernel import ClosedLoop
     cfg = controller_config(m, "composite")
     return cfg, ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage("paper_stage")).run(r, uff)
@@ -116,7 +116,7 @@ def test_emulator_closes_the_loop_exactly_like_the_kernel(target):
     cfg, rec = _kernel(m, r, uff)
     cli = BridgeClient(port=target.address[1])
     try:
-        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.wire_config())
         got = []
         stats = cli.run(r, uff, 0, lambda first, u, y, f: got.append((first, y)))
     finally:
@@ -129,14 +129,13 @@ def test_emulator_closes_the_loop_exactly_like_the_kernel(target):
 def test_watchdog_heartbeat_loss_ramps_to_the_safe_voltage(target):
     import socket
     from piezo_feedback.notch import notch_sos
-    from piezo_core.stage import S_VP
     _, m, (r, uff) = _composite_inputs(2.0)
     cfg, _ = _kernel(m, r, uff)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     addr = target.address
     s.sendto(bp.encode(bp.CONFIG, 0, bp.config_payload(20000.0, notch_sos(cfg.notches, 20000.0),
-                                                          cfg.pi.param_vector())), addr)
+                                                       cfg.pi.wire_config())), addr)
     s.sendto(bp.encode(bp.START, 0, bp.start_payload(1, r.size, 0)), addr)
     for i, a in enumerate(range(0, 4000, 200)):
         s.sendto(bp.encode(bp.STREAM, i, bp.stream_payload(1, a, r[a:a + 200], uff[a:a + 200])), addr)
@@ -158,7 +157,7 @@ def test_watchdog_heartbeat_loss_ramps_to_the_safe_voltage(target):
     assert fault == bp.FAULT_HEARTBEAT_LOST, text
     assert elapsed >= 0.3 - 0.02        # never before the stated heartbeat timeout (no wall-clock upper bound
     #                                     is asserted on a shared machine; the bench and README state it)
-    assert target.stage.s[S_VP] == pytest.approx(0.0, abs=1e-9)   # output at the safe voltage
+    assert target.stage.amplifier_voltage_v == pytest.approx(0.0, abs=1e-9)   # output at the safe voltage
     assert target.counts["safe_ramps"] == 1 and not target.running
     assert target.counts["dropped"] >= 2     # the garbage and the duplicate
 
@@ -221,7 +220,7 @@ def test_fault_bridge_reconnects_after_the_target_restarts():
     runs = []
     try:
         for attempt in range(2):
-            cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+            cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.wire_config())
             got = []
             stats = cli.run(r, uff, 0, lambda first, u, y, f: got.append(y))
             assert stats.lost_frames == 0 and not stats.fault
@@ -231,7 +230,7 @@ def test_fault_bridge_reconnects_after_the_target_restarts():
                 th1.join(2)
                 t1.close()                               # the target is gone
                 with pytest.raises(TimeoutError, match="did not answer CONFIG"):
-                    cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+                    cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.wire_config())
                 t1, stop1, th1 = serve(port)             # ... and back on the same port
     finally:
         cli.close()
@@ -254,7 +253,7 @@ def test_malformed_frames_dropped_and_counted_by_a_running_target_and_client(tar
     s.bind(("127.0.0.1", 0))
     hb = lambda seq: bp.encode(bp.HEARTBEAT, seq, struct.pack("<d", 1.0))   # noqa: E731
     s.sendto(bp.encode(bp.CONFIG, 0, bp.config_payload(20000.0, notch_sos(cfg.notches, 20000.0),
-                                                          cfg.pi.param_vector())), addr)
+                                                       cfg.pi.wire_config())), addr)
     s.sendto(hb(5), addr)
     bad = [hb(6)[:10],                                            # truncated
            hb(7)[:-1] + bytes([hb(7)[-1] ^ 0xFF]),                # wrong CRC
@@ -285,7 +284,7 @@ def test_malformed_frames_dropped_and_counted_by_a_running_target_and_client(tar
     th = threading.Thread(target=spray, daemon=True)
     th.start()
     try:
-        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.wire_config())
         got = []
         stats = cli.run(r, uff, 0, lambda first, u, y, f: got.append(y))
     finally:
@@ -317,7 +316,7 @@ def test_fault_bridge_client_stop_makes_the_target_ramp_to_safe(target):
     cli = BridgeClient(port=target.address[1])
     got = []
     try:
-        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.wire_config())
         with pytest.raises(RuntimeError, match="stopped at sample"):
             cli.run(r, uff, 0, lambda first, u, y, f: got.append(first),
                     should_stop=lambda: len(got) >= 20)             # after 4000 samples
@@ -345,7 +344,7 @@ def test_fault_bridge_target_dies_mid_run_is_a_prompt_timeout_with_the_data_so_f
         if len(got) == 50:                       # 10,000 samples in: the target process dies
             stop.set()
     try:
-        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.param_vector())
+        cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.wire_config())
         with pytest.raises(TimeoutError, match="silent for 0.5 s at sample"):
             cli.run(r, uff, 0, on_samples)
     finally:

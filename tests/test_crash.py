@@ -3,7 +3,6 @@
 What must hold: the loop goes to its safe state, the monitor names the node that is gone,
 nothing recorded so far is lost (a killed recorder's bag recovers all but its last second).
 """
-import json
 import os
 import signal
 import threading
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import wait_for
+from piezo_core import flags
 from test_graph import SINE, Telemetry, run_experiment, start_loop_monitor_recorder
 
 pytestmark = pytest.mark.ros
@@ -112,7 +112,7 @@ def test_crash_feedforward_node_killed_loop_ramps_to_safe_and_monitor_names_it(r
     k = len(t["seq"])
     assert list(t["seq"]) == list(range(k)) and k > 10                  # everything up to the stop, recorded
     u, f = t["u_v"], t["flags"]
-    stopped = int(np.flatnonzero(f & 16)[0])                             # SERVO_OFF from the stop on
+    stopped = int(np.flatnonzero(f & flags.SERVO_OFF)[0])                  # from the stop on
     print("feed-forward node killed: loop stopped at sample %d, at the safe voltage after %d samples; %s"
           % (stopped, int(np.argmax(u[stopped:] == 0.0)), res.message))
     assert np.all(np.abs(np.diff(u[stopped - 1:])) <= 2000.0 / 20000.0 + 1e-12)   # bounded ramp

@@ -1,6 +1,5 @@
 """Sensor faults: detection latency, the safe ramp, latching -- in the kernel, on the bridge target
 (real UDP on loopback) and through the graph (real DDS between processes)."""
-import json
 import math
 import threading
 
@@ -9,6 +8,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from conftest import wait_for
+from piezo_core import flags
 
 FS = 20000.0
 AT_S = 0.25
@@ -20,7 +20,7 @@ KINDS = {  # kind -> (guard fault name, samples from the fault to its detection)
 def _loop(kind=None, at_s=AT_S, controller="composite", **guard):
     from piezo_core.model_file import default_model_dict
     from piezo_core.stage import SimulatedStage, load_stage_profile
-    from piezo_feedback.controllers import controller_config
+    from piezo_feedback.controller_config import controller_config
     from piezo_feedback.guard import GuardParams
     from piezo_feedback.kernel import ClosedLoop
     sp = load_stage_profile("paper_stage")
@@ -37,7 +37,6 @@ def _sine(duration_s=0.5):
 
 @pytest.mark.parametrize("kind", sorted(KINDS))
 def test_sensor_fault_detected_within_the_stated_samples_then_safe_ramp(kind):
-    from piezo_core import flags
     from piezo_feedback.guard import FAULT_NAMES
     loop, cfg = _loop(kind)
     rec = loop.run(_sine())
@@ -53,13 +52,13 @@ def test_sensor_fault_detected_within_the_stated_samples_then_safe_ramp(kind):
     want = np.maximum(u_before - du * np.arange(1, rec.u_v.size - k0 + 1), 0.0)
     np.testing.assert_allclose(rec.u_v[k0:], want, rtol=0, atol=1e-12)
     n_ramp = math.ceil(u_before / du)
-    assert np.all(rec.flags[k0:k0 + n_ramp - 1] & flags.SAFE_RAMP) and not np.any(rec.flags[k0 + n_ramp:] & flags.SAFE_RAMP)
+    assert np.all(rec.flags[k0:k0 + n_ramp - 1] &
+                  flags.SAFE_RAMP) and not np.any(rec.flags[k0 + n_ramp:] & flags.SAFE_RAMP)
     assert np.all(np.isfinite(rec.u_v)) and rec.u_v.min() >= cfg.pi.u_min_v and rec.u_v.max() <= cfg.pi.u_max_v
     assert all(np.all(np.isfinite(v)) for v in (loop.notch.zi, loop.pi.ps))   # no NaN got into the filters
 
 
 def test_sensor_fault_latches_until_reset_and_chunking_does_not_matter():
-    from piezo_core import flags
     r = _sine(0.4)
     whole, _ = _loop("nan")
     a = whole.run(r)
@@ -73,13 +72,13 @@ def test_sensor_fault_latches_until_reset_and_chunking_does_not_matter():
 
 
 def test_sensor_guard_off_and_noise_free_stage_raise_no_false_alarm():
-    from piezo_core.stage import SimulatedStage, load_stage_profile
+    from piezo_core.stage import load_stage_profile
     from piezo_feedback.guard import GuardParams
     ideal = load_stage_profile("paper_stage_ideal")
     assert GuardParams.for_stage(ideal).stuck_samples == 0          # quantised, noise-free readings repeat
     loop, _ = _loop(None)
     rec = loop.run(_sine(2.0))                                      # 40,000 noisy samples: never stuck
-    assert loop.fault == 0 and not np.any(rec.flags & 8)
+    assert loop.fault == 0 and not np.any(rec.flags & flags.SENSOR_FAULT)
 
 
 @pytest.mark.parametrize("bad", [dict(y_min_um=1.0, y_max_um=0.0), dict(stuck_samples=1), dict(stuck_samples=-3),
@@ -110,7 +109,6 @@ def test_fault_injection_profile_rejected_with_a_reason(bad):
 @given(kind=st.sampled_from(sorted(KINDS)), at=st.integers(0, 3000), amp=st.floats(0.0, 5.0),
        offset=st.floats(-5.0, 20.0), chunks=st.integers(1, 5))
 def test_property_any_sensor_fault_keeps_the_command_finite_limited_and_safe(kind, at, amp, offset, chunks):
-    from piezo_core import flags
     from piezo_core.signals import Sine
     loop, cfg = _loop(kind, at_s=at / FS)
     r = Sine(70.0, amp, offset, duration_s=0.2).evaluate()[0]
@@ -126,7 +124,6 @@ def test_property_any_sensor_fault_keeps_the_command_finite_limited_and_safe(kin
 
 
 def test_fault_soft_limits_clip_the_tracked_reference_and_flag_it():
-    from piezo_core import flags
     loop, _ = _loop(None, soft_min_um=5.0, soft_max_um=7.0)
     r = _sine(1.0)                                              # 4 .. 8 um
     rec = loop.run(r)
@@ -153,7 +150,7 @@ def test_sensor_fault_on_the_bridge_target_ends_the_run_with_the_reason():
     cli = BridgeClient(port=t.address[1])
     got = []
     try:
-        cli.configure(FS, notch_sos(cfg.notches, FS), cfg.pi.param_vector())
+        cli.configure(FS, notch_sos(cfg.notches, FS), cfg.pi.wire_config())
         stats = cli.run(r, np.zeros_like(r), 0, lambda first, u, y, f: got.append((first, u, y, f)))
     finally:
         cli.close()
@@ -218,8 +215,7 @@ def test_sensor_fault_through_the_graph_aborts_latches_and_records(ros, tmp_path
     n = t["position_um"].size
     assert not t["complete"] and AT < n < 20000 and n % 1000 == 0      # every block up to the end of the ramp
     assert list(t["seq"]) == list(range(n // 1000)) and np.all(np.isfinite(t["position_um"][:AT]))
-    assert np.all(t["flags"][AT:] & 8) and t["u_v"][-1] == 0.0
-
+    assert np.all(t["flags"][AT:] & flags.SENSOR_FAULT) and t["u_v"][-1] == 0.0
 
 
 @pytest_ros
@@ -247,5 +243,5 @@ def test_fault_feedforward_starved_in_real_time_is_flagged_then_stops_safely(ros
         res.message
     u = np.concatenate([b[5] for b in blocks])
     f = np.concatenate([b[7] for b in blocks])
-    assert np.count_nonzero(f & 4) >= 0.5 * 20000                    # 0.5 s of underruns, flagged sample by sample
+    assert np.count_nonzero(f & flags.FF_UNDERRUN) >= 0.5 * 20000   # 0.5 s of underruns, flagged sample by sample
     assert u[-1] == 0.0 and len(blocks) < 5 * 200                  # stopped early, at the safe voltage

@@ -1,6 +1,5 @@
 """The node graph over real DDS between separate processes (loopback, this session's domain)."""
 import json
-import os
 import threading
 
 import numpy as np
@@ -61,12 +60,21 @@ def start_loop_monitor_recorder(la, subscribers=2, loop=None, monitor=None):
     la.wait_ready(60)
 
 
+def record_experiment(ros, la, exp_id, controller, bag):
+    """Loop, monitor and recorder up; one experiment recorded into ``bag`` (closed); its result."""
+    start_loop_monitor_recorder(la)
+    res = run_experiment(ros, exp_id, controller, bag_path=str(bag))
+    assert res.success, res.message
+    assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30), "bag not closed"
+    return res
+
+
 def collect(ros, tmp_path, graph, exp_id, **kw):
     from piezo_bringup.launcher import GRAPHS, Launcher
     tel = Telemetry(ros)
     la = Launcher(log_dir=str(tmp_path / graph))
     nodes = {n: p for n, p in GRAPHS[graph].items() if n in ("loop_node", "reference_node", "feedforward_node",
-                                                                 "monitor_node")}
+                                                             "monitor_node")}
     try:
         for n, p in nodes.items():
             la.start(n, dict(p, min_telemetry_subscribers=2) if n == "loop_node" else p)   # monitor + this test
@@ -87,7 +95,7 @@ def collect(ros, tmp_path, graph, exp_id, **kw):
 def bare_kernel(reference, controller="composite"):
     from piezo_core.model_file import default_model_dict
     from piezo_core.stage import SimulatedStage, load_stage_profile
-    from piezo_feedback.controllers import controller_config
+    from piezo_feedback.controller_config import controller_config
     from piezo_feedback.kernel import ClosedLoop
     from piezo_feedforward.experiment import ExperimentFeedForward
     m = default_model_dict()
@@ -171,10 +179,7 @@ def test_recorder_writes_one_complete_bag_per_experiment(ros, tmp_path):
     bag = tmp_path / "bags" / "exp-rec"
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
-        start_loop_monitor_recorder(la)
-        res = run_experiment(ros, "exp-rec", "pi_notch", bag_path=str(bag))
-        assert res.success
-        assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30), "bag not closed"
+        res = record_experiment(ros, la, "exp-rec", "pi_notch", bag)
     finally:
         la.stop()
     with AnyReader([Path(bag)]) as reader:         # only the definitions stored in the bag

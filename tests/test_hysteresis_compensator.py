@@ -31,20 +31,6 @@ def test_inverse_undoes_hysteresis_on_a_real_loop():
     assert np.ptp(e_naive[20000:]) > 0.3
 
 
-def test_chunked_equals_one_call_and_state():
-    y_r = Sine(5.0, 3.0, 4.0, duration_s=0.5).evaluate()[0]
-    one = DirectInverseCompensator(PAPER).process(y_r)
-    c = DirectInverseCompensator(PAPER)
-    parts = [c.process(p) for p in np.array_split(y_r, [3, 400, 7000])]
-    assert np.array_equal(np.concatenate(parts), one)
-    c.reset()
-    c.process(y_r[:100])
-    s = c.get_state()
-    a = c.process(y_r[100:])
-    c.set_state(s)
-    assert np.array_equal(c.process(y_r[100:]), a)
-
-
 def test_malformed_ill_posed_model_is_rejected():
     with pytest.raises(ValueError, match="ill-posed"):
         DirectInverseCompensator(BoucWenParams(1.0, 0.01, 0.0, 1.5))

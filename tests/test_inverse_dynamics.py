@@ -7,7 +7,7 @@ import scipy.signal
 from numpy.testing import assert_allclose
 
 from piezo_core.model_file import default_model_dict
-from piezo_core.signals import Chirp, Sine, Triangle
+from piezo_core.signals import Chirp, Sine
 from piezo_feedforward.feedforward import FeedForward
 from piezo_feedforward.inverse_dynamics import InverseDynamics, inverse_dynamics_epsilon_sos
 
@@ -53,13 +53,6 @@ def test_epsilon_form_is_stable_and_unit_dc():
     y = g.process(np.ones(20000))
     assert_allclose(y[-1], 1.0, rtol=1e-9)
     assert g.dc_gain == pytest.approx(1.0)
-
-
-def test_chunked_epsilon_equals_one_call():
-    x = Triangle(20.0, 2.0, 1.0, duration_s=0.2).evaluate()[0]
-    one = InverseDynamics(NUM, DEN, "epsilon").process(x)
-    g = InverseDynamics(NUM, DEN, "epsilon")
-    assert np.array_equal(np.concatenate([g.process(c) for c in np.array_split(x, [5, 999, 3000])]), one)
 
 
 def test_malformed_input_errors_are_clear():

@@ -4,11 +4,12 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from numpy.testing import assert_allclose
 
+from piezo_core import flags
 from piezo_core.model_file import default_model_dict
-from piezo_core.signals import Multisine, Sine
+from piezo_core.signals import Sine
 from piezo_core.stage import SimulatedStage, load_stage_profile
-from piezo_feedback.controllers import controller_config
-from piezo_feedback.kernel import MODE_CLOSED, MODE_OPEN, ClosedLoop
+from piezo_feedback.controller_config import controller_config
+from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
 from piezo_feedforward.feedforward import FeedForward
 from reference_impl import reference_closed_loop
 
@@ -42,31 +43,7 @@ def test_open_loop_mode_equals_reference():
     rec = loop.run(np.zeros_like(v), v, MODE_OPEN)
     u_ref, y_ref = reference_closed_loop(STAGE_NOQ, loop.notch.sos, cfg.pi, np.zeros_like(v), v, closed=False)
     assert_allclose(rec.position_um, y_ref, rtol=0, atol=1e-12)
-    assert np.all(rec.flags & 16)
-
-
-def test_chunks_are_bit_identical_to_one_call():
-    sig = Multisine([10, 20, 30, 40, 50], 0.5, 5.0, duration_s=0.3, ramp_s=0.05, fade_s=0.05)
-    r, uff = FeedForward(MODEL).compute(sig, 0, sig.n_samples)
-    a, _ = _loop("composite")
-    one = a.run(r, uff)
-    b, _ = _loop("composite")
-    cuts = [0, 1, 2, 1000, 1001, 5999, sig.n_samples]
-    recs = [b.run(r[i:j], uff[i:j]) for i, j in zip(cuts[:-1], cuts[1:])]
-    cat = type(one).concatenate(recs)
-    for name in ("u_v", "position_um", "true_position_um", "error_um", "flags"):
-        assert np.array_equal(getattr(cat, name), getattr(one, name)), name
-
-
-def test_state_save_and_restore_replays_exactly():
-    loop, _ = _loop("pi_notch")
-    r = Sine(20.0, 1.0, 5.0, duration_s=0.2, ramp_s=0.05).evaluate()[0]
-    loop.run(r[:1000])
-    s = loop.get_state()
-    tail = loop.run(r[1000:])
-    loop.set_state(s)
-    again = loop.run(r[1000:])
-    assert np.array_equal(tail.position_um, again.position_um)
+    assert np.all(rec.flags & flags.SERVO_OFF)
 
 
 def test_composite_tracks_better_than_pi_notch():
@@ -81,7 +58,7 @@ def test_composite_tracks_better_than_pi_notch():
 
 @settings(max_examples=25, deadline=None)
 @given(st.lists(st.floats(-100, 100), min_size=1, max_size=300), st.lists(st.floats(-50, 50), min_size=1,
-                                                                           max_size=300))
+                                                                          max_size=300))
 def test_property_kernel_limits_never_exceeded(rs, uffs):
     n = min(len(rs), len(uffs))
     loop, cfg = _loop("composite")

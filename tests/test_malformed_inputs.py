@@ -69,10 +69,22 @@ def test_malformed_goals_models_and_parameters_are_refused_and_nothing_is_lost(r
         # parameters: out of range, non-finite, invalid choice -> refused with the reason
         cli = ros.create_client(SetParameters, "/loop_node/set_parameters")
         for name, value, words in (("block_size", 5, "block_size"), ("safe_voltage_v", math.nan, "safe_voltage_v"),
-                                   ("feedforward_source", "telepathy", "one of")):
+                                   ("feedforward_source", "telepathy", "read-only")):
             req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
             r = call_service(cli, req).results[0]
             assert not r.successful and words in r.reason, (name, r.reason)
+        # guard parameters are checked together and really applied (from the next experiment on)
+        both = [Parameter("sensor_min_um", value=30.0).to_parameter_msg()]
+        r = call_service(cli, SetParameters.Request(parameters=both)).results[0]
+        assert not r.successful and "y_min < y_max" in r.reason, r.reason
+
+        def set_soft_max(v):
+            req = SetParameters.Request(parameters=[Parameter("soft_max_um", value=v).to_parameter_msg()])
+            return call_service(cli, req).results[0].successful
+        assert set_soft_max(7.0)
+        limited = run_experiment(ros, "limited", "composite", SINE)          # 6 +- 2 um: beyond 7 um
+        assert not limited.success and "soft limits" in limited.message, limited.message
+        assert set_soft_max(1000.0)
         # the loop still runs, on the model it had, and records it all
         res = run_experiment(ros, "good", "composite", SINE, bag_path=str(bag))
         assert res.success, res.message

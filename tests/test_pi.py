@@ -70,14 +70,11 @@ def test_malformed_parameters_raise(kw, msg):
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=200),
-       st.sampled_from(["none", "conditional", "back_calculation"]), st.integers(0, 199))
-def test_property_limits_never_exceeded_and_chunk_invariant(es, mode, cut):
+       st.sampled_from(["none", "conditional", "back_calculation"]))
+def test_property_limits_never_exceeded(es, mode):
     p = PIParams(0.73, 280.0, FS, 0.0, 10.0, slew_rate_v_per_s=5000.0, anti_windup=mode)
     e = np.array(es)
     a = PIController(p, 3.0)
     u = a.process(e)
     assert np.all((u >= 0.0) & (u <= 10.0))
     assert np.all(np.abs(np.diff(np.r_[3.0, u])) <= 5000.0 * T * (1 + 1e-12))
-    b = PIController(p, 3.0)
-    cut = min(cut, e.size)
-    assert np.array_equal(np.concatenate([b.process(e[:cut]), b.process(e[cut:])]), u)

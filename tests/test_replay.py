@@ -1,11 +1,9 @@
 """Replay: re-analyse, re-run and play recorded experiments (bags read with their own definitions)."""
-import json
 
-import numpy as np
 import pytest
 
 from conftest import wait_for
-from test_graph import SINE, Telemetry, run_experiment, start_loop_monitor_recorder
+from test_graph import Telemetry, record_experiment
 
 pytestmark = pytest.mark.ros
 
@@ -16,10 +14,7 @@ def test_analyse_rerun_and_play_reproduce_the_live_experiment(ros, tmp_path):
     bag = tmp_path / "bags" / "live"
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
-        start_loop_monitor_recorder(la)
-        live = run_experiment(ros, "live", "pi_notch", bag_path=str(bag))
-        assert live.success
-        assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30)
+        live = record_experiment(ros, la, "live", "pi_notch", bag)
         again = rerun(str(bag), controller="composite", experiment_id="rerun")
         assert again.success and again.n_samples == live.n_samples
         assert again.metrics.e_rms_um < 0.5 * live.metrics.e_rms_um     # the composite controller on the same reference

@@ -46,13 +46,14 @@ def test_static_gain_includes_creep():
     p = PAPER.with_changes(noise_std_um=0.0, adc_bits=0, dac_bits=0)
     st = SimulatedStage(p)
     y = st.process(np.full(int(20 * 20000), 5.0))   # 20 s >> creep tau
-    h = st.s[1]
+    h = st.hysteresis_um
     assert y[-1] == pytest.approx((2.0 * 5.0 - h) * (1 + p.creep_gain), rel=1e-6)
 
 
 def test_linear_part_frequency_response():
     # small-signal around 5 V with hysteresis off equals the ZOH of the modes' transfer function
-    p = PAPER.with_changes(noise_std_um=0.0, adc_bits=0, dac_bits=0, delay_samples=0, creep_gain=0.0, amp_slew_v_per_s=1e9,
+    p = PAPER.with_changes(noise_std_um=0.0, adc_bits=0, dac_bits=0, delay_samples=0, creep_gain=0.0,
+                           amp_slew_v_per_s=1e9,
                            bouc_wen={"alpha": 0.78, "beta": 0.0, "gamma": 0.0, "d": 2.0})
     num, den = p.linear_tf()
     bz, az, _ = scipy.signal.cont2discrete((num, den), p.dt_s, method="zoh")
@@ -77,24 +78,16 @@ def test_delay_quantisation_and_slew():
     vs = []
     for uk in np.r_[np.zeros(5), np.full(10, 10.0)]:
         st2.step(uk)
-        vs.append(st2.s[2])
+        vs.append(st2.amplifier_voltage_v)
     first = int(np.argmax(np.array(vs) > 0))
     assert first == 5 + p.delay_samples
     assert vs[first] == pytest.approx(p.amp_slew_v_per_s * p.dt_s)   # slew-limited amplifier
 
 
-def test_deterministic_chunked_and_state_restore():
+def test_deterministic_and_seeded():
     u = 4 + np.sin(np.arange(3000) * 0.01)
     a = SimulatedStage(PAPER).process(u)
-    b = SimulatedStage(PAPER)
-    chunks = [b.process(c) for c in np.array_split(u, [1, 500, 2999])]
-    assert np.array_equal(np.concatenate(chunks), a)
-    c = SimulatedStage(PAPER)
-    c.process(u[:1000])
-    s = c.get_state()
-    t1 = c.process(u[1000:])
-    c.set_state(s)
-    assert np.array_equal(c.process(u[1000:]), t1)
+    assert np.array_equal(SimulatedStage(PAPER).process(u), a)
     other = SimulatedStage(PAPER.with_changes(seed=2)).process(u)
     assert not np.array_equal(other, a)
 

@@ -1,4 +1,5 @@
-"""ament_python package piezo_feedforward (colcon installs console scripts to lib/piezo_feedforward, where ros2 run looks)."""
+"""ament_python package piezo_feedforward
+(colcon installs console scripts to lib/piezo_feedforward, where ros2 run looks)."""
 from glob import glob
 
 from setuptools import find_packages, setup

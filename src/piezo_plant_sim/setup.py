@@ -1,4 +1,5 @@
-"""ament_python package piezo_plant_sim (colcon installs console scripts to lib/piezo_plant_sim, where ros2 run looks)."""
+"""ament_python package piezo_plant_sim
+(colcon installs console scripts to lib/piezo_plant_sim, where ros2 run looks)."""
 from glob import glob
 
 from setuptools import find_packages, setup

@@ -173,7 +173,7 @@ def scan_mcap(path):
                 except ImportError:
                     raise ValueError("%s has zstd chunks: recovering them needs the zstandard package" % path) from None
                 data = zstandard.ZstdDecompressor().decompress(data, max_output_size=struct.unpack_from("<Q", buf,
-                                                                                                     a + 16)[0])
+                                                                                                        a + 16)[0])
             elif comp:
                 raise ValueError("%s: chunk compression %r not supported" % (path, comp))
             for op2, a2, z2 in records(data, 0, len(data)):

@@ -15,7 +15,6 @@ and writes ``results/<UTC timestamp>/`` (``results/latest`` points to it): ``sum
 import argparse
 import datetime
 import json
-import math
 import os
 import shutil
 import sys
@@ -152,7 +151,7 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
             t = read_telemetry(b)
             if not t["complete"]:
                 broken.append("%s: %d of %d samples, blocks %s" % (os.path.basename(b), t["position_um"].size,
-                                                                    t["total_samples"], _ranges(t["seq"])))
+                                                                   t["total_samples"], _ranges(t["seq"])))
         if broken:
             raise RuntimeError("incomplete bags: %s" % "; ".join(broken))
         prog.say("all %d bags complete" % len(bags))
@@ -170,10 +169,7 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
     wall = time.monotonic() - t_start
     prog.say("experiments done in %.1f s; loop analysis and report" % wall, True)
     analysis = analyse_design(model)
-    summary = write_report(out, cfg, profile, model, analysis, rows, ff_row, wall)
-    summary["campaign"]["node_exit_codes"] = codes
-    with open(os.path.join(out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    write_report(out, cfg, profile, model, analysis, rows, ff_row, wall, node_exit_codes=codes)
     if bad:
         with open(os.path.join(out, "report.md"), "a") as f:
             f.write("\n**Warning:** after all experiments completed, nodes exited uncleanly: %s (see logs/).\n" % bad)

@@ -18,7 +18,7 @@ from rclpy.node import Node
 
 from piezo_core.metrics import e_max_abs, e_pv, e_rms
 from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
-                              ParameterSet, as_numpy)
+                              Param, ParameterSet, as_numpy)
 from piezo_ros.conversions import spec_from_msg
 
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
@@ -81,9 +81,9 @@ class MonitorNode(Node):
     def __init__(self, **kw):
         super().__init__("monitor_node", **kw)
         self.params = ParameterSet(self, {
-            "diagnostics_period_s": (1.0, "period of /diagnostics, s", (0.05, 60.0), None),
-            "watch_nodes": ("", "comma-separated nodes of the graph to watch (one that was up and is gone is an "
-                                "ERROR); '' watches none", None, None),
+            "diagnostics_period_s": Param(1.0, "period of /diagnostics, s", (0.05, 60.0), read_only=True),
+            "watch_nodes": Param("", "comma-separated nodes of the graph to watch (one that was up and is gone is an "
+                                     "ERROR); '' watches none", read_only=True),
         })
         self.watch = [n.strip() for n in self.params["watch_nodes"].split(",") if n.strip()]
         self.seen_nodes = set()

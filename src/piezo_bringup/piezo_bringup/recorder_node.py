@@ -19,7 +19,7 @@ import importlib
 
 from rclpy.node import Node
 
-from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SPEC_QOS, EarlyMessages, ParameterSet
+from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SPEC_QOS, EarlyMessages, Param, ParameterSet
 
 from .bags import RECORDED_TOPICS, BagWriter, piezo_typestore
 
@@ -44,13 +44,14 @@ class RecorderNode(Node):
     def __init__(self, **kw):
         super().__init__("recorder_node", **kw)
         self.params = ParameterSet(self, {
-            "bag_path": ("", "one bag for the whole run ('' = only per-experiment bags)", None, None),
-            "close_after_s": (2.0, "close an experiment's bag this long after its last block, s", (0.0, 600.0), None),
-            "idle_close_s": (10.0, "close a bag whose last block never came after this long without a message, s",
-                             (0.1, 3600.0), None),
-            "max_early_messages": (20000, "messages held per experiment until its spec arrives", (0, 10 ** 7), None),
-            "flush_period_s": (0.5, "open bags are flushed this often: a crash loses at most this much, s",
-                               (0.05, 60.0), None),
+            "bag_path": Param("", "one bag for the whole run ('' = only per-experiment bags)", read_only=True),
+            "close_after_s": Param(2.0, "close an experiment's bag this long after its last block, s", (0.0, 600.0)),
+            "idle_close_s": Param(10.0, "close a bag whose last block never came after this long without a "
+                                        "message, s", (0.1, 3600.0)),
+            "max_early_messages": Param(20000, "messages held per experiment until its spec arrives",
+                                        (0, 10 ** 7), read_only=True),
+            "flush_period_s": Param(0.5, "open bags are flushed this often: a crash loses at most this much, s",
+                                    (0.05, 60.0), read_only=True),
         })
         self.ts = piezo_typestore()
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None

@@ -18,7 +18,6 @@ CLI ``piezo_replay`` (and the functions of the same names):
 """
 import argparse
 import json
-import os
 import sys
 import time
 
@@ -120,7 +119,8 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
 
     Waits until the nodes ``wait_for_nodes`` subscribe to the telemetry and every telemetry
     subscriber the graph knows of -- at least ``subscribers`` -- is matched to this publisher
-    (a block sent earlier would be lost to it).  ``rate`` > 0 paces the telemetry at that multiple of real time (0: as fast as the
+    (a block sent earlier would be lost to it).  ``rate`` > 0 paces the telemetry at that multiple of real time
+    (0: as fast as the
     graph takes it).  Returns the number of telemetry blocks published.
     """
     from pathlib import Path
@@ -218,7 +218,7 @@ def main(argv=None):
             print(json.dumps(reidentify(a.hysteresis, a.frf, loop_delay_samples=a.loop_delay_samples), indent=1))
         else:
             print("published %d telemetry blocks" % play(a.bag, rate=a.rate, subscribers=a.subscribers,
-                                                          wait_for_nodes=tuple(a.wait_for)))
+                                                         wait_for_nodes=tuple(a.wait_for)))
     except (ValueError, OSError, TimeoutError) as exc:
         print("piezo_replay: %s" % exc, file=sys.stderr)
         return 2

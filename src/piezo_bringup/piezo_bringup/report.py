@@ -39,9 +39,9 @@ def analyse_design(model):
     for name, d in designs.items():
         for kind, disc in (("continuous", False), ("discrete", True)):
             a = analyse_loop(d, discrete=disc)
-            out[kind][name] = {"phase_margin_deg": _finite(a.phase_margin_deg), "gain_margin_db": _finite(a.gain_margin_db),
-                               "bandwidth_hz": _finite(a.bandwidth_hz), "peak_sensitivity_db": _finite(a.peak_sensitivity_db),
-                               "stable": a.stable}
+            out[kind][name] = {"phase_margin_deg": _finite(a.phase_margin_deg),
+                               "gain_margin_db": _finite(a.gain_margin_db), "bandwidth_hz": _finite(a.bandwidth_hz),
+                               "peak_sensitivity_db": _finite(a.peak_sensitivity_db), "stable": a.stable}
     return out
 
 
@@ -55,7 +55,7 @@ def summary_dict(cfg, profile, model, analysis, rows, ff_row, wall_s):
     return {
         "plant": {"profile": st.name, "sample_rate_hz": st.sample_rate_hz,
                   "truth": {"bouc_wen": bw.as_dict(), "linear": {"f_n_hz": st.modes[0].f_n_hz, "zeta": st.modes[0].zeta,
-                                                                "modes": [vars(x) for x in st.modes]},
+                                                                 "modes": [vars(x) for x in st.modes]},
                             "loop_delay_samples": st.delay_samples},
                   "sensor_noise_um": st.noise_std_um},
         "identification": {
@@ -70,9 +70,10 @@ def summary_dict(cfg, profile, model, analysis, rows, ff_row, wall_s):
         "loop_analysis": {"continuous": analysis["continuous"], "discrete": analysis["discrete"]},
         "tracking": [{k: r[k] for k in ("reference", "frequencies_hz", "amplitude_um", "controller", "e_pv_um",
                                         "e_rms_um", "n_samples", "bag")} for r in rows],
-        "feedforward_only": {k: ff_row[k] for k in ("reference", "frequencies_hz", "amplitude_um", "e_pv_um", "e_rms_um",
-                                                    "n_samples", "bag")},
-        "campaign": {"wall_time_s": wall_s, "offset_um": cfg["offset_um"], "sine_amplitude_um": cfg["sine_amplitude_um"],
+        "feedforward_only": {k: ff_row[k] for k in ("reference", "frequencies_hz", "amplitude_um", "e_pv_um",
+                                                    "e_rms_um", "n_samples", "bag")},
+        "campaign": {"wall_time_s": wall_s, "offset_um": cfg["offset_um"],
+                     "sine_amplitude_um": cfg["sine_amplitude_um"],
                      "multisine_amplitude_um": cfg["multisine_amplitude_um"], "measure_s": cfg["measure_s"]},
     }
 
@@ -190,7 +191,8 @@ def figures(out, model, analysis, rows, ff_row, records):
                 n = min(4000, tel["error_um"].size)
                 ax.plot(np.arange(n) / fs, tel["error_um"][-n:], lw=0.8,
                         label="%s (e_rms %.3f um)" % (r["controller"], r["e_rms_um"]))
-            ax.set(xlabel="time [s]", ylabel="error x - x_d [um]", title="%s: %s" % (fig_no.replace("fig", "Fig. "), ref))
+            ax.set(xlabel="time [s]", ylabel="error x - x_d [um]", title="%s: %s" %
+                   (fig_no.replace("fig", "Fig. "), ref))
             ax.legend(fontsize=8)
         figs[fig_no] = _save(fig, out, "%s_tracking_%s.png" % (fig_no, "_".join(refs)))
     return figs
@@ -214,13 +216,15 @@ def _table(cfg, rows, table):
     return "\n".join(lines)
 
 
-def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s):
+def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_exit_codes=None):
+    """report.md, report.html, the figures and summary.json (written here only) into ``out``."""
     from piezo_ident.identify import load_report
     records = load_report(os.path.join(out, "model_records.npz"))
     summary = summary_dict(cfg, profile, model, analysis, rows, ff_row, wall_s)
-    c = records["comp"]
-    summary["identification"]["hysteresis_compensation"] = {"e_pv_um_without": float(c[0]), "e_pv_um_with": float(c[1]),
-                                                            "e_rms_um_without": float(c[2]), "e_rms_um_with": float(c[3])}
+    if node_exit_codes is not None:
+        summary["campaign"]["node_exit_codes"] = node_exit_codes
+    summary["identification"]["hysteresis_compensation"] = {
+        k[len("comp_"):]: float(v) for k, v in records.items() if k.startswith("comp_")}
     with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     figs = figures(out, model, analysis, rows, ff_row, records)
@@ -250,26 +254,31 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s):
           "## Identification (Sects. 3.1-3.2)", "",
           "| | alpha [um/V] | beta [1/V] | gamma [1/V] | d [um/V] | Eq. 2 fitness |", "|---|---|---|---|---|---|",
           "| paper | 0.78 | 0.009 | 0.007 | 2.0 | 2 % |",
-          "| stage truth | %.4g | %.4g | %.4g | %.4g | |" % tuple(truth["bouc_wen"][k] for k in ("alpha", "beta", "gamma", "d")),
-          "| identified | %.4g | %.4g | %.4g | %.4g | %.3f %% |" % (tuple(idn["bouc_wen"][k] for k in ("alpha", "beta", "gamma", "d"))
-                                                              + (100 * idn["bouc_wen"]["fitness"],)), "",
-          "Linear model (Levy + Sanathanan-Koerner on the delay-corrected H1 response): G(s) = %.4g / (s^2 + %.4g s + %.4g), "
+          "| stage truth | %.4g | %.4g | %.4g | %.4g | |" % tuple(
+              truth["bouc_wen"][k] for k in ("alpha", "beta", "gamma", "d")),
+          "| identified | %.4g | %.4g | %.4g | %.4g | %.3f %% "
+          "|" % (tuple(idn["bouc_wen"][k] for k in ("alpha", "beta", "gamma", "d"))
+                 + (100 * idn["bouc_wen"]["fitness"],)), "",
+          "Linear model (Levy + Sanathanan-Koerner on the delay-corrected H1 response): G(s) = %.4g / (s^2 + "
+          "%.4g s + %.4g), "
           "f_n %.2f Hz (truth %.2f), zeta %.4f (truth %.4f); paper Eq. 5: 3.62e5 / (s^2 + 35.6 s + 3.62e5)."
           % (idn["linear"]["num"][-1], idn["linear"]["den"][1], idn["linear"]["den"][2], idn["linear"]["f_n_hz"],
              truth["linear"]["f_n_hz"], idn["linear"]["zeta"], truth["linear"]["zeta"]), "",
           "H^-1 at 1 Hz (Fig. 5): e_pv %.3f um without, %.3f um with compensation."
-          % (c[0], c[1]), "",
+          % (idn["hysteresis_compensation"]["e_pv_um_without"], idn["hysteresis_compensation"]["e_pv_um_with"]), "",
           "![](%s) ![](%s) ![](%s)" % (figs["fig03"], figs["fig05"], figs["fig06"]), "",
           "## Loop analysis (Figs. 9-11)", "",
-          "| loop | PM cont. [deg] | GM cont. [dB] | BW cont. [Hz] | PM discrete [deg] | GM discrete [dB] | BW discrete [Hz] | stable (discrete) |",
+          "| loop | PM cont. [deg] | GM cont. [dB] | BW cont. [Hz] | PM discrete [deg] | GM discrete [dB] | BW "
+          "discrete [Hz] | stable (discrete) |",
           "|---|---|---|---|---|---|---|---|"]
     for name in la["designs"]:
         cc, dd = la["continuous"][name], la["discrete"][name]
         fmt = lambda x: "inf" if x is None else "%.2f" % x  # noqa: E731
-        md.append("| %s | %s | %s | %s | %s | %s | %s | %s |" % (name, fmt(cc["phase_margin_deg"]), fmt(cc["gain_margin_db"]),
-                                                               fmt(cc["bandwidth_hz"]), fmt(dd["phase_margin_deg"]),
-                                                               fmt(dd["gain_margin_db"]), fmt(dd["bandwidth_hz"]),
-                                                               dd["stable"]))
+        md.append("| %s | %s | %s | %s | %s | %s | %s | %s |" % (name, fmt(cc["phase_margin_deg"]),
+                                                                 fmt(cc["gain_margin_db"]),
+                                                                 fmt(cc["bandwidth_hz"]), fmt(dd["phase_margin_deg"]),
+                                                                 fmt(dd["gain_margin_db"]), fmt(dd["bandwidth_hz"]),
+                                                                 dd["stable"]))
     md += ["", "Paper: 4 deg / 2.3 Hz without the notch (reproduced in continuous time), 39 deg / 72 Hz with it. "
            "With Eqs. 5, 8, 9 as stated and k = (f_d/f_n)^2 the continuous loop gives about 63 deg and 41 Hz instead: "
            "no single notch gain gives both of the paper's numbers, and a loop delay lowers the margin but also the "
@@ -279,7 +288,8 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s):
            "and its tracking rows show it." % model["loop_delay_samples"], "",
            "![](%s) ![](%s) ![](%s)" % (figs["fig09"], figs["fig10"], figs["fig11"]), "",
            "## Feed-forward only (Fig. 8)", "",
-           "40 Hz sine, H^-1 G^-1 feed-forward alone: e_pv %.3f um, e_rms %.3f um." % (ff_row["e_pv_um"], ff_row["e_rms_um"]),
+           "40 Hz sine, H^-1 G^-1 feed-forward alone: e_pv %.3f um, e_rms %.3f um." % (
+               ff_row["e_pv_um"], ff_row["e_rms_um"]),
            "", "![](%s)" % figs["fig08"], "",
            "## Tracking (Tables 1-2, Figs. 12-14), e_pv / e_rms in um", "", "### Table 1", "", _table(cfg, rows, 1), "",
            "### Table 2", "", _table(cfg, rows, 2), "",
@@ -287,17 +297,24 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s):
            + " (the paper's ratios are 0.44-0.59).", "",
            "![](%s) ![](%s) ![](%s)" % (figs["fig12"], figs["fig13"], figs["fig14"]), "",
            "## Where the numbers differ from the paper, and why", "",
-           "- The stage is simulated: its Bouc-Wen and first mode are the paper's identified values, the rest (higher mode, "
-           "delay, creep, noise, converters) are this project's documented choices. The paper's absolute errors depend on "
-           "amplitudes and a noise level it does not state; here the sensor noise alone gives e_pv of about 8 x %.3f um."
+           "- The stage is simulated: its Bouc-Wen and first mode are the paper's identified values, the rest "
+           "(higher mode, "
+           "delay, creep, noise, converters) are this project's documented choices. The paper's absolute errors "
+           "depend on "
+           "amplitudes and a noise level it does not state; here the sensor noise alone gives e_pv of about 8 x "
+           "%.3f um."
            % summary["plant"]["sensor_noise_um"],
-           "- The composite controller beats the high-gain PI by more than the paper's factor 2: its feed-forward inverts "
-           "an identified model of a stage that really is Bouc-Wen + second order, with the loop delay compensated by a "
-           "%.1f-sample preview of the known reference; on real hardware model error is larger." % model["inverse"]["preview_samples"],
+           "- The composite controller beats the high-gain PI by more than the paper's factor 2: its "
+           "feed-forward inverts "
+           "an identified model of a stage that really is Bouc-Wen + second order, with the loop delay "
+           "compensated by a "
+           "%.1f-sample preview of the known reference; on real hardware model error is "
+           "larger." % model["inverse"]["preview_samples"],
            "- `pi` (paper gains without the notch) is unstable in the discrete loop with delay (see above)%s."
            % ("" if not pi_row else "; its errors are those of a loop in a limit cycle at the voltage limits, which "
               "drives the reading to the ADC rail. The loop's sensor guard would trip on that (at about sample 14,800: "
-              "measurement out of the sensor range, output ramped to 0 V); the campaign widens the guard's range to the "
+              "measurement out of the sensor range, output ramped to 0 V); the campaign widens the guard's "
+              "range to the "
               "whole ADC range (campaign.yaml, loop_node) so that the row can be recorded"),
            "- Loop-analysis numbers with the notch differ from the paper's 39 deg / 72 Hz as explained above.", ""]
     with open(os.path.join(out, "report.md"), "w") as f:

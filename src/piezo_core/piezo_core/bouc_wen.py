@@ -20,6 +20,7 @@ from numba import prange
 
 from .jit import cached, hot, kernel
 from .validation import PiezoValueError, require_finite, require_finite_array, require_nonnegative, require_positive
+from .block import StatefulBlock, StateField
 
 __all__ = [
     "BoucWenParams",
@@ -103,7 +104,7 @@ def _bw_process(v, alpha, beta, gamma, d, state, out):
     state[1] = vp
 
 
-class BoucWen:
+class BoucWen(StatefulBlock):
     """Stateful Bouc-Wen block: voltage (V) in, displacement (um) out.
 
     State is ``(h_um, v_prev_V)``; :meth:`get_state` / :meth:`set_state` read and restore it.
@@ -119,18 +120,11 @@ class BoucWen:
         self._state = np.empty(2)
         self.reset()
 
+    state_attr = "_state"
+    h_um = StateField("_state", 0, "hysteresis state h, um")
+
     def reset(self):
         self._state[:] = (self._h0, self._v0)
-
-    def get_state(self):
-        return self._state.copy()
-
-    def set_state(self, state):
-        self._state[:] = require_finite_array("Bouc-Wen state", state, min_length=2)[:2]
-
-    @property
-    def h_um(self):
-        return float(self._state[0])
 
     def step(self, v):
         return float(self.process(np.array([require_finite("V [V]", v)]))[0])
@@ -157,18 +151,33 @@ def _bw_many(theta, v, v0, out):
             out[p, k] = theta[p, 3] * vp - h[p]
 
 
+def _check_record(v, y_exp, v0_v):
+    """(v, y_exp, v0) of an identification record, checked for Eq. 2."""
+    v = require_finite_array("voltage record [V]", v)
+    y_exp = require_finite_array("measured displacement [um]", y_exp)
+    if y_exp.shape != v.shape:
+        raise PiezoValueError("voltage (%d samples) and displacement (%d samples) differ in length"
+                              % (v.shape[0], y_exp.shape[0]))
+    if not np.any(y_exp != 0.0):
+        raise PiezoValueError("measured displacement is all zero: Eq. 2 is undefined")
+    return v, y_exp, float(v[0]) if v0_v is None else require_finite("v0 [V]", v0_v)
+
+
+@hot
+def _sum_squares(x):
+    acc = 0.0
+    for k in range(x.shape[0]):
+        acc += x[k] * x[k]
+    return acc
+
+
 @cached(parallel=True)
 def _bw_fitness_many(theta, v, v0, y_exp, out):
     P = theta.shape[0]
     N = v.shape[0]
-    den = 0.0
-    for k in range(N):
-        den += y_exp[k] * y_exp[k]
+    den = _sum_squares(y_exp)
     for p in prange(P):
-        a = theta[p, 0]
-        b = theta[p, 1]
-        g = theta[p, 2]
-        d = theta[p, 3]
+        a, b, g, d = theta[p, 0], theta[p, 1], theta[p, 2], theta[p, 3]
         h = 0.0
         vp = v0
         num = 0.0
@@ -185,9 +194,7 @@ def _bw_projected_many(beta_gamma, v, v0, y_exp, alpha_lim, d_lim, sos, delay, o
     P = beta_gamma.shape[0]
     N = v.shape[0]
     ns = sos.shape[0]
-    yy = 0.0
-    for k in range(N):
-        yy += y_exp[k] * y_exp[k]
+    yy = _sum_squares(y_exp)
     for p in prange(P):
         b = beta_gamma[p, 0]
         g = beta_gamma[p, 1]
@@ -274,14 +281,7 @@ def bouc_wen_projected_fit_many(beta_gamma, v, y_exp, alpha_bounds=(1e-6, 1e6), 
     bg = np.ascontiguousarray(beta_gamma, dtype=np.float64)
     if bg.ndim != 2 or bg.shape[1] != 2 or not np.all(np.isfinite(bg)):
         raise PiezoValueError("beta_gamma must be a finite (P, 2) array")
-    v = require_finite_array("voltage record [V]", v)
-    y_exp = require_finite_array("measured displacement [um]", y_exp)
-    if y_exp.shape != v.shape:
-        raise PiezoValueError("voltage (%d samples) and displacement (%d samples) differ in length"
-                              % (v.shape[0], y_exp.shape[0]))
-    if not np.any(y_exp != 0.0):
-        raise PiezoValueError("measured displacement is all zero: Eq. 2 is undefined")
-    v0 = float(v[0]) if v0_v is None else require_finite("v0 [V]", v0_v)
+    v, y_exp, v0 = _check_record(v, y_exp, v0_v)
     sos = np.zeros((0, 6)) if dynamics_sos is None else np.ascontiguousarray(dynamics_sos, dtype=np.float64)
     if sos.ndim != 2 or (sos.size and sos.shape[1] != 6) or not np.all(np.isfinite(sos)):
         raise PiezoValueError("dynamics_sos must be a finite (n, 6) array")
@@ -352,14 +352,7 @@ def bouc_wen_fitness_many(theta, v, y_exp, v0_v=None):
     ndarray, shape (P,)
     """
     theta = _check_theta(theta)
-    v = require_finite_array("voltage record [V]", v)
-    y_exp = require_finite_array("measured displacement [um]", y_exp)
-    if y_exp.shape != v.shape:
-        raise PiezoValueError("voltage (%d samples) and displacement (%d samples) differ in length"
-                              % (v.shape[0], y_exp.shape[0]))
-    if not np.any(y_exp != 0.0):
-        raise PiezoValueError("measured displacement is all zero: Eq. 2 is undefined")
-    v0 = float(v[0]) if v0_v is None else require_finite("v0 [V]", v0_v)
+    v, y_exp, v0 = _check_record(v, y_exp, v0_v)
     out = np.empty(theta.shape[0])
     _bw_fitness_many(theta, v, v0, y_exp, out)
     return out

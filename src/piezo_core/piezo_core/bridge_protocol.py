@@ -14,8 +14,10 @@ UDP datagrams, little-endian.  Every frame::
 
 Payloads (f64 = float64, u32/u64 unsigned):
 
-* CONFIG:    f64 sample_rate_hz, u32 n_sections, u32 reserved, f64[6 n] sos, f64[8] pi (the PI
-             parameter vector of piezo_feedback.pi: kp, ki, dt, u_min, u_max, du_max, anti-windup, kb)
+* CONFIG:    f64 sample_rate_hz, u32 n_sections, u32 reserved, f64[6 n] sos, f64[8] pi: the PI
+             values named in ``PI_FIELDS``, in that order (kp V/um, ki V/(um s), dt_s, u_min_v,
+             u_max_v, du_max_v per sample (inf: none), anti_windup 0 none / 1 conditional /
+             2 back-calculation, kb 1/s)
 * START:     u64 experiment (an id), u64 total_samples, u32 mode (0 closed, 1 open), u32 reserved
 * STREAM:    u64 experiment, u64 first_sample, u32 n, u32 reserved, f64[n] reference_um, f64[n] u_ff_v
 * TELEMETRY: u64 experiment, u64 first_sample, u32 n, u32 reserved, f64[n] u_v, f64[n] position_um,
@@ -35,7 +37,8 @@ from .validation import PiezoValueError
 __all__ = ["MAGIC", "VERSION", "CONFIG", "START", "STREAM", "TELEMETRY", "HEARTBEAT", "SERVO", "FAULT", "STATUS",
            "FrameError", "encode", "decode", "config_payload", "parse_config", "start_payload", "parse_start",
            "stream_payload", "parse_stream", "telemetry_payload", "parse_telemetry", "MAX_FRAME_BYTES",
-           "FAULT_HEARTBEAT_LOST", "FAULT_SENSOR", "FAULT_UNDERRUN"]
+           "FAULT_HEARTBEAT_LOST", "FAULT_SENSOR", "FAULT_UNDERRUN", "PI_FIELDS", "STATUS_FIELDS",
+           "status_payload", "parse_status"]
 
 MAGIC = 0x505A4252
 VERSION = 1
@@ -45,6 +48,11 @@ _HDR = struct.Struct("<IHHIII")
 HEADER_BYTES = _HDR.size
 MAX_FRAME_BYTES = 60000
 FAULT_HEARTBEAT_LOST, FAULT_SENSOR, FAULT_UNDERRUN = 1, 2, 3
+# the PI section of CONFIG, in wire order (the protocol's own layout, not any program's)
+PI_FIELDS = ("kp", "ki", "dt_s", "u_min_v", "u_max_v", "du_max_v", "anti_windup", "kb")
+# STATUS, in wire order
+STATUS_FIELDS = ("frames_ok", "frames_dropped", "underrun_samples", "servo_on", "fault")
+_STATUS = struct.Struct("<QQQII")
 
 
 class FrameError(PiezoValueError):
@@ -82,12 +90,14 @@ def decode(data):
     return ftype, seq, payload
 
 
-def config_payload(sample_rate_hz, sos, pi_vector):
+def config_payload(sample_rate_hz, sos, pi):
+    """CONFIG payload; ``pi`` maps every name of :data:`PI_FIELDS` to its value."""
     sos = np.ascontiguousarray(sos, dtype="<f8").reshape(-1, 6)
-    pi = np.ascontiguousarray(pi_vector, dtype="<f8")
-    if pi.size != 8:
-        raise FrameError("PI vector needs 8 values, got %d" % pi.size)
-    return struct.pack("<dII", sample_rate_hz, sos.shape[0], 0) + sos.tobytes() + pi.tobytes()
+    missing = [k for k in PI_FIELDS if k not in pi]
+    if missing:
+        raise FrameError("PI values missing: %s" % ", ".join(missing))
+    vec = np.array([float(pi[k]) for k in PI_FIELDS], dtype="<f8")
+    return struct.pack("<dII", sample_rate_hz, sos.shape[0], 0) + sos.tobytes() + vec.tobytes()
 
 
 def parse_config(p):
@@ -98,12 +108,25 @@ def parse_config(p):
     if len(p) != need or n > 16:
         raise FrameError("CONFIG payload of %d bytes for %d sections (needs %d)" % (len(p), n, need))
     sos = np.frombuffer(p, "<f8", 6 * n, 16).reshape(n, 6).astype(np.float64)
-    pi = np.frombuffer(p, "<f8", 8, 16 + 48 * n).astype(np.float64)
+    pi = dict(zip(PI_FIELDS, np.frombuffer(p, "<f8", len(PI_FIELDS), 16 + 48 * n).tolist()))
     if not (np.all(np.isfinite(sos)) and np.isfinite(fs) and fs > 0):
         raise FrameError("CONFIG holds non-finite values")
-    if not np.all(np.isfinite(pi[[0, 1, 2, 3, 4, 6, 7]])) or not pi[3] < pi[4]:
-        raise FrameError("CONFIG PI vector is invalid")
+    finite = all(np.isfinite(v) for k, v in pi.items() if k != "du_max_v")
+    if not finite or np.isnan(pi["du_max_v"]) or not pi["u_min_v"] < pi["u_max_v"]:
+        raise FrameError("CONFIG PI values are invalid: %s" % pi)
     return fs, sos, pi
+
+
+def status_payload(**values):
+    """STATUS payload from the values named in :data:`STATUS_FIELDS`."""
+    return _STATUS.pack(*(int(values[k]) for k in STATUS_FIELDS))
+
+
+def parse_status(p):
+    """The STATUS values as a dict keyed by :data:`STATUS_FIELDS`."""
+    if len(p) != _STATUS.size:
+        raise FrameError("STATUS payload must be %d bytes, got %d" % (_STATUS.size, len(p)))
+    return dict(zip(STATUS_FIELDS, _STATUS.unpack(p)))
 
 
 def start_payload(experiment, total, mode):

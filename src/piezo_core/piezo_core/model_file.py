@@ -18,7 +18,7 @@ Schema (version 1), units in the key names::
     limits: {u_min_v: 0.0, u_max_v: 10.0, slew_rate_v_per_s: 10000.0}
 
 :func:`load_model` validates everything and names the bad key; the same content maps onto
-``piezo_msgs/PiezoModel`` (see ``piezo_bringup.conversions``).
+``piezo_msgs/PiezoModel`` (see ``piezo_ros.conversions``).
 """
 import copy
 import math

@@ -5,13 +5,18 @@ Transposed direct form II, the same recursion and state layout as ``scipy.signal
 the loop kernel can call :func:`sos_step` without creating Python objects.
 """
 import math
+from collections import namedtuple
 
 import numpy as np
 import scipy.signal
 from .jit import hot, kernel
 from .validation import PiezoValueError, require_finite_array, require_positive
+from .block import StatefulBlock
 
-__all__ = ["sos_step", "sos_process", "sos_freqresp", "SosFilter", "zoh_sos"]
+__all__ = ["sos_step", "sos_process", "sos_freqresp", "SosFilter", "SosArrays", "zoh_sos"]
+
+# What the compiled loops take of a filter, as one argument: sections and state (in place).
+SosArrays = namedtuple("SosArrays", ["sos", "zi"])
 
 
 @hot
@@ -43,7 +48,7 @@ def sos_freqresp(sos, f_hz, sample_rate_hz):
     return h
 
 
-class SosFilter:
+class SosFilter(StatefulBlock):
     """Stateful block running normalised second-order sections.
 
     Parameters
@@ -67,6 +72,11 @@ class SosFilter:
             if np.any(np.abs(np.roots(r[3:])) >= 1.0):
                 raise PiezoValueError("sos section %s is not stable" % (r.tolist(),))
         self.zi = np.zeros((self.sos.shape[0], 2))
+
+    @property
+    def arrays(self):
+        """:class:`SosArrays` for the compiled loops (state shared, not copied)."""
+        return SosArrays(self.sos, self.zi)
 
     @property
     def n_sections(self):
@@ -116,7 +126,7 @@ def zoh_sos(num, den, sample_rate_hz):
     """
     fs = require_positive("sample_rate_hz [Hz]", sample_rate_hz)
     bz, az, _ = scipy.signal.cont2discrete((np.atleast_1d(np.asarray(num, float)),
-                                             np.atleast_1d(np.asarray(den, float))), 1.0 / fs, method="zoh")
+                                            np.atleast_1d(np.asarray(den, float))), 1.0 / fs, method="zoh")
     bz = np.atleast_1d(np.squeeze(bz))
     tiny = 1e-12 * np.max(np.abs(bz))
     lead = 0

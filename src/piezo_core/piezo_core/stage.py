@@ -20,6 +20,7 @@ same seed therefore give identical samples.
 """
 import math
 import os
+from collections import namedtuple
 from dataclasses import dataclass, field, asdict
 
 import numpy as np
@@ -29,10 +30,12 @@ from .bouc_wen import BoucWenParams, bouc_wen_h_next
 from .jit import hot, kernel, scalar
 from .validation import (PiezoValueError, read_yaml, require_finite, require_finite_array, require_in_range,
                          require_int_in_range, require_nonnegative, require_positive)
+from .block import StatefulBlock, StateField
 
 __all__ = [
     "ModeParams", "StageParams", "SimulatedStage", "load_stage_profile", "stage_profile_path",
-    "stage_step", "stage_measure", "fill_noise", "gauss_pair", "stage_position", "stage_run", "quantize", "amplifier", "gauss_noise",
+    "StageArrays", "stage_step", "stage_measure", "fill_noise", "gauss_pair", "stage_position", "stage_run",
+    "quantize", "amplifier", "gauss_noise", "stage_state_load", "stage_state_store", "block_noise",
     "MAX_DELAY_SAMPLES", "PROFILE_DIR", "SENSOR_FAULT_KINDS",
 ]
 
@@ -57,6 +60,11 @@ SENSOR_FAULT_KINDS = {"nan": 1, "stuck": 2, "offrange": 3, "dropout": 4}
 S_K, S_H, S_VP, S_CREEP, S_HEAD = 0, 1, 2, 3, 4
 S_DELAY0 = 5
 S_X0 = S_DELAY0 + MAX_DELAY_SAMPLES
+
+# What the compiled loops take of a stage, as one argument: parameters ``p``, discrete linear
+# dynamics ``A``, ``B``, ``C``, state ``s`` (updated in place) and scratch ``xt`` of the linear
+# state's length.
+StageArrays = namedtuple("StageArrays", ["p", "A", "B", "C", "s", "xt"])
 
 
 @dataclass(frozen=True)
@@ -439,10 +447,12 @@ def stage_step(p, A, B, x, xt, ring, h, vp, c, head, u):
 
 
 @hot
-def stage_state_load(p, s, nx):
-    """Views of the vector state (x, delay ring) and the scalar state (k, h, v_prev, creep, head)."""
-    nd = int(p[P_DELAY])
-    return (s[S_X0:S_X0 + nx], s[S_DELAY0:S_DELAY0 + nd], int(s[S_K]), s[S_H], s[S_VP], s[S_CREEP],
+def stage_state_load(st):
+    """Views of the vector state (x, delay ring) and the scalar state (k, h, v_prev, creep, head)
+    of :class:`StageArrays` ``st``."""
+    s = st.s
+    nd = int(st.p[P_DELAY])
+    return (s[S_X0:S_X0 + st.A.shape[0]], s[S_DELAY0:S_DELAY0 + nd], int(s[S_K]), s[S_H], s[S_VP], s[S_CREEP],
             int(s[S_HEAD]))
 
 
@@ -466,13 +476,14 @@ def block_noise(p, k0, noise, n):
 
 
 @kernel
-def stage_run(p, A, B, C, s, xt, noise, u, y_out, x_out):
-    """Open-loop run of the stage alone: command u (V) in; measurement after each sample out.
+def stage_run(st, noise, u, y_out, x_out):
+    """Open-loop run of the stage alone (:class:`StageArrays` ``st``): command u (V) in;
+    measurement after each sample out.
 
-    ``xt`` is scratch of the state's length, ``noise`` scratch of u's length; the vector state
-    is updated in place in ``s``.
+    ``noise`` is scratch of u's length; the vector state is updated in place in ``st.s``.
     """
-    x, ring, k, h, vp, c, head = stage_state_load(p, s, A.shape[0])
+    p, A, B, C, s, xt = st.p, st.A, st.B, st.C, st.s, st.xt
+    x, ring, k, h, vp, c, head = stage_state_load(st)
     n = u.shape[0]
     block_noise(p, k + 1, noise, n)
     for i in range(n):
@@ -484,7 +495,7 @@ def stage_run(p, A, B, C, s, xt, noise, u, y_out, x_out):
     stage_state_store(s, k, h, vp, c, head)
 
 
-class SimulatedStage:
+class SimulatedStage(StatefulBlock):
     """Stateful block of the simulated stage: command u (V) in, measured y (um) out.
 
     ``step(u)`` applies u for one sample and returns the measurement at the end of it
@@ -508,24 +519,22 @@ class SimulatedStage:
         self.p = params.param_vector()
         self.A, self.B, self.C = params.discrete_state_space()
         self.xt = np.zeros(self.A.shape[0])   # scratch of the kernels
+        self.s = self.params.initial_state(self.v0_v)
         self.reset()
 
+    @property
+    def arrays(self):
+        """:class:`StageArrays` of this stage for the compiled loops (state shared, not copied)."""
+        return StageArrays(self.p, self.A, self.B, self.C, self.s, self.xt)
+
     def reset(self):
-        self.s = self.params.initial_state(self.v0_v)
+        self.s[:] = self.params.initial_state(self.v0_v)
         self.p[P_FAULT_HELD] = 0.0             # an injected stuck sensor freezes anew
 
-    def get_state(self):
-        return self.s.copy()
-
-    def set_state(self, state):
-        state = require_finite_array("stage state", state)
-        if state.shape != self.s.shape:
-            raise PiezoValueError("stage state must have %d values, got %d" % (self.s.size, state.size))
-        self.s[:] = state
-
-    @property
-    def sample_index(self):
-        return int(self.s[S_K])
+    state_attr = "s"
+    sample_index = StateField("s", S_K, "index of the next sample", int)
+    amplifier_voltage_v = StateField("s", S_VP, "output of the HV amplifier model now (its input scale), V")
+    hysteresis_um = StateField("s", S_H, "Bouc-Wen hysteresis state h, um")
 
     def measure(self):
         n = gauss_noise(int(self.p[P_SEED]), self.sample_index) if self.p[P_NOISE_STD] > 0 else 0.0
@@ -541,5 +550,5 @@ class SimulatedStage:
         u = require_finite_array("command u [V]", u, min_length=0)
         y = np.empty_like(u)
         x = np.empty_like(u)
-        stage_run(self.p, self.A, self.B, self.C, self.s, self.xt, np.empty_like(u), u, y, x)
+        stage_run(self.arrays, np.empty_like(u), u, y, x)
         return (y, x) if return_true else y

@@ -13,7 +13,6 @@ import socket
 import struct
 import time
 
-import numpy as np
 
 from piezo_core import bridge_protocol as bp
 
@@ -71,14 +70,16 @@ class BridgeClient:
         while time.monotonic() < end:
             f = self._recv()
             if f is not None and f[0] == bp.STATUS:
-                return struct.unpack("<QQQII", f[2])
+                return bp.parse_status(f[2])
             if f is not None and f[0] == bp.FAULT:
                 raise RuntimeError("target fault: %s" % f[2][4:].decode(errors="replace"))
         raise TimeoutError("target %s:%d did not answer %s within %.1f s" % (self.target + (what, self.timeout_s)))
 
-    def configure(self, sample_rate_hz, sos, pi_vector):
+    def configure(self, sample_rate_hz, sos, pi):
+        """Download the notch sections and the PI (a mapping of ``bp.PI_FIELDS``, e.g.
+        ``PIParams.wire_config()``); waits for the target's STATUS."""
         self.fs = float(sample_rate_hz)
-        self._send(bp.CONFIG, bp.config_payload(sample_rate_hz, sos, pi_vector))
+        self._send(bp.CONFIG, bp.config_payload(sample_rate_hz, sos, pi))
         self._wait_status("CONFIG")
 
     def servo(self, on):
@@ -147,8 +148,8 @@ class BridgeClient:
                 on_samples(received, u, y, flags)
                 received += u.size
         status = self._wait_status("the end of the experiment")
-        stats.late_samples = int(status[2] - status0[2])
-        stats.target_dropped = int(status[1] - status0[1])
+        stats.late_samples = int(status["underrun_samples"] - status0["underrun_samples"])
+        stats.target_dropped = int(status["frames_dropped"] - status0["frames_dropped"])
         return stats
 
     def close(self):

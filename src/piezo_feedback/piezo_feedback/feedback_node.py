@@ -17,16 +17,15 @@ from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, TelemetryBlock
 from rclpy.node import Node
 
 from piezo_core.flags import SERVO_OFF
-from piezo_core.model_file import default_model_dict, load_model
-from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_LOCKSTEP_COMMAND,
-                              TOPIC_LOCKSTEP_MEASUREMENT, TOPIC_TELEMETRY, EarlyMessages, ParameterSet, as_numpy,
-                              to_array_d)
+from piezo_ros.common import (BLOCK_QOS, MODEL_PARAMS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD,
+                              TOPIC_LOCKSTEP_COMMAND, TOPIC_LOCKSTEP_MEASUREMENT, TOPIC_TELEMETRY, EarlyMessages,
+                              Outbox, Param, ParameterSet, as_numpy, model_from_params, to_array_d)
 from piezo_ros.conversions import telemetry_msg
 
-from .controllers import controller_config
+from .controller_config import controller_config
 from .kernel import LoopRecord
 from .notch import NotchFilter
-from .pi import PI_DUMAX, PI_UMAX, PI_UMIN, PI_UPREV, PIController, limit_command, pi_reset_bumpless
+from .pi import PIController
 
 __all__ = ["FeedbackNode", "main"]
 
@@ -34,13 +33,11 @@ __all__ = ["FeedbackNode", "main"]
 class FeedbackNode(Node):
     def __init__(self, **kw):
         super().__init__("feedback_node", **kw)
-        self.params = ParameterSet(self, {
-            "model_file": ("", "model YAML ('' = the paper's stated model)", None, None),
-            "block_size": (1000, "samples per telemetry block", (1, 100000), None),
-            "v0_v": (0.0, "amplifier voltage of the stage at rest, V (bumpless start)", (-1000.0, 1000.0), None),
-        })
-        path = self.params["model_file"]
-        self.model = load_model(path) if path else default_model_dict()
+        self.params = ParameterSet(self, dict(MODEL_PARAMS, **{
+            "block_size": Param(1000, "samples per telemetry block", (1, 100000)),
+            "v0_v": Param(0.0, "amplifier voltage of the stage at rest, V (bumpless start)", (-1000.0, 1000.0)),
+        }))
+        self.model = model_from_params(self.params)
         self.pub_cmd = self.create_publisher(TelemetryBlock, TOPIC_LOCKSTEP_COMMAND, BLOCK_QOS)
         self.pub_tel = self.create_publisher(TelemetryBlock, TOPIC_TELEMETRY, BLOCK_QOS)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
@@ -48,18 +45,8 @@ class FeedbackNode(Node):
         self.create_subscription(TelemetryBlock, TOPIC_LOCKSTEP_MEASUREMENT, self._on_measurement, BLOCK_QOS)
         self.experiment = None
         self.early = EarlyMessages()   # (callback, msg) that came before their experiment's spec
-        self.outbox = []           # commands held until the plant is matched
-        self.create_timer(0.005, self._flush_commands)
-
-    def _send(self, cmd):
-        self.outbox.append(cmd)
-        self._flush_commands()
-
-    def _flush_commands(self):
-        if self.outbox and self.pub_cmd.get_subscription_count() > 0:
-            for m in self.outbox:
-                self.pub_cmd.publish(m)
-            self.outbox = []
+        self.outbox = Outbox(self.pub_cmd)      # commands held until the plant is matched
+        self.create_timer(0.005, self.outbox.flush)
 
     def _on_spec(self, msg):
         if msg.experiment_id == self.experiment:
@@ -70,8 +57,7 @@ class FeedbackNode(Node):
         self.closed = cfg.feedback
         self.notch = NotchFilter(cfg.notches, cfg.pi.sample_rate_hz)
         self.pi = PIController(cfg.pi)
-        v0 = self.params["v0_v"]
-        pi_reset_bumpless(self.pi.pp, self.pi.ps, v0, 0.0, 0.0)
+        self.pi.reset_bumpless(self.params["v0_v"])
         self.r = np.full(self.total, np.nan)
         self.uff = np.full(self.total, np.nan)
         self.waiting = {}
@@ -99,7 +85,7 @@ class FeedbackNode(Node):
         k = int(msg.first_sample)
         if k < self.next_k:        # asked again: the command got lost on the way
             if k in self.sent:
-                self._send(self.sent[k])
+                self.outbox.send(self.sent[k])
             return
         self.waiting[k] = float(as_numpy(msg.position_um)[0])
         self._advance()
@@ -113,14 +99,12 @@ class FeedbackNode(Node):
                 u = self.pi.step(self.notch.step(self.r[k] - y), self.uff[k])
                 f = self.pi.last_flags
             else:                 # open loop: the kernel's limits on u_ff alone
-                pp, ps = self.pi.pp, self.pi.ps
-                u, f = limit_command(pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX], ps[PI_UPREV], self.uff[k])
-                ps[PI_UPREV] = u
+                u, f = self.pi.limit_open_loop(self.uff[k])
                 f |= SERVO_OFF
             cmd = TelemetryBlock(experiment_id=self.experiment, seq=k, first_sample=k, total_samples=self.total,
                                  sample_period_s=self.period)
             cmd.u_v = to_array_d([u])
-            self._send(cmd)
+            self.outbox.send(cmd)
             self.sent[k] = cmd
             self.sent.pop(k - 8, None)
             self.next_k = k + 1

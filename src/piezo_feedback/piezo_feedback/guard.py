@@ -23,15 +23,18 @@ carry ``SENSOR_FAULT | SERVO_OFF`` and, while ramping, ``SAFE_RAMP``.  Digital p
 behave so: high voltage goes to a safe level on a fatal error and never comes back by itself.
 """
 import math
+from collections import namedtuple
 from dataclasses import dataclass
 
 import numpy as np
 from piezo_core import flags
+from piezo_core.block import StateField
 from piezo_core.jit import hot
 from piezo_core.validation import (PiezoValueError, require_finite, require_int_in_range, require_positive)
 
-__all__ = ["GuardParams", "SensorGuard", "guard_check", "safe_ramp", "soft_limit", "FAULT_NAMES", "FAULT_NONE",
-           "FAULT_NONFINITE", "FAULT_RANGE", "FAULT_STUCK", "FAULT_STOP", "GS_FAULT", "GS_AT", "describe_fault"]
+__all__ = ["GuardParams", "SensorGuard", "GuardArrays", "guard_check", "guard_state_load", "guard_state_store",
+           "safe_ramp", "soft_limit", "FAULT_NAMES", "FAULT_NONE", "FAULT_NONFINITE", "FAULT_RANGE", "FAULT_STUCK",
+           "FAULT_STOP", "describe_fault"]
 
 FAULT_NONE, FAULT_NONFINITE, FAULT_RANGE, FAULT_STUCK, FAULT_STOP = 0, 1, 2, 3, 4
 FAULT_NAMES = {FAULT_NONE: "none", FAULT_NONFINITE: "nonfinite", FAULT_RANGE: "range", FAULT_STUCK: "stuck",
@@ -46,6 +49,9 @@ GP_LEN = 7
 # state vector layout: latched fault code, its sample index, run of identical samples, last sample
 GS_FAULT, GS_AT, GS_COUNT, GS_YLAST = range(4)
 GS_LEN = 4
+
+# What the compiled loops take of a guard, as one argument: parameter vector and state.
+GuardArrays = namedtuple("GuardArrays", ["params", "state"])
 
 _FAULT_FLAGS = flags.SENSOR_FAULT | flags.SERVO_OFF
 
@@ -136,6 +142,7 @@ class SensorGuard:
         self.params = params
         self.gp = params.param_vector()
         self.gs = np.zeros(GS_LEN)
+        self.arrays = GuardArrays(self.gp, self.gs)       # for the compiled loops (shared, not copied)
         self.reset()
 
     def reset(self):
@@ -150,13 +157,8 @@ class SensorGuard:
             self.gs[GS_FAULT] = FAULT_STOP
             self.gs[GS_AT] = sample_index
 
-    @property
-    def fault(self):
-        return int(self.gs[GS_FAULT])
-
-    @property
-    def fault_sample(self):
-        return int(self.gs[GS_AT])
+    fault = StateField("gs", GS_FAULT, "latched fault code (0: none)", int)
+    fault_sample = StateField("gs", GS_AT, "sample at which the fault latched", int)
 
     def describe(self):
         return describe_fault(self.fault, self.fault_sample)
@@ -186,6 +188,20 @@ def guard_check(gp, fault, count, ylast, y):
     if n > 0.0 and count + 1 >= n:
         return FAULT_STUCK, count, y
     return FAULT_NONE, count, y
+
+
+@hot
+def guard_state_load(gs):
+    """(fault, count, ylast) of a guard state vector (the fault's sample is written when it latches)."""
+    return int(gs[GS_FAULT]), gs[GS_COUNT], gs[GS_YLAST]
+
+
+@hot
+def guard_state_store(gs, fault, count, ylast, fault_sample):
+    """Write the scalar state back; ``fault_sample`` is where a fault latched (-1: keep)."""
+    gs[GS_FAULT], gs[GS_COUNT], gs[GS_YLAST] = fault, count, ylast
+    if fault_sample >= 0:
+        gs[GS_AT] = fault_sample
 
 
 @hot

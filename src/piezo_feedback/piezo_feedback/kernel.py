@@ -14,6 +14,8 @@ in chunks gives bit-for-bit what one call gives, and any state can be saved and 
 Nothing allocates per sample (numba-compiled).  The combined executor node and the plant
 target emulator both run :func:`run_loop`.
 """
+from collections import namedtuple
+
 import numpy as np
 from piezo_core import flags
 from piezo_core.jit import kernel
@@ -22,39 +24,46 @@ from piezo_core.stage import (SimulatedStage, block_noise, stage_measure, stage_
                               stage_state_store, stage_step)
 from piezo_core.validation import PiezoValueError, require_finite_array
 
-from .guard import (GS_AT, GS_COUNT, GS_FAULT, GS_YLAST, GuardParams, SensorGuard, guard_check, safe_ramp,
-                    soft_limit)
+from .guard import GuardParams, SensorGuard, guard_check, guard_state_load, guard_state_store, safe_ramp, soft_limit
 from .notch import NotchFilter
-from .pi import (PI_DT, PI_I, PI_KB, PI_KI, PI_KP, PI_AW, PI_DUMAX, PI_UMAX, PI_UMIN, PI_UPREV, PIController,
-                 PIParams, limit_command, pi_integral_next, pi_reset_bumpless)
+from .pi import (PIController, PIParams, limit_command, pi_integral_next, pi_params_load, pi_state_load,
+                 pi_state_store)
+from piezo_core.block import StatefulBlock
 
-__all__ = ["run_loop", "ClosedLoop", "LoopRecord", "MODE_CLOSED", "MODE_OPEN", "FLAG_SERVO_OFF"]
+__all__ = ["run_loop", "ClosedLoop", "LoopRecord", "LoopOutputs", "MODE_CLOSED", "MODE_OPEN", "FLAG_SERVO_OFF"]
 
 MODE_CLOSED = 0
 MODE_OPEN = 1
 FLAG_SERVO_OFF = flags.SERVO_OFF
 
+# The kernel's per-sample outputs: command u (V), measurement y (um), true position x (um), flags.
+LoopOutputs = namedtuple("LoopOutputs", ["u", "y", "x", "flags"])
+
 
 @kernel
-def run_loop(mode, r, uff, sos, zi, pp, ps, gp, gs, sp, A, B, C, ss, xt, noise, u_out, y_out, x_out, flags_out):
-    """Run ``r.shape[0]`` samples: r (um), uff (V) in; u (V), y (um), true x (um), flags out.
+def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
+    """Run ``r.shape[0]`` samples: r (um), uff (V) in; :class:`LoopOutputs` ``out`` filled.
 
-    ``gp``/``gs`` are the sensor guard's parameters and state (piezo_feedback.guard): once it
-    latches a fault, the command ramps to the safe voltage whatever the mode.
+    The blocks come as named bundles of their arrays: ``notch`` (``piezo_core.sos.SosArrays``),
+    ``pi`` (``piezo_feedback.pi.PIArrays``), ``guard`` (``piezo_feedback.guard.GuardArrays``: once
+    it latches a fault, the command ramps to the safe voltage whatever the mode) and ``stage``
+    (``piezo_core.stage.StageArrays``); each module alone knows its vectors' layout.
 
     Scalar state (PI integral and last command, stage hysteresis, amplifier voltage, creep,
-    delay-line head, sample index) lives in locals and is written back once per call; vector
-    state (notch ``zi``, stage linear state and delay line inside ``ss``) is updated in place.
-    ``xt`` is scratch of the stage state's length, ``noise`` scratch of r's length (the block's
-    sensor noise is drawn before the sample loop).  Nothing is allocated.
+    delay-line head, sample index, guard counters) lives in locals and is written back once per
+    call; vector state (notch ``zi``, stage linear state and delay line) is updated in place.
+    ``noise`` is scratch of r's length (the block's sensor noise is drawn before the sample
+    loop).  Nothing is allocated.
     """
-    x, ring, k, h, vp, c, head = stage_state_load(sp, ss, A.shape[0])
-    z = zi
-    kp, ki, dt, kb = pp[PI_KP], pp[PI_KI], pp[PI_DT], pp[PI_KB]
-    u_min, u_max, du = pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX]
-    aw = int(pp[PI_AW])
-    integral, u_prev = ps[PI_I], ps[PI_UPREV]
-    fault, count, ylast = int(gs[GS_FAULT]), gs[GS_COUNT], gs[GS_YLAST]
+    sos, z = notch.sos, notch.zi
+    sp, A, B, C, xt = stage.p, stage.A, stage.B, stage.C, stage.xt
+    gp, gs = guard.params, guard.state
+    x, ring, k, h, vp, c, head = stage_state_load(stage)
+    kp, ki, dt, kb, u_min, u_max, du, aw = pi_params_load(pi.params)
+    integral, u_prev = pi_state_load(pi.state)
+    fault, count, ylast = guard_state_load(gs)
+    fault_at = -1
+    u_out, y_out, x_out, flags_out = out.u, out.y, out.x, out.flags
     n = r.shape[0]
     block_noise(sp, k, noise, n)
     xpos = stage_position(C, x)
@@ -63,7 +72,7 @@ def run_loop(mode, r, uff, sos, zi, pp, ps, gp, gs, sp, A, B, C, ss, xt, noise, 
         if fault == 0:
             fault, count, ylast = guard_check(gp, fault, count, ylast, y)
             if fault != 0:
-                gs[GS_AT] = k
+                fault_at = k
         if fault != 0:
             u, f = safe_ramp(gp, u_min, u_max, u_prev, fault)
         elif mode == MODE_CLOSED:
@@ -84,10 +93,9 @@ def run_loop(mode, r, uff, sos, zi, pp, ps, gp, gs, sp, A, B, C, ss, xt, noise, 
         h, vp, c, head = stage_step(sp, A, B, x, xt, ring, h, vp, c, head, u)
         k += 1
         xpos = stage_position(C, x)
-    ps[PI_I] = integral
-    ps[PI_UPREV] = u_prev
-    gs[GS_FAULT], gs[GS_COUNT], gs[GS_YLAST] = fault, count, ylast
-    stage_state_store(ss, k, h, vp, c, head)
+    pi_state_store(pi.state, integral, u_prev)
+    guard_state_store(gs, fault, count, ylast, fault_at)
+    stage_state_store(stage.s, k, h, vp, c, head)
 
 
 class LoopRecord:
@@ -115,12 +123,15 @@ class LoopRecord:
         records = list(records)
         if not records:
             raise PiezoValueError("no records to concatenate")
-        cat = lambda name: np.concatenate([getattr(r, name) for r in records])  # noqa: E731
+
+        def cat(name):
+            parts = [getattr(r, name) for r in records]
+            return None if any(p is None for p in parts) else np.concatenate(parts)
         return LoopRecord(records[0].first_sample, cat("reference_um"), cat("u_ff_v"), cat("u_v"),
                           cat("position_um"), cat("true_position_um"), cat("flags"))
 
 
-class ClosedLoop:
+class ClosedLoop(StatefulBlock):
     """The loop of Fig. 2 around a simulated stage: notch + PI + limits + stage.
 
     Parameters
@@ -134,7 +145,7 @@ class ClosedLoop:
     """
 
     def __init__(self, notch, pi, stage, guard=None):
-        if not isinstance(notch, SosFilter) or not isinstance(pi, PIController) or not isinstance(stage, SimulatedStage):
+        if not (isinstance(notch, SosFilter) and isinstance(pi, PIController) and isinstance(stage, SimulatedStage)):
             raise PiezoValueError("ClosedLoop needs a NotchFilter (SosFilter), a PIController and a SimulatedStage")
         if abs(notch.sample_rate_hz - stage.params.sample_rate_hz) > 1e-9 or \
                 abs(pi.params.sample_rate_hz - stage.params.sample_rate_hz) > 1e-9:
@@ -165,12 +176,12 @@ class ClosedLoop:
         self.notch.reset()
         self.pi.reset()
         self.guard.reset()
-        pi_reset_bumpless(self.pi.pp, self.pi.ps, float(self.stage.s[2]), 0.0, 0.0)
+        self.pi.reset_bumpless(self.stage.amplifier_voltage_v)
 
     def servo_on_bumpless(self, u_ff_v=0.0):
         """Take over from the present command without a jump (integral absorbs the difference)."""
         self.notch.reset()
-        pi_reset_bumpless(self.pi.pp, self.pi.ps, float(self.pi.ps[PI_UPREV]), 0.0, float(u_ff_v))
+        self.pi.reset_bumpless(self.pi.last_command_v, 0.0, u_ff_v)
 
     def get_state(self):
         return {"notch": self.notch.get_state(), "pi": self.pi.get_state(), "stage": self.stage.get_state(),
@@ -201,14 +212,14 @@ class ClosedLoop:
             raise PiezoValueError("mode must be MODE_CLOSED or MODE_OPEN, got %r" % (mode,))
         n = r.shape[0]
         first = self.sample_index
-        u = np.empty(n)
-        y = np.empty(n)
-        x = np.empty(n)
-        flags = np.zeros(n, dtype=np.uint32)
-        st = self.stage
-        run_loop(mode, r, uff, self.notch.sos, self.notch.zi, self.pi.pp, self.pi.ps, self.guard.gp, self.guard.gs,
-                 st.p, st.A, st.B, st.C, st.s, st.xt, np.empty(n), u, y, x, flags)
-        return LoopRecord(first, r, uff, u, y, x, flags)
+        out = LoopOutputs(np.empty(n), np.empty(n), np.empty(n), np.zeros(n, dtype=np.uint32))
+        run_loop(mode, r, uff, self.notch.arrays, self.pi.arrays,
+                 self.guard.arrays, self.stage.arrays, np.empty(n), out)
+        return LoopRecord(first, r, uff, out.u, out.y, out.x, out.flags)
+
+    def process(self, reference_um, u_ff_v=None):
+        """Closed loop over a block: the measured position (um); :meth:`run` gives every signal."""
+        return self.run(reference_um, u_ff_v).position_um
 
     @classmethod
     def from_design(cls, notch_sections, pi_params, stage="paper_stage", guard=None):

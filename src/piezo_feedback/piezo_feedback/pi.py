@@ -16,6 +16,7 @@ Per sample (``e`` in um, all voltages in V)::
 present one (servo on, reset), whatever the error is at that moment.
 """
 import math
+from collections import namedtuple
 from dataclasses import dataclass, asdict
 
 import numpy as np
@@ -23,9 +24,10 @@ from piezo_core import flags
 from piezo_core.jit import hot, kernel
 from piezo_core.validation import (PiezoValueError, require_finite, require_finite_array, require_nonnegative,
                                    require_positive)
+from piezo_core.block import StatefulBlock, StateField
 
-__all__ = ["PIParams", "PIController", "limit_command", "pi_integral_next", "pi_run", "pi_reset_bumpless",
-           "ANTI_WINDUP_MODES",
+__all__ = ["PIParams", "PIController", "PIArrays", "limit_command", "pi_integral_next", "pi_run",
+           "pi_reset_bumpless", "pi_params_load", "pi_state_load", "pi_state_store", "ANTI_WINDUP_MODES",
            "FLAG_SATURATED", "FLAG_SLEW_LIMITED"]
 
 ANTI_WINDUP_MODES = {"none": 0, "conditional": 1, "back_calculation": 2}
@@ -38,6 +40,9 @@ PI_PLEN = 8
 # state vector layout
 PI_I, PI_UPREV = 0, 1
 PI_SLEN = 2
+
+# What the compiled loops take of a PI controller, as one argument: parameter vector and state.
+PIArrays = namedtuple("PIArrays", ["params", "state"])
 
 
 @dataclass(frozen=True)
@@ -98,6 +103,25 @@ class PIParams:
     def as_dict(self):
         return asdict(self)
 
+    def wire_config(self):
+        """The named PI values of the bridge protocol's CONFIG (``piezo_core.bridge_protocol.PI_FIELDS``)."""
+        return {"kp": self.kp, "ki": self.ki, "dt_s": self.dt_s, "u_min_v": self.u_min_v, "u_max_v": self.u_max_v,
+                "du_max_v": self.slew_rate_v_per_s * self.dt_s, "anti_windup": ANTI_WINDUP_MODES[self.anti_windup],
+                "kb": self.kb}
+
+    @classmethod
+    def from_wire_config(cls, pi, sample_rate_hz):
+        """Inverse of :meth:`wire_config` (raises PiezoValueError for values that make no PI)."""
+        modes = {v: k for k, v in ANTI_WINDUP_MODES.items()}
+        if pi["anti_windup"] not in modes:
+            raise PiezoValueError("PI anti_windup code must be one of %s, got %r" % (sorted(modes), pi["anti_windup"]))
+        if abs(pi["dt_s"] * sample_rate_hz - 1.0) > 1e-9:
+            raise PiezoValueError("PI dt %g s does not match the sample rate %g Hz" % (pi["dt_s"], sample_rate_hz))
+        du = float(pi["du_max_v"])
+        return cls(kp=float(pi["kp"]), ki=float(pi["ki"]), sample_rate_hz=sample_rate_hz, u_min_v=float(pi["u_min_v"]),
+                   u_max_v=float(pi["u_max_v"]), slew_rate_v_per_s=du * sample_rate_hz if np.isfinite(du) else math.inf,
+                   anti_windup=modes[pi["anti_windup"]], kb=float(pi["kb"]))
+
     def param_vector(self):
         p = np.zeros(PI_PLEN)
         p[PI_KP], p[PI_KI], p[PI_DT] = self.kp, self.ki, self.dt_s
@@ -143,10 +167,8 @@ def pi_integral_next(integral, e, u, u_unsat, ki, kb, dt, aw):
 @kernel
 def pi_run(pp, ps, e, u_ff, out, flags):
     """PI over a block; state ``ps = [integral, u_prev]`` read once and written back once."""
-    kp, ki, dt, kb = pp[PI_KP], pp[PI_KI], pp[PI_DT], pp[PI_KB]
-    u_min, u_max, du = pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX]
-    aw = int(pp[PI_AW])
-    integral, u_prev = ps[PI_I], ps[PI_UPREV]
+    kp, ki, dt, kb, u_min, u_max, du, aw = pi_params_load(pp)
+    integral, u_prev = pi_state_load(ps)
     for k in range(e.shape[0]):
         u_unsat = u_ff[k] + kp * e[k] + integral
         u, f = limit_command(u_min, u_max, du, u_prev, u_unsat)
@@ -154,6 +176,23 @@ def pi_run(pp, ps, e, u_ff, out, flags):
         u_prev = u
         out[k] = u
         flags[k] = f
+    pi_state_store(ps, integral, u_prev)
+
+
+@hot
+def pi_params_load(pp):
+    """(kp, ki, dt, kb, u_min, u_max, du_max per sample, anti-windup code) of a parameter vector."""
+    return pp[PI_KP], pp[PI_KI], pp[PI_DT], pp[PI_KB], pp[PI_UMIN], pp[PI_UMAX], pp[PI_DUMAX], int(pp[PI_AW])
+
+
+@hot
+def pi_state_load(ps):
+    """(integral, u_prev) of a state vector."""
+    return ps[PI_I], ps[PI_UPREV]
+
+
+@hot
+def pi_state_store(ps, integral, u_prev):
     ps[PI_I] = integral
     ps[PI_UPREV] = u_prev
 
@@ -164,7 +203,7 @@ def pi_reset_bumpless(pp, ps, u_now, e, u_ff):
     ps[PI_UPREV] = u_now
 
 
-class PIController:
+class PIController(StatefulBlock):
     """Stateful PI block: error (um) in, command (V) out, limited and anti-windup protected.
 
     ``step(e, u_ff=0)`` returns the command u = limit(u_ff + PI(e)); the feedback part is
@@ -179,6 +218,7 @@ class PIController:
         self.params = params
         self.pp = params.param_vector()
         self.ps = np.zeros(PI_SLEN)
+        self.arrays = PIArrays(self.pp, self.ps)       # for the compiled loops (shared, not copied)
         self.u0_v = params.u_min_v if u0_v is None else require_finite("u0 [V]", u0_v)
         self.last_flags = 0
         self.reset()
@@ -192,15 +232,16 @@ class PIController:
         pi_reset_bumpless(self.pp, self.ps, require_finite("u_now [V]", u_now_v), require_finite("e [um]", e_um),
                           require_finite("u_ff [V]", u_ff_v))
 
-    def get_state(self):
-        return self.ps.copy()
+    def limit_open_loop(self, u_ff_v):
+        """Open loop (no feedback): the command limits applied to ``u_ff_v`` alone; returns (u, flags)."""
+        u, f = limit_command(self.pp[PI_UMIN], self.pp[PI_UMAX], self.pp[PI_DUMAX], self.ps[PI_UPREV],
+                             require_finite("u_ff [V]", u_ff_v))
+        self.ps[PI_UPREV] = u
+        return float(u), int(f)
 
-    def set_state(self, state):
-        self.ps[:] = require_finite_array("PI state", state, min_length=PI_SLEN)[:PI_SLEN]
-
-    @property
-    def integral_v(self):
-        return float(self.ps[PI_I])
+    state_attr = "ps"
+    integral_v = StateField("ps", PI_I, "integral term, V")
+    last_command_v = StateField("ps", PI_UPREV, "the last command, V")
 
     def step(self, e, u_ff=0.0):
         out, _ = self.process(np.array([require_finite("e [um]", e)]), np.array([require_finite("u_ff [V]", u_ff)]),

@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 
-from piezo_core.controllers import controller_kind
+from piezo_core.controller_table import controller_kind
 from piezo_core.signals import Recorded, make_signal
 from piezo_core.validation import PiezoValueError
 

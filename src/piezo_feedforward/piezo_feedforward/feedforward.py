@@ -5,7 +5,6 @@ evaluates the reference that many samples later, which cancels the loop's pure d
 (DAC + amplifier + ADC, ``loop_delay_samples``) and the half-sample lag of the zero-order
 hold -- a delay G^-1 cannot invert.  The model file's ``inverse.preview_samples`` sets it.
 """
-import numpy as np
 
 from piezo_core.bouc_wen import BoucWenParams
 from piezo_core.model_file import validate_model
@@ -14,11 +13,12 @@ from piezo_core.validation import PiezoValueError, require_finite, require_in_ra
 
 from .hysteresis import DirectInverseCompensator
 from .inverse_dynamics import InverseDynamics
+from piezo_core.block import StatefulBlock
 
 __all__ = ["FeedForward"]
 
 
-class FeedForward:
+class FeedForward(StatefulBlock):
     """H^-1 . G^-1 with the identified model.
 
     Parameters

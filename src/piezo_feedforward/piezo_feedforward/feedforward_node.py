@@ -11,9 +11,9 @@ A new model (``/piezo/model``) applies from the next experiment on.
 from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock
 from rclpy.node import Node
 
-from piezo_core.model_file import default_model_dict, load_model
-from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL,
-                              TOPIC_REFERENCE, EarlyMessages, ParameterSet, as_numpy, to_array_d)
+from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, MODEL_PARAMS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD,
+                              TOPIC_MODEL, TOPIC_REFERENCE, EarlyMessages, Outbox, ParameterSet, as_numpy,
+                              model_from_params, to_array_d)
 from piezo_ros.conversions import msg_to_model, spec_from_msg
 
 from .experiment import ExperimentFeedForward, warm_up
@@ -24,12 +24,8 @@ __all__ = ["FeedForwardNode", "main"]
 class FeedForwardNode(Node):
     def __init__(self, **kw):
         super().__init__("feedforward_node", **kw)
-        self.params = ParameterSet(self, {
-            "model_file": ("", "model YAML used until a model arrives on /piezo/model ('' = the paper's model)",
-                           None, None),
-        })
-        path = self.params["model_file"]
-        self.model = load_model(path) if path else default_model_dict()
+        self.params = ParameterSet(self, MODEL_PARAMS)
+        self.model = model_from_params(self.params)
         warm_up(self.model)        # compiled kernels loaded before the first experiment
         self.pub = self.create_publisher(FeedForwardBlock, TOPIC_FEEDFORWARD, BLOCK_QOS)
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS)
@@ -38,8 +34,8 @@ class FeedForwardNode(Node):
         self.experiments = {}
         self.early = EarlyMessages()   # reference blocks that came before their experiment's spec
         self.pending_model = None
-        self.outbox = []           # blocks held until the loop's subscription is matched
-        self.create_timer(0.01, self._flush)
+        self.outbox = Outbox(self.pub)       # blocks held until the loop's subscription is matched
+        self.create_timer(0.01, self.outbox.flush)
 
     def _on_model(self, msg):
         try:
@@ -85,14 +81,7 @@ class FeedForwardNode(Node):
         out.reference_um = to_array_d(r)
         out.u_ff_v = to_array_d(uff)
         out.last = msg.last
-        self.outbox.append(out)
-        self._flush()
-
-    def _flush(self):
-        if self.outbox and self.pub.get_subscription_count() > 0:
-            for m in self.outbox:
-                self.pub.publish(m)
-            self.outbox = []
+        self.outbox.send(out)
 
 
 def main(args=None):

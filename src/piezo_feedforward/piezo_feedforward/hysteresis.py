@@ -22,6 +22,7 @@ import numpy as np
 from piezo_core.bouc_wen import BoucWenParams, bouc_wen_h_next
 from piezo_core.jit import hot, kernel
 from piezo_core.validation import PiezoValueError, require_finite, require_finite_array
+from piezo_core.block import StatefulBlock
 
 __all__ = ["DirectInverseCompensator", "direct_inverse_step"]
 
@@ -50,7 +51,7 @@ def _direct_inverse_process(theta, state, y, out):
         out[k] = direct_inverse_step(theta, state, y[k])
 
 
-class DirectInverseCompensator:
+class DirectInverseCompensator(StatefulBlock):
     """H^-1: desired displacement (um) in, voltage (V) out, using the Bouc-Wen model directly.
 
     Parameters
@@ -82,14 +83,10 @@ class DirectInverseCompensator:
         self.state = np.zeros(2)
         self.reset()
 
+    state_attr = "state"
+
     def reset(self):
         self.state[:] = (self.h0_um, self.v0_v)
-
-    def get_state(self):
-        return self.state.copy()
-
-    def set_state(self, state):
-        self.state[:] = require_finite_array("H^-1 state", state, min_length=2)[:2]
 
     def step(self, y_r_um):
         return float(direct_inverse_step(self.theta, self.state, require_finite("y_r [um]", y_r_um)))

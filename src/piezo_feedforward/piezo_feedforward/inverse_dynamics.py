@@ -23,6 +23,7 @@ import scipy.signal
 
 from piezo_core.sos import SosFilter
 from piezo_core.validation import PiezoValueError, require_finite_array, require_positive
+from piezo_core.block import StatefulBlock
 
 __all__ = ["InverseDynamics", "inverse_dynamics_epsilon_sos", "METHODS"]
 
@@ -58,7 +59,7 @@ def inverse_dynamics_epsilon_sos(num, den, epsilon_s, sample_rate_hz):
     return sos
 
 
-class InverseDynamics:
+class InverseDynamics(StatefulBlock):
     """G^-1 block: desired position y_r (um) in, desired hysteresis output w (um) out.
 
     Parameters

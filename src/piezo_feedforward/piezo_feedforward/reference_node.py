@@ -8,7 +8,7 @@ recorded reference carried by the spec (``{"kind": "samples"}``, e.g. from a bag
 from piezo_msgs.msg import ExperimentSpec, ReferenceBlock
 from rclpy.node import Node
 
-from piezo_ros.common import BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_REFERENCE, ParameterSet, to_array_d
+from piezo_ros.common import BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_REFERENCE, Param, ParameterSet, to_array_d
 from piezo_ros.conversions import spec_from_msg
 
 from .experiment import reference_blocks, signal_from_spec
@@ -20,7 +20,7 @@ class ReferenceNode(Node):
     def __init__(self, **kw):
         super().__init__("reference_node", **kw)
         self.params = ParameterSet(self, {
-            "blocks_per_tick": (50, "reference blocks published per 10 ms timer tick", (1, 100000), None),
+            "blocks_per_tick": Param(50, "reference blocks published per 10 ms timer tick", (1, 100000)),
         })
         self.pub = self.create_publisher(ReferenceBlock, TOPIC_REFERENCE, BLOCK_QOS)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)

@@ -3,13 +3,13 @@
 Each excitation (the 1 Hz voltage sine; band-limited white noise through H^-1) runs as an
 open-loop experiment of the loop node (RunExperiment, controller ``open_loop``, the waveform
 in the goal's samples); :func:`piezo_ident.identify.identify` fits the models.  The model
-is written to YAML (its records and fits beside it, ``<model>_records.npz``) and published latched on ``/piezo/model`` with the next model version;
+is written to YAML (its records and fits beside it, ``<model>_records.npz``) and published latched on
+``/piezo/model`` with the next model version;
 the loop and feed-forward nodes apply it from their next experiment on.
 """
 import os
 import threading
 
-import numpy as np
 from piezo_msgs.action import Identify, RunExperiment
 from piezo_msgs.msg import PiezoModel
 from rclpy.action import ActionServer, GoalResponse
@@ -18,7 +18,8 @@ from rclpy.node import Node
 
 from piezo_core.model_file import save_model
 from piezo_ros.client import ActionCaller
-from piezo_ros.common import ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, ParameterSet, as_numpy, to_array_d
+from piezo_ros.common import (ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, Param, ParameterSet,
+                              as_numpy, to_array_d)
 from piezo_ros.conversions import model_to_msg, msg_to_model
 from piezo_ros.node_main import Worker
 
@@ -56,11 +57,11 @@ class IdentNode(Node):
     def __init__(self, **kw):
         super().__init__("ident_node", **kw)
         self.params = ParameterSet(self, {
-            "model_path": ("identified_model.yaml", "where the identified model YAML is written", None,
-                           lambda v: None if v else "must not be empty"),
-            "loop_delay_samples": (2, "loop delay of the hardware (DAC + amplifier + ADC), samples", (0, 32), None),
-            "target_phase_margin_deg": (45.0, "phase margin of the auto-tuned PI, deg", (5.0, 85.0), None),
-            "bag_dir": ("", "record every identification experiment into a bag here ('' = do not)", None, None),
+            "model_path": Param("identified_model.yaml", "where the identified model YAML is written",
+                                validator=lambda v: None if v else "must not be empty"),
+            "loop_delay_samples": Param(2, "loop delay of the hardware (DAC + amplifier + ADC), samples", (0, 32)),
+            "target_phase_margin_deg": Param(45.0, "phase margin of the auto-tuned PI, deg", (5.0, 85.0)),
+            "bag_dir": Param("", "record every identification experiment into a bag here ('' = do not)"),
         })
         self.cb = ReentrantCallbackGroup()
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from piezo_core.bouc_wen import BoucWenParams
 from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from piezo_core.signals import BandLimitedNoise, Multisine, Sine
 from piezo_core.sos import zoh_sos
@@ -52,7 +51,7 @@ class IdentificationSettings:
     fit_band_hz: tuple = (5.0, 200.0)
     fit_min_coherence: float = 0.8
     nperseg: int = 65536                    # Welch segments: 0.31 Hz resolution at 20 kHz (the
-                                            # resonance is 5.7 Hz wide; coarser bins bias zeta up)
+    # resonance is 5.7 Hz wide; coarser bins bias zeta up)
     sk_iterations: int = 10
     loop_delay_samples: int = 2             # known from the hardware (DAC + amplifier + ADC)
     zeta_d: float = 0.39                    # paper's chosen notch targets
@@ -101,23 +100,25 @@ class ExperimentRunner:
 
 
 class SimulatedRunner(ExperimentRunner):
-    """Runs experiments on an in-process simulated stage (open loop, through the loop kernel)."""
+    """Runs experiments on an in-process simulated stage: open-loop ``samples`` experiments of the
+    loop's own runner (``piezo_feedback.runner.LoopRunner``), exactly as the loop node runs them."""
 
     def __init__(self, stage="paper_stage", model_limits=None):
-        from piezo_core.stage import SimulatedStage
-        from piezo_feedback.kernel import ClosedLoop
-        from piezo_feedback.pi import PIParams
-        self.stage = stage if isinstance(stage, SimulatedStage) else SimulatedStage(stage)
-        lim = model_limits or {"u_min_v": 0.0, "u_max_v": 10.0, "slew_rate_v_per_s": 10000.0}
-        self.loop = ClosedLoop.from_design((), PIParams(0.0, 0.0, self.stage.params.sample_rate_hz,
-                                                        lim["u_min_v"], lim["u_max_v"], lim["slew_rate_v_per_s"]),
-                                           self.stage)
+        from piezo_core.model_file import default_model_dict
+        from piezo_feedback.runner import LoopRunner, SimulatedPlant
+        plant = SimulatedPlant(stage)
+        model = default_model_dict()
+        model["sample_rate_hz"] = plant.stage.sample_rate_hz
+        if model_limits is not None:
+            model["limits"] = dict(model_limits)
+        self.runner = LoopRunner(plant, validate_model(model))
 
     def run_voltage(self, v):
-        from piezo_feedback.kernel import MODE_OPEN
-        self.loop.reset()
-        rec = self.loop.run(np.zeros(len(v)), np.asarray(v, dtype=float), MODE_OPEN)
-        return rec.position_um
+        from piezo_feedback.runner import ExperimentRequest
+        res = self.runner.run(ExperimentRequest("open_loop", '{"kind": "samples"}', np.asarray(v, dtype=float)))
+        if not res.success:
+            raise RuntimeError("identification experiment failed: %s" % res.message)
+        return res.position_um
 
 
 def _fit_hysteresis(runner, s, say, dynamics=None, progress_span=(0.05, 0.3)):
@@ -234,7 +235,7 @@ def save_report(report, path):
     np.savez_compressed(
         path, v=v, y=y, bouc_wen=fit.params.as_array(), bouc_wen_static=fit0.params.as_array(),
         fitness=fit.fitness, pso_history=fit.pso.history, y_r=y_r, y_with=y_with, y_without=y_without,
-        comp=np.array([comp["e_pv_um_without"], comp["e_pv_um_with"], comp["e_rms_um_without"], comp["e_rms_um_with"]]),
+        **{"comp_" + k: float(v) for k, v in comp.items()},
         frf_f=frf.f_hz, frf_H=frf.H, frf_coh=frf.coherence, fit_f=data.f_hz, fit_H=data.H, levy_num=lf.num,
         levy_den=lf.den, levy_rel_error=lf.rel_error, tuned_pi=np.array([report["tuned_pi"].kp, report["tuned_pi"].ki]),
         sample_rate_hz=report["settings"].sample_rate_hz, loop_delay_samples=report["settings"].loop_delay_samples)

@@ -13,9 +13,9 @@ import time
 from piezo_msgs.msg import ExperimentSpec, TelemetryBlock
 from rclpy.node import Node
 
-from piezo_core.stage import SimulatedStage, load_stage_profile
-from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_LOCKSTEP_COMMAND,
-                              TOPIC_LOCKSTEP_MEASUREMENT, ParameterSet, as_numpy, to_array_d)
+from piezo_core.stage import SimulatedStage
+from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, STAGE_PARAMS, TOPIC_EXPERIMENT, TOPIC_LOCKSTEP_COMMAND,
+                              TOPIC_LOCKSTEP_MEASUREMENT, Param, ParameterSet, as_numpy, stage_from_params, to_array_d)
 
 __all__ = ["PlantNode", "main"]
 
@@ -23,14 +23,9 @@ __all__ = ["PlantNode", "main"]
 class PlantNode(Node):
     def __init__(self, **kw):
         super().__init__("plant_node", **kw)
-        self.params = ParameterSet(self, {
-            "stage_profile": ("paper_stage", "simulated stage profile name or YAML path", None, None),
-            "stage_seed": (-1, "sensor-noise seed (-1 = the profile's)", (-1, 2 ** 31 - 1), None),
-            "resend_after_s": (0.2, "re-send an unanswered measurement after this long, s", (0.001, 60.0), None),
-        })
-        seed = self.params["stage_seed"]
-        self.stage = SimulatedStage(load_stage_profile(self.params["stage_profile"],
-                                                       **({"seed": seed} if seed >= 0 else {})))
+        self.params = ParameterSet(self, dict(STAGE_PARAMS, resend_after_s=Param(
+            0.2, "re-send an unanswered measurement after this long, s", (0.001, 60.0))))
+        self.stage = SimulatedStage(stage_from_params(self.params))
         self.pub = self.create_publisher(TelemetryBlock, TOPIC_LOCKSTEP_MEASUREMENT, BLOCK_QOS)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
         self.create_subscription(TelemetryBlock, TOPIC_LOCKSTEP_COMMAND, self._on_command, BLOCK_QOS)
@@ -51,7 +46,8 @@ class PlantNode(Node):
 
     def _resend(self):
         if self.last_sent is not None and time.monotonic() - self.last_sent[0] > self.params["resend_after_s"]:
-            self.get_logger().warning("no command for sample %d: measurement sent again" % self.last_sent[1].first_sample)
+            self.get_logger().warning("no command for sample %d: measurement sent again" %
+                                      self.last_sent[1].first_sample)
             self.pub.publish(self.last_sent[1])
             self.last_sent = (time.monotonic(), self.last_sent[1])
 

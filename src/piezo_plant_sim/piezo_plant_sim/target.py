@@ -31,18 +31,7 @@ from piezo_feedback.guard import FAULT_STOP, GuardParams
 from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
 from piezo_feedback.pi import PIController, PIParams
 
-__all__ = ["TargetEmulator", "pi_params_from_vector"]
-
-
-
-def pi_params_from_vector(pp, sample_rate_hz):
-    """PIParams from the wire's 8-value PI vector (inverse of PIParams.param_vector)."""
-    modes = {0: "none", 1: "conditional", 2: "back_calculation"}
-    dt = 1.0 / sample_rate_hz
-    slew = pp[5] / dt if np.isfinite(pp[5]) else float("inf")
-    return PIParams(kp=float(pp[0]), ki=float(pp[1]), sample_rate_hz=sample_rate_hz, u_min_v=float(pp[3]),
-                    u_max_v=float(pp[4]), slew_rate_v_per_s=slew, anti_windup=modes.get(int(pp[6]), "conditional"),
-                    kb=float(pp[7]))
+__all__ = ["TargetEmulator"]
 
 
 class TargetEmulator:
@@ -83,8 +72,9 @@ class TargetEmulator:
             self.tx_seq[ftype] += 1
 
     def _status(self):
-        self._send(bp.STATUS, struct.pack("<QQQII", self.counts["ok"], self.counts["dropped"],
-                                          self.counts["underrun_samples"], int(self.servo_on), self.fault))
+        self._send(bp.STATUS, bp.status_payload(frames_ok=self.counts["ok"], frames_dropped=self.counts["dropped"],
+                                                underrun_samples=self.counts["underrun_samples"],
+                                                servo_on=self.servo_on, fault=self.fault))
 
     def poll(self):
         """Handle every datagram waiting on the socket."""
@@ -110,7 +100,7 @@ class TargetEmulator:
 
     def _handle(self, ftype, payload, addr):
         if ftype == bp.CONFIG:
-            fs, sos, pp = bp.parse_config(payload)
+            fs, sos, pi = bp.parse_config(payload)
             if abs(fs - self.fs) > 1e-9:
                 raise bp.FrameError("CONFIG at %g Hz, the target runs at %g Hz" % (fs, self.fs))
             if self.running:
@@ -118,12 +108,12 @@ class TargetEmulator:
             self.client = addr
             self.rx_seq = {}
             lo, hi = self.stage.params.dac_range_v
-            if not lo <= pp[3] < pp[4] <= hi:
+            if not lo <= pi["u_min_v"] < pi["u_max_v"] <= hi:
                 raise bp.FrameError("CONFIG refused: command range [%g, %g] V beyond the amplifier input range "
-                                    "[%g, %g] V" % (pp[3], pp[4], lo, hi))
+                                    "[%g, %g] V" % (pi["u_min_v"], pi["u_max_v"], lo, hi))
             try:
-                self.loop = ClosedLoop(SosFilter(sos, fs), PIController(pi_params_from_vector(pp, fs)), self.stage,
-                                       self.guard)
+                self.loop = ClosedLoop(SosFilter(sos, fs), PIController(PIParams.from_wire_config(pi, fs)),
+                                       self.stage, self.guard)
             except PiezoValueError as exc:
                 raise bp.FrameError("CONFIG refused: %s" % exc) from None
             self._status()

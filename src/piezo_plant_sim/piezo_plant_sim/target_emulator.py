@@ -10,8 +10,7 @@ import threading
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
-from piezo_core.stage import load_stage_profile
-from piezo_ros.common import ParameterSet
+from piezo_ros.common import STAGE_PARAMS, Param, ParameterSet, stage_from_params
 
 from piezo_core import bridge_protocol as bp
 
@@ -26,19 +25,17 @@ __all__ = ["TargetEmulatorNode", "main"]
 class TargetEmulatorNode(Node):
     def __init__(self, **kw):
         super().__init__("target_emulator", **kw)
-        self.params = ParameterSet(self, {
-            "stage_profile": ("paper_stage", "simulated stage profile name or YAML path", None, None),
-            "stage_seed": (-1, "sensor-noise seed (-1 = the profile's)", (-1, 2 ** 31 - 1), None),
-            "port": (47800, "UDP port on 127.0.0.1", (1024, 65535), None),
-            "heartbeat_timeout_s": (0.5, "no frame for this long: output ramps to the safe voltage, s", (0.01, 60.0),
-                                    None),
-            "safe_voltage_v": (0.0, "safe output voltage after a fault, V", (-1000.0, 1000.0), None),
-            "safe_slew_v_per_s": (2000.0, "slew of the ramp to the safe voltage, V/s", (1.0, 1e6), None),
-            "telemetry_samples": (200, "samples per telemetry frame", (10, 2000), None),
-        })
-        seed = self.params["stage_seed"]
-        stage = load_stage_profile(self.params["stage_profile"], **({"seed": seed} if seed >= 0 else {}))
+        self.params = ParameterSet(self, dict(STAGE_PARAMS, **{
+            "port": Param(47800, "UDP port on 127.0.0.1", (1024, 65535), read_only=True),
+            "heartbeat_timeout_s": Param(0.5, "no frame for this long: output ramps to the safe voltage, s",
+                                         (0.01, 60.0), read_only=True),
+            "safe_voltage_v": Param(0.0, "safe output voltage after a fault, V", (-1000.0, 1000.0), read_only=True),
+            "safe_slew_v_per_s": Param(2000.0, "slew of the ramp to the safe voltage, V/s", (1.0, 1e6),
+                                       read_only=True),
+            "telemetry_samples": Param(200, "samples per telemetry frame", (10, 2000), read_only=True),
+        }))
         from piezo_core.stage import SimulatedStage
+        stage = stage_from_params(self.params)
         self.target = TargetEmulator(SimulatedStage(stage), port=self.params["port"],
                                      telemetry_samples=self.params["telemetry_samples"],
                                      heartbeat_timeout_s=self.params["heartbeat_timeout_s"],

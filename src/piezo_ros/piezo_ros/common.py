@@ -2,14 +2,17 @@
 import array
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MODEL", "TOPIC_EXPERIMENT",
-           "TOPIC_METRICS", "TOPIC_LOCKSTEP_MEASUREMENT", "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT", "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
-           "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "ParameterSet",
+           "TOPIC_METRICS", "TOPIC_LOCKSTEP_MEASUREMENT", "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
+           "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
+           "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",
+           "STAGE_PARAMS", "stage_from_params", "MODEL_PARAMS", "model_from_params", "Outbox",
            "EarlyMessages"]
 
 TOPIC_REFERENCE = "/piezo/reference"
@@ -57,61 +60,157 @@ def as_numpy(field, dtype=np.float64):
     return np.asarray(field, dtype=dtype)
 
 
-class ParameterSet:
-    """Declares a node's parameters with descriptions and ranges, validates every later set.
+@dataclass(frozen=True)
+class Param:
+    """One node parameter, declared by name.
 
-    ``spec`` maps name -> (default, description, range or None, validator or None); a range
-    is (low, high) for numbers.  rclpy enforces the descriptor's range; the validator is called
-    with the new value and returns an error string (or None).  ``values`` holds the current ones.
+    Parameters
+    ----------
+    default : bool, int, float or str
+        Also fixes the type.
+    description : str
+        With units.
+    range : (low, high), optional
+        For numbers, inclusive (rclpy enforces it; so does :class:`ParameterSet`).
+    choices : tuple of str, optional
+        The allowed values of a string.
+    read_only : bool
+        Takes effect only when the node starts: a later set is refused (never accepted and ignored).
+    validator : callable, optional
+        ``value -> error string or None``.
     """
 
-    def __init__(self, node, spec, on_change=None):
+    default: object
+    description: str
+    range: tuple = None
+    choices: tuple = None
+    read_only: bool = False
+    validator: object = None
+
+    def check(self, value):
+        """An error string for ``value``, or None."""
+        if isinstance(value, float) and not math.isfinite(value):
+            return "must be finite, got %r" % value
+        numeric = not isinstance(value, (bool, str))
+        if self.range is not None and numeric and not self.range[0] <= value <= self.range[1]:
+            return "must lie in [%s, %s], got %r" % (self.range[0], self.range[1], value)
+        if self.choices is not None and value not in self.choices:
+            return "must be one of %s, got %r" % (", ".join(self.choices), value)
+        return self.validator(value) if self.validator is not None else None
+
+    def descriptor(self):
+        d = ParameterDescriptor(description=self.description, read_only=self.read_only)
+        if self.choices is not None:
+            d.additional_constraints = "one of: %s" % ", ".join(self.choices)
+        if self.range is not None and isinstance(self.default, bool):
+            pass
+        elif self.range is not None and isinstance(self.default, int):
+            d.integer_range = [IntegerRange(from_value=int(self.range[0]), to_value=int(self.range[1]), step=0)]
+        elif self.range is not None and isinstance(self.default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(self.range[0]),
+                                                         to_value=float(self.range[1]), step=0.0)]
+        return d
+
+
+class ParameterSet:
+    """Declares a node's parameters (name -> :class:`Param`) and validates every later set.
+
+    Start-up values are checked at once (a bad one raises ValueError: the node exits with the
+    reason); a later set that fails a check, or touches a read-only parameter, is refused with
+    the reason.  ``validate(values)``, if given, checks the values a set would leave together
+    (an error string refuses it); ``on_change(names)`` is called after an accepted set.
+    ``values`` holds the current values.
+    """
+
+    def __init__(self, node, spec, on_change=None, validate=None):
+        bad = [k for k, v in spec.items() if not isinstance(v, Param)]
+        if bad:
+            raise TypeError("parameters %s must be declared with Param" % ", ".join(bad))
         self.node = node
         self.spec = spec
         self.on_change = on_change
+        self.validate = validate
         self.values = {}
-        for name, (default, text, rng, _validator) in spec.items():
-            d = ParameterDescriptor(description=text)
-            if rng is not None and isinstance(default, bool):
-                pass
-            elif rng is not None and isinstance(default, int):
-                d.integer_range = [IntegerRange(from_value=int(rng[0]), to_value=int(rng[1]), step=0)]
-            elif rng is not None and isinstance(default, float):
-                d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]), to_value=float(rng[1]),
-                                                             step=0.0)]
-            p = node.declare_parameter(name, default, d)
+        for name, prm in spec.items():
+            p = node.declare_parameter(name, prm.default, prm.descriptor())
             self.values[name] = p.value
-            err = self._check(name, p.value)
+            err = prm.check(p.value)
             if err:
                 raise ValueError("parameter %s: %s" % (name, err))
+        err = validate(dict(self.values)) if validate else None
+        if err:
+            raise ValueError("parameters: %s" % err)
         node.add_on_set_parameters_callback(self._on_set)
-
-    def _check(self, name, value):
-        default, _text, rng, validator = self.spec[name]
-        if isinstance(value, float) and not math.isfinite(value):
-            return "must be finite, got %r" % value
-        if rng is not None and not isinstance(value, (bool, str)) and not rng[0] <= value <= rng[1]:
-            return "must lie in [%s, %s], got %r" % (rng[0], rng[1], value)
-        if validator is not None:
-            return validator(value)
-        return None
 
     def _on_set(self, params):
         for p in params:
-            if p.name not in self.spec:
+            prm = self.spec.get(p.name)
+            if prm is None:
                 continue
-            err = self._check(p.name, p.value)
+            if prm.read_only:
+                return SetParametersResult(successful=False, reason="%s is read-only: it takes effect only at "
+                                                                    "start" % p.name)
+            err = prm.check(p.value)
             if err:
                 return SetParametersResult(successful=False, reason="%s %s" % (p.name, err))
-        for p in params:
-            if p.name in self.spec:
-                self.values[p.name] = p.value
+        proposed = dict(self.values, **{p.name: p.value for p in params if p.name in self.spec})
+        err = self.validate(proposed) if self.validate else None
+        if err:
+            return SetParametersResult(successful=False, reason=err)
+        self.values = proposed
         if self.on_change:
             self.on_change([p.name for p in params if p.name in self.spec])
         return SetParametersResult(successful=True)
 
     def __getitem__(self, name):
         return self.values[name]
+
+
+# the simulated stage of a node (loop, plant, target emulator): read at start
+STAGE_PARAMS = {
+    "stage_profile": Param("paper_stage", "simulated stage profile name or YAML path", read_only=True),
+    "stage_seed": Param(-1, "sensor-noise seed of the stage (-1 = the profile's)", (-1, 2 ** 31 - 1), read_only=True),
+}
+
+
+# the model a node starts with (a later one arrives on /piezo/model)
+MODEL_PARAMS = {
+    "model_file": Param("", "model YAML used until a model arrives on /piezo/model ('' = the paper's stated model)",
+                        read_only=True),
+}
+
+
+def model_from_params(params):
+    """The model dict of a ParameterSet holding :data:`MODEL_PARAMS` (the paper's if none is named)."""
+    from piezo_core.model_file import default_model_dict, load_model
+    path = params["model_file"]
+    return load_model(path) if path else default_model_dict()
+
+
+def stage_from_params(params):
+    """``piezo_core.stage.StageParams`` from a ParameterSet holding :data:`STAGE_PARAMS`."""
+    from piezo_core.stage import load_stage_profile
+    seed = params["stage_seed"]
+    return load_stage_profile(params["stage_profile"], **({"seed": seed} if seed >= 0 else {}))
+
+
+class Outbox:
+    """Messages held until ``publisher`` has a matched subscriber (a message sent before would be lost
+    to it), then published in order; :meth:`flush` again from a timer."""
+
+    def __init__(self, publisher):
+        self.publisher = publisher
+        self._held = []
+
+    def send(self, msg):
+        self._held.append(msg)
+        self.flush()
+
+    def flush(self):
+        if self._held and self.publisher.get_subscription_count() > 0:
+            for m in self._held:
+                self.publisher.publish(m)
+            self._held = []
 
 
 class EarlyMessages:

@@ -1,13 +1,15 @@
-"""Model dict (piezo_core.model_file) <-> piezo_msgs/PiezoModel, and telemetry blocks."""
+"""Model dict (piezo_core.model_file) <-> piezo_msgs/PiezoModel, telemetry blocks, experiment specs
+and results."""
 import numpy as np
+from piezo_msgs.action import RunExperiment
 from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LinearModel, NotchParams, PIParams, PiezoModel,
-                            TelemetryBlock)
+                            TelemetryBlock, TrackingMetrics)
 
 from piezo_core.model_file import SCHEMA_VERSION, validate_model
 
 from .common import as_numpy, to_array_d, to_array_u32
 
-__all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg"]
+__all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg", "experiment_result_msg"]
 
 
 def _pi_msg(m, key):
@@ -124,3 +126,21 @@ def spec_from_msg(msg):
             "samples": as_numpy(msg.samples).copy(), "total_samples": int(msg.total_samples),
             "sample_period_s": msg.sample_period_s, "settle_samples": int(msg.settle_samples),
             "block_size": int(msg.block_size), "model_version": int(msg.model_version), "bag_path": msg.bag_path}
+
+
+def experiment_result_msg(res, stamp=None):
+    """RunExperiment.Result of a ``piezo_feedback.runner.ExperimentResult``: the one place results are built."""
+    out = RunExperiment.Result(success=res.success, message=res.message, n_samples=res.n_samples,
+                               lost_blocks=res.lost_blocks, flags_seen=res.flags_seen)
+    if res.metrics is not None:
+        m = res.metrics
+        out.metrics = TrackingMetrics(experiment_id=res.experiment_id, controller=res.controller,
+                                      reference=res.reference, e_pv_um=m.e_pv_um, e_rms_um=m.e_rms_um,
+                                      e_max_abs_um=m.e_max_abs_um, first_sample=m.first_sample, n_samples=m.n_samples,
+                                      samples_received=res.samples_received, lost_blocks=res.lost_blocks,
+                                      complete=res.lost_blocks == 0 and res.samples_received == res.n_samples)
+        if stamp is not None:
+            out.metrics.header.stamp = stamp
+    if res.position_um is not None:
+        out.position_um = to_array_d(res.position_um)
+    return out

@@ -1,7 +1,7 @@
-"""Notch sections and PI parameters of a named controller (table in piezo_core.controllers)."""
+"""Notch sections and PI parameters of a named controller (table in piezo_core.controller_table)."""
 from dataclasses import dataclass
 
-from piezo_core.controllers import CONTROLLERS, controller_kind
+from piezo_core.controller_table import CONTROLLERS, controller_kind
 from piezo_core.model_file import validate_model
 from piezo_core.validation import PiezoValueError
 

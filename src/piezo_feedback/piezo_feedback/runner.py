@@ -1,0 +1,702 @@
+"""The experiment runner: one experiment of the loop, request -> blocks -> records -> result (ROS-free).
+
+:class:`LoopRunner` is what the loop node wraps (the control_toolbox ``Pid`` / ``PidROS`` split):
+it holds the model, the guard settings, the servo switch and a latched fault, and runs one
+experiment at a time on a :class:`Plant`::
+
+    request (controller, reference)  --prepare-->  Experiment (spec, signal, controller, mode)
+    feed-forward source  --blocks (r, u_ff)-->  plant  --records-->  TelemetrySink  --> io.block()
+                                                                           |
+                                                     ExperimentResult <----+  (metrics, flags, samples)
+
+Two plants stand behind one interface (:meth:`Plant.run`):
+
+* :class:`SimulatedPlant` -- the loop kernel on the in-process simulated stage, block by block,
+  as fast as possible or paced by the wall clock (``RunOptions.realtime``);
+* :class:`BridgePlant` -- a real-time target over the hardware bridge: it closes the loop,
+  the plant streams reference and u_ff and relays the telemetry.
+
+Feed-forward comes from a source with ``block(first, n, deadline) -> (r, u_ff, extra_flags)``:
+:class:`InProcessFeedForward` (computed here) or :class:`BufferedFeedForward` (blocks received
+from elsewhere, e.g. the feed-forward node; late ones are waited for in simulation, underruns in
+real time).  Both give identical samples.
+
+Every early end -- a sensor fault (latched: servo off until :meth:`LoopRunner.reset` and
+:meth:`LoopRunner.set_servo`), a cancel, a shutdown, feed-forward that is late, wrong or gone --
+ramps the output to the guard's safe voltage at its bounded slew first; the blocks up to the end
+of the ramp are delivered.  Identification and learning trials use the same runner (see
+``piezo_ident.identify.SimulatedRunner``).
+"""
+import itertools
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from piezo_core import flags as F
+from piezo_core.metrics import compute_metrics
+from piezo_core.stage import SimulatedStage, StageParams
+from piezo_core.validation import PiezoValueError, require_finite
+from piezo_feedforward.experiment import ExperimentFeedForward, signal_from_spec, warm_up
+
+from .controller_config import controller_config
+from .guard import GuardParams
+from .kernel import MODE_CLOSED, MODE_OPEN, ClosedLoop, LoopRecord
+from .notch import notch_sos
+
+__all__ = ["ExperimentRequest", "RunOptions", "Experiment", "ExperimentResult", "ExperimentIO", "Stop",
+           "FeedForwardError", "InProcessFeedForward", "BufferedFeedForward", "TelemetrySink", "Plant",
+           "PlantOutcome", "SimulatedPlant", "BridgePlant", "LoopRunner", "PROGRESS_EVERY_BLOCKS"]
+
+PROGRESS_EVERY_BLOCKS = 20          # progress is reported every this many blocks (and at the end)
+
+
+@dataclass(frozen=True)
+class ExperimentRequest:
+    """What a client asks for (the RunExperiment goal without ROS).
+
+    Parameters
+    ----------
+    controller : str
+        A name of ``piezo_core.controller_table.CONTROLLERS``.
+    reference_json : str
+        JSON signal spec (``piezo_core.signals.make_signal``), or ``{"kind": "samples"}`` with the
+        reference (or, for ``open_loop``, the voltage) in ``samples``.
+    samples : array_like
+    settle_s : float
+        Start of the metrics window, s.
+    experiment_id, bag_path : str
+        ``""``: an id is made up; no bag.
+    """
+
+    controller: str
+    reference_json: str
+    samples: object = ()
+    settle_s: float = 0.0
+    experiment_id: str = ""
+    bag_path: str = ""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How experiments run (the loop node's parameters).
+
+    Parameters
+    ----------
+    block_size : int
+        Samples per block (one telemetry message).
+    realtime : bool
+        Simulation paced by the wall clock (a bridge target always is).
+    feedforward_timeout_s : float
+        Longest wait for a feed-forward block (simulation), longest run of underruns (real time), s.
+    """
+
+    block_size: int = 1000
+    realtime: bool = False
+    feedforward_timeout_s: float = 10.0
+
+    def __post_init__(self):
+        if not 1 <= int(self.block_size) <= 10 ** 7:
+            raise PiezoValueError("block_size must be in [1, 1e7], got %r" % (self.block_size,))
+        if not (require_finite("feedforward_timeout_s [s]", self.feedforward_timeout_s) > 0):
+            raise PiezoValueError("feedforward_timeout_s must be > 0 s")
+
+
+@dataclass
+class Experiment:
+    """A validated request: the spec every node sees, its signal and controller."""
+
+    spec: dict
+    signal: object
+    config: object          # ControllerConfig
+    model: dict
+
+    @property
+    def experiment_id(self):
+        return self.spec["experiment_id"]
+
+    @property
+    def total(self):
+        return self.spec["total_samples"]
+
+    @property
+    def block_size(self):
+        return self.spec["block_size"]
+
+    @property
+    def sample_rate_hz(self):
+        return 1.0 / self.spec["sample_period_s"]
+
+    @property
+    def mode(self):
+        return MODE_CLOSED if self.config.feedback else MODE_OPEN
+
+    @property
+    def reference_kind(self):
+        return str(json.loads(self.spec["reference_json"]).get("kind", ""))
+
+
+@dataclass
+class ExperimentResult:
+    """How an experiment ended.
+
+    ``status``: ``succeeded``; ``canceled`` (by the client); ``stopped`` (shutdown, feed-forward
+    lost: ramped to safe); ``fault`` (a sensor or target fault: latched); ``refused`` (invalid, or
+    not allowed now: nothing ran); ``failed`` (an error while running, e.g. a silent target).
+    """
+
+    status: str
+    message: str
+    experiment_id: str = ""
+    controller: str = ""
+    reference: str = ""
+    n_samples: int = 0
+    samples_received: int = 0
+    lost_blocks: int = 0
+    flags_seen: int = 0
+    metrics: object = None                  # piezo_core.metrics.TrackingMetrics (success only)
+    position_um: np.ndarray = None          # the measured position, for ``samples`` references
+    details: dict = field(default_factory=dict)
+
+    @property
+    def success(self):
+        return self.status == "succeeded"
+
+
+class ExperimentIO:
+    """What the runner tells the world and asks it; the defaults do nothing (a plain script).
+
+    The loop node overrides these to publish and to answer its action.
+    """
+
+    def announce(self, spec):
+        """The experiment is about to start (its ExperimentSpec)."""
+
+    def block(self, record, seq, final):
+        """One block of telemetry (a :class:`LoopRecord`, every flag set), in order, seq from 0."""
+
+    def progress(self, samples_done, samples_total, e_rms_so_far_um):
+        """Every ``PROGRESS_EVERY_BLOCKS`` blocks and at the end."""
+
+    def canceled(self):
+        """True: the client asked to cancel."""
+        return False
+
+    def stopping(self):
+        """True: the process is shutting down."""
+        return False
+
+    def wait_ready(self):
+        """Wait until the receivers of telemetry are there (raise TimeoutError if they do not come)."""
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Why an experiment ends early; ``canceled``: the client asked."""
+
+    reason: str
+    canceled: bool = False
+
+
+def stop_check(io):
+    """A callable ``sample -> Stop or None`` from an :class:`ExperimentIO`."""
+    def check(sample):
+        if io.canceled():
+            return Stop("canceled at sample %d" % sample, True)
+        if io.stopping():
+            return Stop("loop shutting down: experiment stopped at sample %d" % sample)
+        return None
+    return check
+
+
+# ---- feed-forward sources -----------------------------------------------------------------------
+class FeedForwardError(RuntimeError):
+    """Feed-forward that is late, wrong or gone: the experiment stops (safely)."""
+
+
+class InProcessFeedForward:
+    """Reference and u_ff computed here, block by block (``piezo_feedforward.experiment``)."""
+
+    def __init__(self, experiment):
+        self._ff = ExperimentFeedForward(experiment.spec, experiment.model)
+
+    def block(self, first, n, deadline=None):
+        r, uff = self._ff.block(first, n)
+        return r, uff, 0
+
+
+class BufferedFeedForward:
+    """Feed-forward blocks received from elsewhere (the feed-forward node), buffered ahead.
+
+    :meth:`put` (any thread) stores a block; :meth:`source` gives the source of one experiment.
+    ``publisher_alive()`` says whether anyone still publishes blocks (a source gone for 0.5 s
+    ends the experiment); ``stopping()`` interrupts a wait.
+    """
+
+    GONE_AFTER_S = 0.5
+
+    def __init__(self, publisher_alive=lambda: True, stopping=lambda: False, clock=time.monotonic):
+        self.publisher_alive = publisher_alive
+        self.stopping = stopping
+        self.clock = clock
+        self._blocks = {}
+        self._cv = threading.Condition()
+
+    def put(self, experiment_id, first, reference_um, u_ff_v, model_version):
+        with self._cv:
+            self._blocks.setdefault(experiment_id, {})[int(first)] = (np.asarray(reference_um, dtype=float),
+                                                                      np.asarray(u_ff_v, dtype=float),
+                                                                      int(model_version))
+            self._cv.notify_all()
+
+    def discard(self, experiment_id):
+        with self._cv:
+            self._blocks.pop(experiment_id, None)
+
+    def take(self, experiment_id, first, n, model_version, deadline):
+        """(r, u_ff) of the block at ``first``, or None at ``deadline``; raises FeedForwardError."""
+        lost = None
+        with self._cv:
+            while True:
+                blk = self._blocks.get(experiment_id, {}).pop(first, None)
+                if blk is not None:
+                    r, uff, version = blk
+                    if r.size != n:
+                        raise FeedForwardError("feed-forward block at %d has %d samples, expected %d"
+                                               % (first, r.size, n))
+                    if version != model_version:
+                        raise FeedForwardError("feed-forward block at %d comes from model v%d, the experiment runs "
+                                               "model v%d" % (first, version, model_version))
+                    return r, uff
+                if self.stopping():
+                    raise FeedForwardError("shutting down: experiment stopped at sample %d" % first)
+                now = self.clock()
+                if not self.publisher_alive():
+                    lost = lost or now
+                    if now - lost > self.GONE_AFTER_S:
+                        raise FeedForwardError("feed-forward publisher gone (none for %.3g s) at sample %d"
+                                               % (self.GONE_AFTER_S, first))
+                else:
+                    lost = None
+                left = deadline - now
+                if left <= 0:
+                    return None
+                self._cv.wait(min(left, 0.1))
+
+    def source(self, experiment, options):
+        return _BufferedSource(self, experiment, options)
+
+
+class _BufferedSource:
+    def __init__(self, buffer, experiment, options):
+        self.buffer, self.exp, self.options = buffer, experiment, options
+        self.starved = None          # first sample of a run of underruns (real time)
+
+    def block(self, first, n, deadline):
+        exp, timeout = self.exp, self.options.feedforward_timeout_s
+        got = self.buffer.take(exp.experiment_id, first, n, exp.spec["model_version"], deadline)
+        if got is not None:
+            self.starved = None
+            return got[0], got[1], 0
+        if not self.options.realtime:
+            raise FeedForwardError("no feed-forward block for samples %d.. within %.3g s" % (first, timeout))
+        # an underrun: u_ff held at 0 V, flagged, never silently filled; the reference is known
+        self.starved = first if self.starved is None else self.starved
+        if (first + n - self.starved) * exp.spec["sample_period_s"] > timeout:     # not a hiccup: gone
+            raise FeedForwardError("no feed-forward for %.3g s (samples %d..%d underran)"
+                                   % (timeout, self.starved, first + n - 1))
+        return exp.signal.evaluate(first, n)[0], np.zeros(n), F.FF_UNDERRUN
+
+
+# ---- telemetry ---------------------------------------------------------------------------------
+class TelemetrySink:
+    """Collects a plant's records into blocks of ``block_size``, hands them to ``io`` in order, and
+    keeps what the result needs (error for the metrics, flags, the position of ``samples`` runs)."""
+
+    def __init__(self, experiment, io):
+        self.exp, self.io = experiment, io
+        total = experiment.total
+        self.error = np.empty(total)
+        self.position = np.empty(total) if experiment.reference_kind == "samples" else None
+        self.flags_seen = 0
+        self.done = 0              # samples delivered (a ramp may run past the end)
+        self.seq = 0
+        self._sum_sq = 0.0         # of the error delivered so far (progress)
+        self._pending = []
+
+    @property
+    def samples_in_experiment(self):
+        return min(self.done, self.exp.total)
+
+    def add(self, record, extra_flags=0, final=False):
+        """A record of any length (``extra_flags`` apply to all its samples); delivered at once if it
+        fills a block or is ``final``."""
+        if extra_flags:
+            record.flags |= np.uint32(extra_flags)
+        self._pending.append(record)
+        if final or sum(len(r) for r in self._pending) >= self.exp.block_size:
+            self._deliver(final)
+
+    def finish(self):
+        """Deliver what is left as the final block (after an error, whatever arrived)."""
+        if self._pending:
+            self._deliver(True)
+
+    def _deliver(self, final):
+        recs, self._pending = self._pending, []
+        rec = recs[0] if len(recs) == 1 else LoopRecord.concatenate(recs)
+        a, n, total = rec.first_sample, len(rec), self.exp.total
+        m = max(0, min(n, total - a))
+        e = rec.error_um[:m]
+        self.error[a:a + m] = e
+        self._sum_sq += float(np.dot(e, e))
+        if self.position is not None:
+            self.position[a:a + m] = rec.position_um[:m]
+        if n:
+            self.flags_seen |= int(np.bitwise_or.reduce(rec.flags))
+        self.io.block(rec, self.seq, final)
+        self.done = a + n
+        self.seq += 1
+        if self.seq % PROGRESS_EVERY_BLOCKS == 1 or final or self.done >= total:
+            k = self.samples_in_experiment
+            self.io.progress(k, total, float(np.sqrt(self._sum_sq / k)) if k else 0.0)
+
+
+# ---- plants ------------------------------------------------------------------------------------
+@dataclass
+class PlantOutcome:
+    """What a plant says at the end of a run: a latched ``fault`` (sensor, target), a ``stop``
+    (ramped to safe), or neither (complete); ``lost_blocks`` and ``details`` for the result."""
+
+    fault: str = ""
+    stop: Stop = None
+    lost_blocks: int = 0
+    details: dict = field(default_factory=dict)
+    message: str = ""
+
+
+class Plant:
+    """Interface of what the loop drives: the simulated stage or a real-time target.
+
+    ``stage`` is the :class:`StageParams` the plant is declared with (sample rate and amplifier
+    input range; for a bridge, of the target's stage).
+    """
+
+    kind = "plant"
+    stage = None
+
+    def warm_up(self, model, guard):
+        """Load compiled code now, so that the first experiment runs at full speed."""
+
+    def configure(self, experiment):
+        """Get ready for ``experiment`` before it is announced (a bridge downloads its controller)."""
+
+    def safe_stop_text(self, guard, samples):
+        """How the output reached its safe state after a fault or a stop (for the answer)."""
+        raise NotImplementedError
+
+    def run(self, experiment, source, sink, stop, guard, options):
+        """Run ``experiment``; feed-forward from ``source``; records to ``sink``; ``stop(sample)``
+        returns a :class:`Stop` to end early.  Returns a :class:`PlantOutcome`; raises
+        TimeoutError / RuntimeError when the plant itself fails."""
+        raise NotImplementedError
+
+    def close(self):
+        """Release what the plant holds (sockets)."""
+
+
+class SimulatedPlant(Plant):
+    """The loop kernel on an in-process simulated stage, fresh at rest for every experiment."""
+
+    kind = "sim"
+
+    def __init__(self, stage="paper_stage", clock=time.monotonic, sleep=time.sleep):
+        self.stage = stage.params if isinstance(stage, SimulatedStage) else (
+            stage if isinstance(stage, StageParams) else SimulatedStage(stage).params)
+        self.clock, self.sleep = clock, sleep
+
+    def safe_stop_text(self, guard, samples):
+        return "output ramped to %g V at %g V/s (%d samples recorded)" % (
+            guard.safe_voltage_v, guard.safe_slew_v_per_s, samples)
+
+    def loop(self, config, guard):
+        return ClosedLoop.from_design(config.notches, config.pi, SimulatedStage(self.stage), guard)
+
+    def warm_up(self, model, guard):
+        r, uff = warm_up(model)
+        loop = self.loop(controller_config(model, "composite"), guard)
+        for mode in (MODE_CLOSED, MODE_OPEN):
+            loop.run(r, uff, mode)
+
+    def run(self, experiment, source, sink, stop, guard, options):
+        loop = self.loop(experiment.config, guard)
+        total, bs, fs = experiment.total, experiment.block_size, experiment.sample_rate_hz
+        realtime, timeout = options.realtime, options.feedforward_timeout_s
+        t0 = self.clock()
+        why = None           # a Stop: the output first ramps to the safe voltage
+        first, r_hold, ramped = 0, 0.0, False
+        while first < total or (loop.fault and not ramped):
+            n = min(bs, total - first) if first < total else bs       # past the end only to finish a ramp
+            why = why or stop(first)
+            extra = 0
+            if why is None:
+                deadline = t0 + first / fs if realtime else self.clock() + timeout
+                try:
+                    r, uff, extra = source.block(first, n, deadline)
+                except FeedForwardError as exc:                      # late, wrong or gone
+                    why = Stop(str(exc))
+            if why is not None:
+                loop.guard.trip(loop.sample_index)       # from now on: ramp to the safe voltage, then hold
+                r, uff = np.full(n, r_hold), np.zeros(n)
+            rec = loop.run(r, uff, experiment.mode)
+            r_hold = float(r[-1])
+            if realtime and self.clock() - (t0 + (first + n) / fs) > bs / fs:
+                extra |= F.OVERRUN                       # more than one block behind the wall clock
+            # a fault or a stop ends the experiment once the output is at the safe voltage
+            ramped = loop.fault != 0 and not (int(rec.flags[-1]) & F.SAFE_RAMP)
+            first += n
+            sink.add(rec, extra, final=ramped or first >= total)
+            if ramped:
+                break
+            if realtime:
+                lag = t0 + first / fs - self.clock()
+                if lag > 0:
+                    self.sleep(lag)
+        fault = loop.guard.describe() if loop.fault and why is None else ""
+        return PlantOutcome(fault=fault, stop=why)
+
+
+class BridgePlant(Plant):
+    """A real-time target over the hardware bridge (``piezo_feedback.bridge.BridgeClient``): it
+    closes the loop with the downloaded notch/PI and limits; this side streams and relays.
+
+    ``stage`` declares the target's sample rate and amplifier input range.  The target keeps its
+    own guard (never configured from here); a stop tells it servo off: it ramps to its safe
+    voltage and ends the experiment.
+    """
+
+    kind = "bridge"
+
+    def __init__(self, client, stage="paper_stage"):
+        self.client = client
+        self.stage = stage if isinstance(stage, StageParams) else SimulatedStage(stage).params
+
+    def safe_stop_text(self, guard, samples):
+        return "the target ramped its output to its own safe voltage (%d samples recorded)" % samples
+
+    def configure(self, experiment):
+        fs = experiment.sample_rate_hz
+        self.client.configure(fs, notch_sos(experiment.config.notches, fs), experiment.config.pi.wire_config())
+
+    def run(self, experiment, source, sink, stop, guard, options):
+        total = experiment.total
+        r, uff, _ = source.block(0, total, None)
+        why = []
+
+        def should_stop():
+            if not why:
+                s = stop(sink.done)
+                if s is not None:
+                    why.append(s)
+            return bool(why)
+
+        def on_samples(first, u, y, f):
+            b = first + u.size
+            sink.add(LoopRecord(first, r[first:b], uff[first:b], u, y, None, f), final=b >= total)
+
+        try:
+            stats = self.client.run(r, uff, experiment.mode, on_samples, should_stop=should_stop)
+        except RuntimeError:
+            if not why:
+                raise
+            stats = None
+        finally:
+            sink.finish()                  # what arrived is delivered (and recorded), whatever happened
+        if stats is None:
+            return PlantOutcome(stop=why[0])
+        details = {"frames_received": stats.frames_received, "lost_frames": stats.lost_frames,
+                   "late_samples": stats.late_samples, "dropped_frames": stats.dropped_frames,
+                   "target_dropped": stats.target_dropped}
+        msg = ("bridge: %d telemetry frames, %d lost, %d late samples, %d dropped here, %d dropped by the target"
+               % (stats.frames_received, stats.lost_frames, stats.late_samples, stats.dropped_frames,
+                  stats.target_dropped))
+        return PlantOutcome(fault=stats.fault, lost_blocks=stats.lost_frames, details=details, message=msg)
+
+    def close(self):
+        self.client.close()
+
+
+# ---- the runner ----------------------------------------------------------------------------------
+class LoopRunner:
+    """The loop without ROS: model, guard, servo, latched fault; one experiment at a time.
+
+    Parameters
+    ----------
+    plant : Plant
+    model : dict
+        A validated model (``piezo_core.model_file``); its command range must lie inside the
+        plant's amplifier input range.
+    guard : GuardParams, optional
+        Sensor guard and safe state (default :meth:`GuardParams.for_stage` of the plant's stage).
+    """
+
+    def __init__(self, plant, model, guard=None):
+        if not isinstance(plant, Plant):
+            raise PiezoValueError("plant must be a Plant (SimulatedPlant, BridgePlant), got %r" % type(plant).__name__)
+        self.plant = plant
+        self.guard = guard if guard is not None else GuardParams.for_stage(plant.stage)
+        self.model = self.check_model(model)
+        self.servo_on = True
+        self.fault_reason = ""               # latched: nothing runs until reset()
+        self.busy = threading.Lock()         # held while an experiment runs
+        self._pending = None                 # a model handed over by another thread
+        self._pending_lock = threading.Lock()
+        self._counter = itertools.count(1)
+
+    @property
+    def sample_rate_hz(self):
+        return self.plant.stage.sample_rate_hz
+
+    # ---- model and settings --------------------------------------------------------------------
+    def check_model(self, model):
+        """``model``, if it runs on this plant; else PiezoValueError saying why."""
+        st = self.plant.stage
+        if abs(st.sample_rate_hz - model["sample_rate_hz"]) > 1e-9:
+            raise PiezoValueError("stage runs at %g Hz, model v%d at %g Hz"
+                                  % (st.sample_rate_hz, model["model_version"], model["sample_rate_hz"]))
+        lim, (lo, hi) = model["limits"], st.dac_range_v
+        if lim["u_min_v"] < lo or lim["u_max_v"] > hi:
+            raise PiezoValueError("model v%d commands [%g, %g] V, beyond the amplifier input range [%g, %g] V of "
+                                  "stage %s" % (model["model_version"], lim["u_min_v"], lim["u_max_v"], lo, hi,
+                                                st.name))
+        return model
+
+    def offer_model(self, model):
+        """Hand over a new model from any thread: checked now, applied from the next experiment.
+        Returns True if it differs from the model in use; raises PiezoValueError if it does not fit."""
+        m = self.check_model(model)
+        with self._pending_lock:
+            if m == self.model and self._pending is None:
+                return False
+            self._pending = m
+        return True
+
+    def _apply_pending_model(self):
+        with self._pending_lock:
+            if self._pending is not None:
+                self.model, self._pending = self._pending, None
+
+    def set_guard(self, guard):
+        """New guard settings (from the next experiment on)."""
+        if not isinstance(guard, GuardParams):
+            raise PiezoValueError("guard must be GuardParams")
+        self.guard = guard
+
+    def warm_up(self):
+        self.plant.warm_up(self.model, self.guard)
+
+    # ---- servo and fault ------------------------------------------------------------------------
+    def set_servo(self, enable):
+        """(success, message); on is refused while a fault is latched."""
+        if enable and self.fault_reason:
+            return False, "fault latched (%s): call reset first" % self.fault_reason
+        self.servo_on = bool(enable)
+        return True, "servo %s" % ("on (bumpless from the next experiment)" if self.servo_on else "off")
+
+    def reset(self):
+        """(success, message): clears a latched fault (the servo stays off); refused while running."""
+        if self.busy.locked():
+            return False, "an experiment is running: reset refused"
+        cleared, self.fault_reason = self.fault_reason, ""
+        return True, "loop reset: stage at rest, filters and integrator zero" + (
+            "; fault cleared (%s); servo stays off until set_servo" % cleared if cleared else "")
+
+    def latch_fault(self, reason):
+        """Servo off and the fault latched: digital piezo controllers never switch back on by themselves."""
+        self.fault_reason = reason
+        self.servo_on = False
+
+    # ---- experiments ------------------------------------------------------------------------------
+    def prepare(self, request, options=RunOptions()):
+        """The :class:`Experiment` of ``request``; raises PiezoValueError saying what is wrong."""
+        fs = self.sample_rate_hz
+        samples = np.asarray(request.samples, dtype=float).ravel()
+        if not np.all(np.isfinite(samples)):
+            raise PiezoValueError("goal samples hold non-finite values")
+        spec = {"experiment_id": request.experiment_id or "exp-%d-%d" % (int(time.time()), next(self._counter)),
+                "controller": request.controller, "reference_json": request.reference_json, "samples": samples,
+                "sample_period_s": 1.0 / fs, "block_size": int(options.block_size), "bag_path": request.bag_path,
+                "model_version": int(self.model["model_version"])}
+        sig = signal_from_spec(dict(spec))
+        spec["total_samples"] = sig.n_samples
+        pos = sig.evaluate(0, sig.n_samples)[0]
+        lo, hi = self.guard.soft_min_um, self.guard.soft_max_um
+        if pos.size and (pos.min() < lo or pos.max() > hi):
+            raise PiezoValueError("reference spans [%.4g, %.4g] um, beyond the position soft limits [%.4g, %.4g] um"
+                                  % (pos.min(), pos.max(), lo, hi))
+        settle = float(request.settle_s)
+        if not np.isfinite(settle) or settle < 0:
+            raise PiezoValueError("settle_s must be finite and >= 0, got %r" % request.settle_s)
+        spec["settle_samples"] = int(round(settle * fs))
+        if spec["settle_samples"] >= sig.n_samples:
+            raise PiezoValueError("settle_s %.3g s leaves no samples of a %.3g s experiment"
+                                  % (settle, sig.n_samples / fs))
+        return Experiment(spec, sig, controller_config(self.model, request.controller), self.model)
+
+    def run(self, request, io=None, source=None, options=RunOptions()):
+        """Run one experiment; returns an :class:`ExperimentResult` (never raises for a bad request
+        or a failing plant: the result says why).
+
+        ``source`` is a :class:`BufferedFeedForward` to take the feed-forward from, or None (computed
+        in process).  While another experiment runs, the answer is ``refused``.
+        """
+        io = io or ExperimentIO()
+        if not self.busy.acquire(blocking=False):
+            return ExperimentResult("refused", "an experiment is running")
+        try:
+            self._apply_pending_model()
+            try:
+                exp = self.prepare(request, options)
+                if self.fault_reason:
+                    raise PiezoValueError("fault latched (%s): call reset, then set_servo" % self.fault_reason)
+                if exp.config.feedback and not self.servo_on:
+                    raise PiezoValueError("servo is off: controller %r needs feedback" % request.controller)
+                if source is not None and self.plant.kind == "bridge":
+                    raise PiezoValueError("a bridge streams the feed-forward computed in process")
+            except ValueError as exc:
+                return ExperimentResult("refused", str(exc), experiment_id=request.experiment_id,
+                                        controller=request.controller)
+            return self._run(exp, io, source, options)
+        finally:
+            self.busy.release()
+
+    def _run(self, exp, io, source, options):
+        base = dict(experiment_id=exp.experiment_id, controller=exp.config.name, reference=exp.reference_kind,
+                    n_samples=exp.total)
+        src = InProcessFeedForward(exp) if source is None else source.source(exp, options)
+        sink = TelemetrySink(exp, io)
+        guard = self.guard                        # the settings of this experiment, whatever changes meanwhile
+        try:
+            io.wait_ready()
+            self.plant.configure(exp)
+            io.announce(exp.spec)
+            out = self.plant.run(exp, src, sink, stop_check(io), guard, options)
+        except (TimeoutError, RuntimeError, ValueError) as exc:
+            return ExperimentResult("failed", str(exc), samples_received=sink.samples_in_experiment,
+                                    flags_seen=sink.flags_seen, **base)
+        finally:
+            if source is not None:
+                source.discard(exp.experiment_id)
+        common = dict(base, samples_received=sink.samples_in_experiment, flags_seen=sink.flags_seen,
+                      lost_blocks=out.lost_blocks, details=out.details)
+        how = self.plant.safe_stop_text(guard, sink.done)
+        if out.fault:                                # latched until reset
+            self.latch_fault(out.fault)
+            return ExperimentResult("fault", "%s; servo off, %s" % (out.fault, how), **common)
+        if out.stop is not None:
+            return ExperimentResult("canceled" if out.stop.canceled else "stopped", "%s; %s" % (out.stop.reason, how),
+                                    **common)
+        met = compute_metrics(sink.error, settle_samples=exp.spec["settle_samples"])
+        return ExperimentResult("succeeded", "ok (%s)" % out.message if out.message else "ok", metrics=met,
+                                position_um=sink.position, **common)
