@@ -41,3 +41,28 @@ def ros():
 
 
 from piezo_ros.client import ActionCaller, call_service  # noqa: E402,F401  (one home; re-exported for tests)
+
+
+def unset_fields(msg, allowed=(), prefix=""):
+    """Dotted names of the fields of ``msg`` still at their default (0, "", empty, NaN), nested
+    messages included (arrays of messages: their first element), less those in ``allowed``.
+    Booleans count as set: False is a value."""
+    import math
+    out = []
+    for name in msg.get_fields_and_field_types():
+        full = prefix + name
+        if full in allowed:
+            continue
+        v = getattr(msg, name)
+        if hasattr(v, "get_fields_and_field_types"):
+            out += unset_fields(v, allowed, full + ".")
+        elif isinstance(v, bool):
+            continue
+        elif isinstance(v, (str, bytes)) or hasattr(v, "__len__"):
+            if len(v) == 0:
+                out.append(full)
+            elif hasattr(v[0], "get_fields_and_field_types"):
+                out += unset_fields(v[0], allowed, full + "[0].")
+        elif v == 0 or (isinstance(v, float) and math.isnan(v)):
+            out.append(full)
+    return out

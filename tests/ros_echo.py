@@ -16,8 +16,7 @@ import piezo_msgs.msg as M
 import piezo_msgs.srv as S
 from piezo_ros.common import BLOCK_QOS
 
-MSGS = ["ReferenceBlock", "FeedForwardBlock", "TelemetryBlock", "BoucWenParams", "LinearModel", "NotchParams",
-        "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec"]
+MSGS = sorted(n for n in dir(M) if not n.startswith("_") and hasattr(getattr(M, n), "get_fields_and_field_types"))
 SRVS = ["SetServo", "ResetLoop"]
 ACTIONS = ["RunExperiment", "Identify"]
 

@@ -5,7 +5,7 @@ import threading
 import numpy as np
 import pytest
 
-from conftest import ActionCaller, wait_for
+from conftest import unset_fields, ActionCaller, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -142,10 +142,13 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         la.wait_ready(60)
         fb = []
         cli = ActionCaller(Identify, "/piezo/identify", "piezo_test")
-        res = cli.call(Identify.Goal(iterations=40), 600, feedback=lambda m: fb.append(m.feedback.progress))
+        res = cli.call(Identify.Goal(iterations=40), 600, feedback=lambda m: fb.append(m.feedback))
         cli.close()
         assert res.success, res.message
-        assert fb and max(fb) == pytest.approx(1.0)
+        assert fb and max(f.progress for f in fb) == pytest.approx(1.0)
+        assert unset_fields([f for f in fb if f.stage == "pso"][-1]) == []
+        assert unset_fields(res, {"model.header.frame_id", "model.u_min_v", "model.pi.kb", "model.pi_tuned.kb",
+                                  "model.pi_without_notch.kb", "model.header.stamp.nanosec"}) == []
         model = load_model(model_path)
         assert model["model_version"] == res.model.model_version >= 1
         assert model["bouc_wen"]["fitness"] <= 0.02

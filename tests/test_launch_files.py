@@ -26,6 +26,11 @@ def test_launch_file_names_real_executables_and_the_shared_yaml(path):
     assert fn, "no generate_launch_description()"
     nodes = [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") == "Node"]
     assert nodes
+    # the loop node, a lifecycle node, comes from the shared action (configured and activated by events)
+    managed = [c for c in ast.walk(tree)
+               if isinstance(c, ast.Call) and getattr(c.func, "id", "") == "managed_loop_node"]
+    assert len(managed) == 1 and not any(k.value.value == "loop_node" for c in nodes for k in c.keywords
+                                         if k.arg == "name")
     for call in nodes:
         kw = {k.arg: k.value for k in call.keywords}
         pkg, exe = kw["package"].value, kw["executable"].value
@@ -44,3 +49,16 @@ def test_graph_yaml_covers_every_node():
     doc = yaml.safe_load(open(default_params_file()))
     assert set(NODES) <= set(doc)
     assert all("ros__parameters" in doc[n] for n in NODES)
+
+
+def test_the_managed_loop_node_action_names_the_real_lifecycle_executable():
+    import piezo_bringup.launch_actions as la                 # importable without launch / launch_ros
+    from piezo_bringup.launcher import MANAGED, NODES, executable_path
+    tree = ast.parse(open(la.__file__).read())
+    calls = [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") == "LifecycleNode"]
+    assert len(calls) == 1
+    kw = {k.arg: k.value for k in calls[0].keywords}
+    pkg, exe, name = kw["package"].value, kw["executable"].value, kw["name"].value
+    assert name in MANAGED and NODES[name] == (pkg, exe) and os.access(executable_path(pkg, exe), os.X_OK)
+    names = {getattr(n, "attr", None) for n in ast.walk(tree)}
+    assert {"TRANSITION_CONFIGURE", "TRANSITION_ACTIVATE"} <= names

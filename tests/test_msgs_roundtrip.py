@@ -60,7 +60,7 @@ def echo():
 
 
 MSGS = ["ReferenceBlock", "FeedForwardBlock", "TelemetryBlock", "BoucWenParams", "LinearModel", "NotchParams",
-        "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec"]
+        "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec", "LoopSample"]     # every piezo_msgs message
 
 
 @pytest.mark.parametrize("name", MSGS)
@@ -115,3 +115,29 @@ def test_action_round_trip(ros, echo, name):
         assert fb, "no feedback received"
     finally:
         cli.close()
+
+
+def test_every_message_type_is_round_tripped():
+    import piezo_msgs.msg as M
+    assert sorted(MSGS) == sorted(n for n in dir(M) if not n.startswith("_")
+                                  and hasattr(getattr(M, n), "get_fields_and_field_types"))
+
+
+@pytest.mark.parametrize("experiment_id, first, n", [("", 0, 1000), ("a", 7, 333), ("exp-12345", 1000, 1000),
+                                                     ("ünï", 19, 41)])
+def test_loop_samples_cdr_equals_rclpy_serialization(experiment_id, first, n):
+    """The recorder's numpy CDR writer against rclpy's serializer: same length, the same message
+    when rclpy deserializes it (padding bytes are free), and what rclpy gives for the same fields."""
+    from piezo_msgs.msg import LoopSample
+    from rclpy.serialization import deserialize_message, serialize_message
+    from piezo_ros.conversions import loop_sample_msgs, loop_samples_cdr
+    rng = np.random.default_rng(first + n)
+    cols = [rng.normal(size=n) for _ in range(5)] + [rng.integers(0, 255, n).astype(np.uint32)]
+    t0 = 1797200000 * 10 ** 9 + 123456789
+    fast = loop_samples_cdr(experiment_id, t0, 5e-5, 20, first, *cols)
+    slow = loop_sample_msgs(experiment_id, t0, 5e-5, 20, first, *cols)
+    assert len(fast) == len(slow) == len(range((-first) % 20, n, 20))
+    for (t, data), m in zip(fast, slow):
+        assert len(data) == len(serialize_message(m))
+        back = deserialize_message(data, LoopSample)
+        assert back == m and t == m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec

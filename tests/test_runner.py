@@ -41,7 +41,7 @@ class Recording(ExperimentIO):
         return self.cancel_after is not None and len(self.blocks) >= self.cancel_after
 
     def stopping(self):
-        return self.stop_after is not None and len(self.blocks) >= self.stop_after
+        return "loop shutting down" if self.stop_after is not None and len(self.blocks) >= self.stop_after else None
 
     def cat(self, name):
         return np.concatenate([getattr(b[0], name) for b in self.blocks])

@@ -37,11 +37,12 @@ if [ ! -x "$VENV/bin/python" ]; then
   say "creating venv $VENV"
   "$PYTHON" -m venv "$VENV"
 fi
-req_hash="$(hash_of requirements.txt)"
+# runtime (requirements.txt) and development (requirements-dev.txt: tests, lint, benchmarks) pins
+req_hash="$(hash_of requirements.txt requirements-dev.txt)"
 if ! stamp_ok requirements "$req_hash"; then
-  say "installing pinned dependencies (requirements.txt) into .venv (a few minutes on a fresh machine)"
-  "$VENV/bin/python" -m pip install --disable-pip-version-check -q -r requirements.txt \
-    || die "pip install -r requirements.txt failed (see above). The package registry must be reachable."
+  say "installing pinned dependencies (requirements.txt, requirements-dev.txt) into .venv (a few minutes on a fresh machine)"
+  "$VENV/bin/python" -m pip install --disable-pip-version-check -q -r requirements.txt -r requirements-dev.txt \
+    || die "pip install of the pinned dependencies failed (see above). The package registry must be reachable."
   rm -f "$STAMPS/fixups" "$STAMPS/build"
   stamp_set requirements "$req_hash"
 fi

@@ -17,6 +17,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PiezoModel.msg"
   "msg/TrackingMetrics.msg"
   "msg/ExperimentSpec.msg"
+  "msg/LoopSample.msg"
   "srv/SetServo.srv"
   "srv/ResetLoop.srv"
   "action/RunExperiment.action"

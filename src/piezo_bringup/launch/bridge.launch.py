@@ -12,6 +12,8 @@ from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from piezo_bringup.launch_actions import managed_loop_node
+
 
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
@@ -19,8 +21,7 @@ def generate_launch_description():
         DeclareLaunchArgument("emulator", default_value="true"),
         Node(package="piezo_plant_sim", executable="target_emulator", name="target_emulator", parameters=[params],
              condition=IfCondition(LaunchConfiguration("emulator"))),
-        Node(package="piezo_feedback", executable="loop_node", name="loop_node",
-             parameters=[params, {"plant": "bridge"}]),
+        *managed_loop_node([params, {"plant": "bridge"}]),
         Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
              parameters=[params, {"watch_nodes": "target_emulator,loop_node,recorder_node"}]),
         Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),

@@ -8,11 +8,13 @@ from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch_ros.actions import Node
 
+from piezo_bringup.launch_actions import managed_loop_node
+
 
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
     return LaunchDescription([
-        Node(package="piezo_feedback", executable="loop_node", name="loop_node", parameters=[params]),
+        *managed_loop_node([params]),
         Node(package="piezo_ident", executable="ident_node", name="ident_node", parameters=[params]),
         Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
              parameters=[params, {"watch_nodes": "loop_node,ident_node"}]),

@@ -8,12 +8,13 @@ from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch_ros.actions import Node
 
+from piezo_bringup.launch_actions import managed_loop_node
+
 
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
     return LaunchDescription([
-        Node(package="piezo_feedback", executable="loop_node", name="loop_node",
-             parameters=[params, {"feedforward_source": "topic"}]),
+        *managed_loop_node([params, {"feedforward_source": "topic"}]),
         Node(package="piezo_feedforward", executable="reference_node", name="reference_node", parameters=[params]),
         Node(package="piezo_feedforward", executable="feedforward_node", name="feedforward_node", parameters=[params]),
         Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",

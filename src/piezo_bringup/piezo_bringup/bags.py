@@ -17,8 +17,8 @@ import struct
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-__all__ = ["piezo_typestore", "msg_dir", "BagWriter", "RECORDED_TOPICS", "read_telemetry", "scan_mcap",
-           "recover_bag"]
+__all__ = ["piezo_typestore", "msg_dir", "BagWriter", "RECORDED_TOPICS", "DERIVED_TOPICS", "BAG_TOPICS",
+           "header_stamp_ns", "read_telemetry", "scan_mcap", "recover_bag"]
 
 RECORDED_TOPICS = {
     "/piezo/reference": "piezo_msgs/msg/ReferenceBlock",
@@ -29,6 +29,10 @@ RECORDED_TOPICS = {
     "/piezo/metrics": "piezo_msgs/msg/TrackingMetrics",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
+# topics a bag holds that the recorder derives itself: the decimated samples of the telemetry (the
+# live /piezo/samples is best effort, so a bag takes them from the reliable blocks instead)
+DERIVED_TOPICS = {"/piezo/samples": "piezo_msgs/msg/LoopSample"}
+BAG_TOPICS = dict(RECORDED_TOPICS, **DERIVED_TOPICS)
 
 
 def msg_dir():
@@ -52,7 +56,7 @@ def piezo_typestore(directory=None):
 class BagWriter:
     """An MCAP bag taking already-serialized (CDR) messages: no decode/encode round trip."""
 
-    def __init__(self, path, typestore, topics=RECORDED_TOPICS):
+    def __init__(self, path, typestore, topics=BAG_TOPICS):
         if os.path.exists(path):
             raise FileExistsError("bag %s exists; refusing to overwrite it" % path)
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -83,6 +87,15 @@ class BagWriter:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+
+
+def header_stamp_ns(data):
+    """The ``header.stamp`` of a serialized message whose first field is a std_msgs/Header (all the
+    recorded types), in ns; 0 if the data is too short or not little-endian CDR."""
+    if len(data) < 12 or data[1] != 0x01:
+        return 0
+    sec, nanosec = struct.unpack_from("<iI", data, 4)
+    return sec * 10 ** 9 + nanosec if sec >= 0 else 0
 
 
 def read_telemetry(path):

@@ -1,7 +1,8 @@
 """The main job: the paper's experiment campaign end to end through the ROS 2 graph.
 
-``make run`` (``python -m piezo_bringup.campaign``) starts the graph with the project's
-launcher (loop node, monitor, recorder, identification node), then, showing progress:
+``make run`` (``python -m piezo_bringup.campaign``) starts the graph in a Python session
+(``piezo_bringup.session``: loop node, monitor, recorder, identification node), then, showing
+progress:
 
 1. identifies the stage through the graph (Identify action: 1 Hz Bouc-Wen record and PSO,
    H^-1 check, white-noise frequency response of the compensated stage, Levy fit, design);
@@ -14,7 +15,6 @@ and writes ``results/<UTC timestamp>/`` (``results/latest`` points to it): ``sum
 """
 import argparse
 import datetime
-import json
 import os
 import shutil
 import sys
@@ -68,14 +68,10 @@ def _ranges(seq):
 
 
 def run_campaign(out_root="results", config=None, params_file=None, stage_profile=None):
-    """Run everything; returns the results folder."""
-    from piezo_msgs.action import Identify, RunExperiment
-
-    from piezo_core.model_file import load_model
-    from piezo_ros.client import ActionCaller
-
-    from .launcher import Launcher
+    """Run everything through a :class:`piezo_bringup.session.Session`; returns the results folder."""
+    from .bags import read_telemetry
     from .report import analyse_design, write_report
+    from .session import Session
 
     cfg = config or load_campaign_config()
     profile = stage_profile or cfg["stage_profile"]
@@ -86,41 +82,22 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
     prog = Progress(3 + n_exp)
     prog.say("results in %s" % out)
     model_path = os.path.join(out, "model.yaml")
-    la = Launcher(params_file, log_dir=os.path.join(out, "logs"))
-    la.start_graph("sim", {"loop_node": dict(cfg.get("loop_node", {}), stage_profile=profile),
-                           "ident_node": {"model_path": model_path}})
-    ident = exp = None
+    session = Session("sim", params={"loop_node": dict(cfg.get("loop_node", {}), stage_profile=profile),
+                                     "ident_node": {"model_path": model_path}},
+                      params_file=params_file, log_dir=os.path.join(out, "logs"), progress=prog.say)
     rows = []
     t_start = time.monotonic()
     try:
-        la.wait_ready(60)
-        prog.say("graph up: %s" % ", ".join(la.procs))
-        ident = ActionCaller(Identify, "/piezo/identify", "piezo_campaign")
-        exp = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_campaign")
-        last = [-1.0]
-
-        def fb(msg):
-            f = msg.feedback
-            if f.progress - last[0] >= 0.1 or f.stage == "done":
-                last[0] = f.progress
-                prog.say("identification: %-20s %3.0f %%  best Eq. 2 fitness %.5f"
-                         % (f.stage, 100 * f.progress, f.best_fitness))
-        res = ident.call(Identify.Goal(), 900, fb)
-        if not res.success:
-            raise RuntimeError("identification failed: %s" % res.message)
-        model = load_model(model_path)
+        session.start()
+        model = session.identify()
         prog.say("identified: Bouc-Wen fitness %.4f %%, f_n %.2f Hz, zeta %.4f"
                  % (100 * model["bouc_wen"]["fitness"], model["linear"]["f_n_hz"], model["linear"]["zeta"]), True)
 
         def experiment(name, controller, ref):
             bag = os.path.join("bags", name)
-            goal = RunExperiment.Goal(experiment_id=name, controller=controller,
-                                      reference_json=json.dumps(reference_spec(cfg, ref)),
-                                      settle_s=float(reference_spec(cfg, ref)["duration_s"] - cfg["measure_s"]),
-                                      bag_path=os.path.join(out, bag))
-            r = exp.call(goal, 300)
-            if not r.success:
-                raise RuntimeError("experiment %s failed: %s" % (name, r.message))
+            spec = reference_spec(cfg, ref)
+            r = session.run(spec, controller, settle_s=float(spec["duration_s"] - cfg["measure_s"]),
+                            bag=os.path.join(out, bag), experiment_id=name, timeout_s=300, quiet=True)
             row = {"reference": ref["kind"], "name": ref["name"], "frequencies_hz": list(ref["frequencies_hz"]),
                    "amplitude_um": cfg["sine_amplitude_um"] if ref["kind"] == "sine" else cfg["multisine_amplitude_um"],
                    "controller": controller, "e_pv_um": r.metrics.e_pv_um, "e_rms_um": r.metrics.e_rms_um,
@@ -136,16 +113,6 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
             for ctrl in cfg["controllers"]:
                 rows.append(experiment("%s_%s" % (ctrl, ref["name"]), ctrl, ref))
         bags = [os.path.join(out, r["bag"]) for r in rows + [ff_row]]
-        end = time.monotonic() + 60
-        while not all(os.path.exists(os.path.join(b, "metadata.yaml")) for b in bags):
-            if time.monotonic() > end:
-                open_ = [b for b in bags if not os.path.exists(os.path.join(b, "metadata.yaml"))]
-                raise RuntimeError("bags not closed by the recorder: %s (%s); see %s"
-                                   % (open_, ", ".join("%s %s" % (os.path.basename(b), "open" if os.path.isdir(b)
-                                                                  else "never opened") for b in open_),
-                                      os.path.join(out, "logs", "recorder_node.log")))
-            time.sleep(0.1)
-        from .bags import read_telemetry
         broken = []
         for b in bags:                   # every bag must hold its experiment's whole telemetry
             t = read_telemetry(b)
@@ -156,10 +123,7 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
             raise RuntimeError("incomplete bags: %s" % "; ".join(broken))
         prog.say("all %d bags complete" % len(bags))
     finally:
-        for c in (ident, exp):
-            if c is not None:
-                c.close()
-        codes = la.stop(check=False)
+        codes = session.close()
     bad = {k: v for k, v in codes.items() if v != 0}
     if bad:
         # every result is in and every bag was verified closed above; a node that crashed or hung on

@@ -2,8 +2,9 @@
 
 Each executable is found through the ament index (``<prefix>/lib/<package>/<executable>``)
 and started with ``--ros-args --params-file <yaml>`` (plus ``-p name:=value`` overrides);
-the launcher waits until every node is visible in the ROS graph, and stops them with SIGINT,
-then SIGTERM/SIGKILL after a timeout, checking exit codes.  Importable (``Launcher``) and a
+the launcher waits until every node is visible in the ROS graph, brings the managed (lifecycle)
+nodes up to *active* through their standard lifecycle services (configure, then activate), and
+stops them with SIGINT, then SIGTERM/SIGKILL after a timeout, checking exit codes.  Importable (``Launcher``) and a
 CLI (``launch_graph``).  On a full ROS 2 install the launch files in ``launch/`` start the
 same executables with the same YAML.
 """
@@ -14,7 +15,8 @@ import subprocess
 import sys
 import time
 
-__all__ = ["NODES", "GRAPHS", "executable_path", "default_params_file", "Launcher", "main"]
+__all__ = ["NODES", "GRAPHS", "MANAGED", "executable_path", "default_params_file", "change_state", "Launcher",
+           "main"]
 
 NODES = {
     "loop_node": ("piezo_feedback", "loop_node"),
@@ -28,6 +30,7 @@ NODES = {
     "plant_node": ("piezo_plant_sim", "plant_node"),
 }
 TELEMETRY_LISTENERS = ("monitor_node", "recorder_node")
+MANAGED = ("loop_node",)        # lifecycle nodes: started unconfigured, brought up to active by the launcher
 GRAPHS = {
     # the combined executor computes reference and feed-forward in process
     "sim": {"loop_node": {}, "monitor_node": {}, "recorder_node": {}, "ident_node": {}},
@@ -55,6 +58,36 @@ def executable_path(package, executable):
 def default_params_file():
     from ament_index_python.packages import get_package_share_directory
     return os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
+
+
+def change_state(node, name, transition, timeout_s=30.0, spin=True):
+    """Trigger lifecycle ``transition`` ("configure", "activate", "deactivate", "cleanup", "shutdown")
+    of node ``name`` through its ``change_state`` service, from ``node`` (spun here unless ``spin``
+    is False: a node an executor spins elsewhere); raises RuntimeError if the node refuses it,
+    TimeoutError if it does not answer."""
+    import rclpy
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    ids = {"configure": Transition.TRANSITION_CONFIGURE, "activate": Transition.TRANSITION_ACTIVATE,
+           "deactivate": Transition.TRANSITION_DEACTIVATE, "cleanup": Transition.TRANSITION_CLEANUP,
+           "shutdown": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN}
+    cli = node.create_client(ChangeState, "/%s/change_state" % name)
+    try:
+        if not cli.wait_for_service(timeout_sec=timeout_s):
+            raise TimeoutError("%s: no lifecycle change_state service" % name)
+        fut = cli.call_async(ChangeState.Request(transition=Transition(id=ids[transition])))
+        end = time.monotonic() + timeout_s
+        while not fut.done() and time.monotonic() < end:
+            if spin:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            else:
+                time.sleep(0.01)
+        if not fut.done():
+            raise TimeoutError("%s: %s not answered within %.0f s" % (name, transition, timeout_s))
+        if not fut.result().success:
+            raise RuntimeError("%s refused to %s (its log says why)" % (name, transition))
+    finally:
+        node.destroy_client(cli)
 
 
 def _fmt(v):
@@ -112,8 +145,9 @@ class Launcher:
                 p["watch_nodes"] = ",".join(n for n in nodes if n != "monitor_node")
             self.start(name, dict(p, **(overrides or {}).get(name, {})))
 
-    def wait_ready(self, timeout_s=60.0, node=None):
-        """Wait until every started node appears in the ROS graph; raise if one dies or time runs out."""
+    def wait_ready(self, timeout_s=60.0, node=None, activate=True):
+        """Wait until every started node appears in the ROS graph, then (``activate``) configure and
+        activate the managed ones; raise if one dies, refuses or time runs out."""
         import rclpy
         own = node is None
         if own:
@@ -129,10 +163,13 @@ class Launcher:
                         raise RuntimeError("%s exited with code %d during start-up" % (name, p.returncode))
                 seen = set(node.get_node_names())
                 if want <= seen:
-                    return
+                    break
                 if time.monotonic() > end:
                     raise TimeoutError("nodes not up after %.0f s: %s" % (timeout_s, ", ".join(sorted(want - seen))))
                 rclpy.spin_once(node, timeout_sec=0.1)
+            for name in (n for n in MANAGED if n in self.procs) if activate else ():
+                for transition in ("configure", "activate"):
+                    change_state(node, name, transition, max(end - time.monotonic(), 5.0), spin=own)
         finally:
             if own:
                 node.destroy_node()

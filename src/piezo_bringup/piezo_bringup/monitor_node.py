@@ -17,9 +17,10 @@ from piezo_msgs.msg import ExperimentSpec, TelemetryBlock, TrackingMetrics
 from rclpy.node import Node
 
 from piezo_core.metrics import e_max_abs, e_pv, e_rms
+from piezo_feedforward.experiment import reference_summary
 from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
                               Param, ParameterSet, as_numpy)
-from piezo_ros.conversions import spec_from_msg
+from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
 
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
 
@@ -105,7 +106,7 @@ class MonitorNode(Node):
         for m in self.early.release(msg.experiment_id):
             self._on_telemetry(m)
 
-    def _unannounced(self, grace_s=2.0):
+    def _unannounced(self, grace_s=10.0):
         """Telemetry whose announcement never came: tallied without a settle window, after a grace."""
         for exp_id in self.early.waiting_longer_than(grace_s):
             self.specs.setdefault(exp_id, {})
@@ -143,10 +144,17 @@ class MonitorNode(Node):
     def publish_metrics(self, t):
         pv, rms, mx, n = t.metrics()
         spec = self.specs.get(t.experiment_id, {})
-        m = TrackingMetrics(experiment_id=t.experiment_id, controller=spec.get("controller", ""),
-                            e_pv_um=pv, e_rms_um=rms, e_max_abs_um=mx, first_sample=t.settle, n_samples=n,
+        try:
+            kind, freqs, amplitude = reference_summary(spec)
+        except (KeyError, ValueError):          # no (valid) announcement: the blocks alone were measured
+            kind, freqs, amplitude = "", [], 0.0
+        m = TrackingMetrics(experiment_id=t.experiment_id, controller=spec.get("controller", ""), reference=kind,
+                            frequencies_hz=freqs, amplitude_um=amplitude, e_pv_um=pv, e_rms_um=rms, e_max_abs_um=mx,
+                            first_sample=t.settle, n_samples=n,
                             samples_received=t.received, lost_blocks=t.lost_blocks, complete=t.complete)
-        m.header.stamp = self.get_clock().now().to_msg()
+        t0 = spec.get("t0_ns")          # the time of the experiment's end, or now
+        m.header.stamp = time_msg(sample_time_ns(t0, t.total, spec["sample_period_s"])) if t0 else \
+            self.get_clock().now().to_msg()
         self.pub_metrics.publish(m)
         self.get_logger().info("experiment %s: e_pv %.4f um, e_rms %.4f um over %d samples%s"
                                % (t.experiment_id, pv, rms, n, "" if t.complete else " (INCOMPLETE)"))

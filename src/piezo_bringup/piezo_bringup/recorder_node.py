@@ -10,6 +10,13 @@ closes once its last telemetry block and the monitor's metrics are in, or ``clos
 after that last block -- or, if the last block never comes (its sender died), after
 ``idle_close_s`` without a message for it, with a warning: a bag is never left open.
 
+Every message is logged at its own ``header.stamp`` -- for an experiment's messages that is the
+time of their samples (the experiment's start + k T) -- or, without a stamp, when it arrived.  An
+experiment bag also holds the decimated per-sample LoopSamples (``/piezo/samples``, every
+``round(fs / sample_topic_rate_hz)``-th sample, stamped with its time), derived here from the
+reliable telemetry blocks with the loop node's own function: the same messages as the live topic,
+none lost.
+
 Every ``flush_period_s`` the open bags hand what they hold to the operating system: killed
 with SIGKILL, the recorder loses at most that much of the latest data; ``piezo_replay recover``
 turns the bag it left into a complete one (see piezo_bringup.bags).
@@ -19,9 +26,10 @@ import importlib
 
 from rclpy.node import Node
 
-from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SPEC_QOS, EarlyMessages, Param, ParameterSet
+from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param, ParameterSet
+from piezo_ros.conversions import decimation, loop_samples_cdr, stamp_ns
 
-from .bags import RECORDED_TOPICS, BagWriter, piezo_typestore
+from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore
 
 __all__ = ["RecorderNode", "main"]
 
@@ -32,8 +40,9 @@ TAGGED = ("/piezo/reference", "/piezo/feedforward", "/piezo/telemetry", "/piezo/
 
 
 class _ExperimentBag:
-    def __init__(self, writer):
+    def __init__(self, writer, t0_ns=0, every=0):
         self.writer = writer
+        self.t0_ns, self.every = t0_ns, every       # the experiment's start; the LoopSample decimation
         self.telemetry_done = False
         self.metrics_done = False
         self.close_at = None
@@ -52,6 +61,8 @@ class RecorderNode(Node):
                                         (0, 10 ** 7), read_only=True),
             "flush_period_s": Param(0.5, "open bags are flushed this often: a crash loses at most this much, s",
                                     (0.05, 60.0), read_only=True),
+            "sample_topic_rate_hz": Param(SAMPLE_TOPIC_RATE_HZ, "rate of the LoopSamples written into experiment "
+                                                                "bags, Hz (as the loop node's; 0: none)", (0.0, 1e6)),
         })
         self.ts = piezo_typestore()
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
@@ -72,7 +83,7 @@ class RecorderNode(Node):
         return {k: b.writer.path for k, b in self.bags.items()}
 
     def _on_raw(self, topic, data):
-        now = time.time_ns()
+        now = header_stamp_ns(data) or time.time_ns()        # the sample time the message carries
         if self.run_bag is not None:
             self.run_bag.write(topic, now, data)
         if topic not in TAGGED:                         # model, diagnostics: every open experiment bag
@@ -87,7 +98,7 @@ class RecorderNode(Node):
             if exp_id in self.bags or exp_id in self.unrecorded:
                 return                   # announced again (a latched spec re-delivered): nothing new
             if msg.bag_path:
-                self._open(exp_id, msg.bag_path, now, data)
+                self._open(exp_id, msg.bag_path, now, data, msg)
             else:
                 self.unrecorded.add(exp_id)
                 self.early.discard(exp_id)
@@ -102,6 +113,11 @@ class RecorderNode(Node):
     def _write(self, exp_id, bag, topic, now, data, msg):
         bag.writer.write(topic, now, data)
         bag.last_write = time.monotonic()
+        if topic == "/piezo/telemetry" and bag.every:
+            for t, cdr in loop_samples_cdr(exp_id, bag.t0_ns, msg.sample_period_s, bag.every, msg.first_sample,
+                                           msg.reference_um, msg.position_um, msg.error, msg.u_v, msg.u_ff_v,
+                                           msg.flags):
+                bag.writer.write("/piezo/samples", t, cdr)
         if topic == "/piezo/telemetry" and msg.last:
             bag.telemetry_done = True
             bag.close_at = time.monotonic() + self.params["close_after_s"]
@@ -110,14 +126,15 @@ class RecorderNode(Node):
         if bag.telemetry_done and bag.metrics_done:
             self._close(exp_id)
 
-    def _open(self, exp_id, path, now, spec_data):
+    def _open(self, exp_id, path, now, spec_data, spec):
         try:
             w = BagWriter(path, self.ts)
         except (OSError, FileExistsError) as exc:
             self.get_logger().error("experiment %s not recorded: %s" % (exp_id, exc))
             self.unrecorded.add(exp_id)
             return
-        bag = self.bags[exp_id] = _ExperimentBag(w)
+        every = decimation(1.0 / spec.sample_period_s, self.params["sample_topic_rate_hz"])
+        bag = self.bags[exp_id] = _ExperimentBag(w, stamp_ns(spec.header.stamp), every)
         if self.latest_model is not None:
             w.write("/piezo/model", *self.latest_model)
         w.write("/piezo/experiment", now, spec_data)

@@ -8,6 +8,7 @@ import base64
 import json
 import math
 import os
+import re
 
 import numpy as np
 
@@ -201,9 +202,12 @@ def figures(out, model, analysis, rows, ff_row, records):
 # ---- text ------------------------------------------------------------------------------------
 def _table(cfg, rows, table):
     ctrls = cfg["controllers"]
+    refs = [r for r in cfg["references"] if r["table"] == table]
+    if not refs:
+        return "(No reference of Table %d in this campaign's configuration.)" % table
     lines = ["| reference | metric | paper PI (notch) | paper composite | " + " | ".join(ctrls) + " |",
              "|---|---|---|---|" + "---|" * len(ctrls)]
-    for ref in [r for r in cfg["references"] if r["table"] == table]:
+    for ref in refs:
         paper = cfg["paper"].get(ref["name"], {})
         for i, metric in enumerate(("e_pv_um", "e_rms_um")):
             vals = []
@@ -319,26 +323,36 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_
            "- Loop-analysis numbers with the notch differ from the paper's 39 deg / 72 Hz as explained above.", ""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(md))
-    html = ["<!doctype html><meta charset='utf-8'><title>piezo campaign report</title>",
-            "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:collapse}"
-            "td,th{border:1px solid #999;padding:2px 6px}img{max-width:100%}</style>"]
-    import re
-    for line in md:
-        m_ = re.findall(r"!\[\]\(([^)]+)\)", line)
-        if m_:
-            for name in m_:
-                with open(os.path.join(out, name), "rb") as f:
-                    html.append("<img src='data:image/png;base64,%s'>" % base64.b64encode(f.read()).decode())
-        elif line.startswith("#"):
-            lvl = len(line) - len(line.lstrip("#"))
-            html.append("<h%d>%s</h%d>" % (lvl, line.lstrip("# "), lvl))
-        elif line.startswith("|"):
-            if set(line) <= set("|-"):
-                continue
-            cells = [c_.strip() for c_ in line.strip("|").split("|")]
-            html.append("<table><tr>" + "".join("<td>%s</td>" % c_ for c_ in cells) + "</tr></table>")
-        elif line:
-            html.append("<p>%s</p>" % line.replace("**", ""))
-    with open(os.path.join(out, "report.html"), "w") as f:
-        f.write("\n".join(html))
+    write_html(out, "\n".join(md))
     return summary
+
+
+_STYLE = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:collapse;margin:1em 0}"
+          "td,th{border:1px solid #999;padding:2px 6px}img{max-width:100%}")
+
+
+def write_html(out, markdown_text, name="report.html"):
+    """``out/name``: the report rendered by Python-Markdown (tables extension), self-contained (each
+    figure embedded as a data URI).  Returns the path."""
+    import markdown
+    body = markdown.markdown(_tables_as_blocks(markdown_text), extensions=["tables"], output_format="html")
+
+    def embed(m):
+        with open(os.path.join(out, m.group(1)), "rb") as f:
+            return 'src="data:image/png;base64,%s"' % base64.b64encode(f.read()).decode()
+    body = re.sub(r'src="([^":]+\.png)"', embed, body)
+    path = os.path.join(out, name)
+    with open(path, "w") as f:
+        f.write("<!doctype html>\n<html><head><meta charset='utf-8'><title>piezo campaign report</title>"
+                "<style>%s</style></head><body>\n%s\n</body></html>\n" % (_STYLE, body))
+    return path
+
+
+def _tables_as_blocks(text):
+    """Markdown needs a table to be a block of its own: a blank line before and after it."""
+    out = []
+    for line in text.split("\n"):
+        if out and out[-1].strip() and line.startswith("|") != out[-1].startswith("|"):
+            out.append("")
+        out.append(line)
+    return "\n".join(out)

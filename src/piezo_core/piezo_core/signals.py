@@ -57,6 +57,21 @@ class Signal:
         """A dict that :func:`make_signal` turns back into this signal."""
         raise NotImplementedError
 
+    @property
+    def frequencies(self):
+        """The signal's nominal frequencies, Hz (empty for a step or a record)."""
+        return [float(getattr(self, k)) for k in ("frequency_hz", "f0_hz", "f1_hz") if hasattr(self, k)]
+
+    @property
+    def nominal_amplitude(self):
+        """Its nominal amplitude, um (largest component of a multisine; step height; half the range
+        of a record)."""
+        if hasattr(self, "amplitude"):
+            return abs(float(self.amplitude))
+        if hasattr(self, "samples"):
+            return float(np.ptp(self.samples)) / 2 if self.samples.size else 0.0
+        return 0.0
+
 
 def smoothstep5(t, t0, t1):
     """Quintic smooth step from 0 (t <= t0) to 1 (t >= t1) and its first two derivatives (C2)."""
@@ -132,6 +147,14 @@ class Multisine(Signal):
     @property
     def peak(self):
         return float(np.sum(np.abs(self.amplitudes)))
+
+    @property
+    def frequencies(self):
+        return [float(f) for f in self.frequencies_hz]
+
+    @property
+    def nominal_amplitude(self):
+        return float(np.max(np.abs(self.amplitudes)))
 
     def describe(self):
         return {"kind": self.kind, "frequencies_hz": self.frequencies_hz.tolist(),

@@ -12,70 +12,142 @@ safe voltage, underruns -- is the runner's (see its module); this node maps goal
 and results to answers.  Parameters that only take effect at start are read-only; the sensor
 guard, safe-state and soft-limit parameters apply from the next experiment.
 """
+import threading
 import time
 
 from piezo_msgs.action import RunExperiment
-from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, TelemetryBlock
+from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, LoopSample, PiezoModel, TelemetryBlock
 from piezo_msgs.srv import ResetLoop, SetServo
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock
 
-from piezo_ros.common import (ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SERVICE_RESET, SERVICE_SERVO, SPEC_QOS,
-                              TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_TELEMETRY, ParameterSet, as_numpy,
-                              model_from_params, stage_from_params)
-from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_model, spec_msg, telemetry_msg
+from piezo_ros.common import (ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SAMPLE_QOS, SERVICE_RESET, SERVICE_SERVO,
+                              SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES,
+                              TOPIC_TELEMETRY, ParameterSet, as_numpy, model_from_params, stage_from_params)
+from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_model
+from piezo_ros.lifecycle import guard_change_state
 from piezo_ros.node_main import Worker
 
+from .goal_io import GoalIO
 from .loop_params import PARAMS, guard_from
-from .runner import (BridgePlant, BufferedFeedForward, ExperimentIO, ExperimentRequest, LoopRunner, RunOptions,
-                     SimulatedPlant)
+from .runner import BridgePlant, BufferedFeedForward, ExperimentRequest, LoopRunner, RunOptions, SimulatedPlant
 
 __all__ = ["LoopNode", "main"]
 
 
-class LoopNode(Node):
+class LoopNode(LifecycleNode):
+    """The loop, managed: *configure* loads the model and the stage or bridge and warms the kernel
+    (nothing moves); *activate* allows experiments and commands; *deactivate* ramps a running
+    experiment's output to the safe voltage, answers its goal and refuses new ones; *cleanup* and
+    *shutdown* release the plant (the bridge socket)."""
+
     def __init__(self, **kw):
         super().__init__("loop_node", **kw)
+        guard_change_state(self)
         self.params = ParameterSet(self, PARAMS, on_change=self._on_params, validate=self._check_params)
-        stage = stage_from_params(self.params)
-        if self.params["plant"] == "bridge":
-            if self.params["feedforward_source"] != "inprocess":
-                raise ValueError("plant: bridge streams the feed-forward computed in process (feedforward_source: "
-                                 "inprocess)")
-            from .bridge import BridgeClient
-            plant = BridgePlant(BridgeClient(self.params["bridge_host"], self.params["bridge_port"]), stage)
-        else:
-            plant = SimulatedPlant(stage)
-        self.runner = LoopRunner(plant, model_from_params(self.params), guard_from(self.params.values, stage))
+        if self.params["plant"] == "bridge" and self.params["feedforward_source"] != "inprocess":
+            raise ValueError("plant: bridge streams the feed-forward computed in process (feedforward_source: "
+                             "inprocess)")
+        self.runner = None                           # built by configure
+        self.active = False
+        self.deactivating = threading.Event()
+        self._model_msg = None                       # a model that came before configure
         self.worker = Worker(self, "experiment")     # experiments block; the executor keeps serving
         self.pub_tel = self.create_publisher(TelemetryBlock, TOPIC_TELEMETRY, BLOCK_QOS)
         self.pub_spec = self.create_publisher(ExperimentSpec, TOPIC_EXPERIMENT, SPEC_QOS)
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
         self.pub_clock = self.create_publisher(Clock, "/clock", 10)
+        self.pub_samples = self.create_publisher(LoopSample, TOPIC_SAMPLES, SAMPLE_QOS)
         io = ReentrantCallbackGroup()
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
         self.feedforward = None
         if self.params["feedforward_source"] == "topic":
             sub = self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS,
                                            callback_group=io)
-            self.feedforward = BufferedFeedForward(lambda: sub.get_publisher_count() > 0, self.worker.stopping.is_set)
+            self.feedforward = BufferedFeedForward(lambda: sub.get_publisher_count() > 0, self._stop_reason)
         self.create_service(SetServo, SERVICE_SERVO, self._on_servo, callback_group=io)
         self.create_service(ResetLoop, SERVICE_RESET, self._on_reset, callback_group=io)
         ActionServer(self, RunExperiment, ACTION_EXPERIMENT, execute_callback=self._execute,
                      goal_callback=self._on_goal, cancel_callback=lambda g: CancelResponse.ACCEPT,
                      callback_group=MutuallyExclusiveCallbackGroup())
-        self.runner.warm_up()
+        self.get_logger().info("loop node up (unconfigured): configure, then activate it")
+
+    # ---- lifecycle ------------------------------------------------------------------------------
+    @property
+    def state(self):
+        return self._state_machine.current_state[1]
+
+    def on_configure(self, state):
+        try:
+            stage = stage_from_params(self.params)
+            if self.params["plant"] == "bridge":
+                from .bridge import BridgeClient
+                plant = BridgePlant(BridgeClient(self.params["bridge_host"], self.params["bridge_port"]), stage)
+            else:
+                plant = SimulatedPlant(stage)
+            self.runner = LoopRunner(plant, model_from_params(self.params), guard_from(self.params.values, stage))
+            self.runner.warm_up()
+        except (ValueError, OSError) as exc:
+            self.get_logger().error("configure failed: %s" % exc)
+            self.runner = None
+            return TransitionCallbackReturn.FAILURE
+        if self._model_msg is not None:
+            self._on_model(self._model_msg)
         if self.params["publish_model"]:
             self.pub_model.publish(model_to_msg(self.runner.model, self.get_clock().now().to_msg()))
-        self.get_logger().info("loop ready: %s on stage %s, model v%d, feed-forward %s%s"
+        self.get_logger().info("loop configured: %s on stage %s, model v%d, feed-forward %s%s"
                                % (plant.kind, stage.name, self.runner.model["model_version"],
                                   self.params["feedforward_source"], ", real time" if self.params["realtime"] else ""))
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state):
+        self.deactivating.clear()
+        self.active = True
+        self.get_logger().info("loop active: experiments and commands allowed")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state):
+        self.active = False
+        self.deactivating.set()                      # a running experiment ramps to safe and answers
+        end = time.monotonic() + 30.0
+        while self.runner.busy.locked() and time.monotonic() < end:
+            time.sleep(0.01)
+        self.get_logger().info("loop inactive: output at the safe voltage, goals refused")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state):
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state):
+        if self.active:
+            self.on_deactivate(state)
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state):
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release(self):
+        if self.runner is not None:
+            self.runner.plant.close()
+            self.runner = None
+
+    def _stop_reason(self):
+        if self.worker.stopping.is_set():
+            return "loop shutting down"
+        return "loop deactivated" if self.deactivating.is_set() else None
+
+    def _inactive(self):
+        """Why nothing may run now, or None."""
+        return None if self.active else "loop_node is %s: activate it first (lifecycle)" % self.state
 
     # ---- parameters, model, services -----------------------------------------------------------
     def _check_params(self, values):
-        if not hasattr(self, "runner"):      # at start the constructor builds (and checks) the guard itself
+        if getattr(self, "runner", None) is None:      # unconfigured: configure builds (and checks) the guard
             return None
         try:
             guard_from(values, self.runner.plant.stage)
@@ -84,10 +156,13 @@ class LoopNode(Node):
         return None
 
     def _on_params(self, names):
-        if hasattr(self, "runner"):
+        if getattr(self, "runner", None) is not None:
             self.runner.set_guard(guard_from(self.params.values, self.runner.plant.stage))
 
     def _on_model(self, msg):
+        if self.runner is None:
+            self._model_msg = msg               # offered once configured
+            return
         try:
             if self.runner.offer_model(msg_to_model(msg)):
                 self.get_logger().info("model v%d received; applies from the next experiment" % msg.model_version)
@@ -99,16 +174,19 @@ class LoopNode(Node):
                              as_numpy(msg.u_ff_v).copy(), msg.model_version)
 
     def _on_servo(self, req, res):
-        res.success, res.message = self.runner.set_servo(req.enable)
-        res.servo_on = self.runner.servo_on
+        why = self._inactive()
+        res.success, res.message = (False, why) if why else self.runner.set_servo(req.enable)
+        res.servo_on = bool(self.runner and self.runner.servo_on)
         return res
 
     def _on_reset(self, req, res):
-        res.success, res.message = self.runner.reset()
+        why = self._inactive()
+        res.success, res.message = (False, why) if why else self.runner.reset()
         return res
 
     def _on_goal(self, goal):
-        busy = self.runner.busy.locked() or self.worker.stopping.is_set()
+        # an inactive node accepts, then aborts with the reason (a rejection could not say why)
+        busy = (self.runner is not None and self.runner.busy.locked()) or self.worker.stopping.is_set()
         return GoalResponse.REJECT if busy else GoalResponse.ACCEPT
 
     # ---- experiments ------------------------------------------------------------------------------
@@ -116,12 +194,16 @@ class LoopNode(Node):
         return await self.worker.run(self._execute_blocking, goal_handle)
 
     def _execute_blocking(self, goal_handle):
+        why = self._inactive()
+        if why:
+            goal_handle.abort()
+            return RunExperiment.Result(success=False, message=why)
         g = goal_handle.request
         options = RunOptions(block_size=self.params["block_size"], realtime=self.params["realtime"],
                              feedforward_timeout_s=self.params["feedforward_timeout_s"])
         req = ExperimentRequest(g.controller, g.reference_json, as_numpy(g.samples), g.settle_s, g.experiment_id,
                                 g.bag_path)
-        res = self.runner.run(req, _GoalIO(self, goal_handle), self.feedforward, options)
+        res = self.runner.run(req, GoalIO(self, goal_handle), self.feedforward, options)
         if res.status == "fault":
             self.get_logger().error("FAULT: %s; servo off, output at %g V; /piezo/reset clears it"
                                     % (self.runner.fault_reason, self.runner.guard.safe_voltage_v))
@@ -131,50 +213,7 @@ class LoopNode(Node):
         return experiment_result_msg(res, self.get_clock().now().to_msg())
 
     def close(self):
-        self.runner.plant.close()
-
-
-class _GoalIO(ExperimentIO):
-    """The runner's view of one goal: publishing, progress feedback, cancel and shutdown."""
-
-    def __init__(self, node, goal_handle):
-        self.node, self.goal = node, goal_handle
-        self.clock = node.params["publish_clock"] and node.runner.plant.kind == "sim"
-
-    def wait_ready(self):
-        node, need = self.node, self.node.params["min_telemetry_subscribers"]
-        end = time.monotonic() + node.params["subscriber_timeout_s"]
-        while node.pub_tel.get_subscription_count() < need:
-            node.worker.check()
-            if time.monotonic() > end:
-                raise TimeoutError("only %d of %d telemetry subscribers matched after %.3g s"
-                                   % (node.pub_tel.get_subscription_count(), need,
-                                      node.params["subscriber_timeout_s"]))
-            time.sleep(0.01)
-
-    def announce(self, spec):
-        self.spec = spec
-        self.node.pub_spec.publish(spec_msg(spec))
-
-    def block(self, rec, seq, final):
-        s, node = self.spec, self.node
-        node.pub_tel.publish(telemetry_msg(rec, s["experiment_id"], seq, s["total_samples"], s["sample_period_s"],
-                                           final, stamp=node.get_clock().now().to_msg()))
-        if self.clock:
-            c = Clock()
-            c.clock.sec, c.clock.nanosec = divmod(int(round((rec.first_sample + len(rec)) * s["sample_period_s"]
-                                                            * 1e9)), 10 ** 9)
-            node.pub_clock.publish(c)
-
-    def progress(self, done, total, e_rms):
-        self.goal.publish_feedback(RunExperiment.Feedback(samples_done=done, samples_total=total,
-                                                          e_rms_so_far_um=e_rms))
-
-    def canceled(self):
-        return self.goal.is_cancel_requested
-
-    def stopping(self):
-        return self.node.worker.stopping.is_set()
+        self._release()
 
 
 def main(args=None):

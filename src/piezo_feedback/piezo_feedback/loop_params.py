@@ -4,7 +4,7 @@ Read-only ones take effect only at start (``ros2 param set`` refuses them with t
 others are read for every experiment, and the sensor guard, safe-state and soft-limit ones are
 applied from the next experiment on (:func:`guard_from`).
 """
-from piezo_ros.common import MODEL_PARAMS, STAGE_PARAMS, Param
+from piezo_ros.common import MODEL_PARAMS, SAMPLE_TOPIC_RATE_HZ, STAGE_PARAMS, Param
 
 from .guard import GuardParams
 
@@ -22,6 +22,8 @@ PARAMS = {
     "publish_model": Param(True, "publish the loaded model on /piezo/model at start", **_START),
     "block_size": Param(1000, "samples per block (telemetry message)", (10, 100000)),
     "realtime": Param(False, "pace blocks by the wall clock (else as fast as possible)"),
+    "sample_topic_rate_hz": Param(SAMPLE_TOPIC_RATE_HZ, "rate of the decimated per-sample topic /piezo/samples, Hz "
+                                                        "(every round(fs / rate)-th sample; 0: off)", (0.0, 1e6)),
     "publish_clock": Param(True, "publish /clock (simulated time)"),
     "feedforward_timeout_s": Param(10.0, "longest wait for a feed-forward block (simulation), longest run of "
                                          "feed-forward underruns (real time), s", (0.01, 600.0)),

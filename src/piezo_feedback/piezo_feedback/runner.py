@@ -38,7 +38,7 @@ from piezo_core import flags as F
 from piezo_core.metrics import compute_metrics
 from piezo_core.stage import SimulatedStage, StageParams
 from piezo_core.validation import PiezoValueError, require_finite
-from piezo_feedforward.experiment import ExperimentFeedForward, signal_from_spec, warm_up
+from piezo_feedforward.experiment import ExperimentFeedForward, reference_summary, signal_from_spec, warm_up
 
 from .controller_config import controller_config
 from .guard import GuardParams
@@ -151,6 +151,8 @@ class ExperimentResult:
     experiment_id: str = ""
     controller: str = ""
     reference: str = ""
+    frequencies_hz: list = field(default_factory=list)     # the reference's nominal frequencies
+    amplitude_um: float = 0.0                               # and amplitude
     n_samples: int = 0
     samples_received: int = 0
     lost_blocks: int = 0
@@ -184,8 +186,8 @@ class ExperimentIO:
         return False
 
     def stopping(self):
-        """True: the process is shutting down."""
-        return False
+        """Why the loop must stop now (a string, e.g. "loop shutting down"), or None."""
+        return None
 
     def wait_ready(self):
         """Wait until the receivers of telemetry are there (raise TimeoutError if they do not come)."""
@@ -204,8 +206,10 @@ def stop_check(io):
     def check(sample):
         if io.canceled():
             return Stop("canceled at sample %d" % sample, True)
-        if io.stopping():
-            return Stop("loop shutting down: experiment stopped at sample %d" % sample)
+        why = io.stopping()
+        if why:
+            text = why if isinstance(why, str) else "loop stopping"
+            return Stop("%s: experiment stopped at sample %d" % (text, sample))
         return None
     return check
 
@@ -231,12 +235,12 @@ class BufferedFeedForward:
 
     :meth:`put` (any thread) stores a block; :meth:`source` gives the source of one experiment.
     ``publisher_alive()`` says whether anyone still publishes blocks (a source gone for 0.5 s
-    ends the experiment); ``stopping()`` interrupts a wait.
+    ends the experiment); ``stopping()`` (a reason, or None) interrupts a wait.
     """
 
     GONE_AFTER_S = 0.5
 
-    def __init__(self, publisher_alive=lambda: True, stopping=lambda: False, clock=time.monotonic):
+    def __init__(self, publisher_alive=lambda: True, stopping=lambda: None, clock=time.monotonic):
         self.publisher_alive = publisher_alive
         self.stopping = stopping
         self.clock = clock
@@ -269,8 +273,10 @@ class BufferedFeedForward:
                         raise FeedForwardError("feed-forward block at %d comes from model v%d, the experiment runs "
                                                "model v%d" % (first, version, model_version))
                     return r, uff
-                if self.stopping():
-                    raise FeedForwardError("shutting down: experiment stopped at sample %d" % first)
+                why = self.stopping()
+                if why:
+                    raise FeedForwardError("%s: experiment stopped at sample %d"
+                                           % (why if isinstance(why, str) else "stopping", first))
                 now = self.clock()
                 if not self.publisher_alive():
                     lost = lost or now
@@ -672,8 +678,9 @@ class LoopRunner:
             self.busy.release()
 
     def _run(self, exp, io, source, options):
-        base = dict(experiment_id=exp.experiment_id, controller=exp.config.name, reference=exp.reference_kind,
-                    n_samples=exp.total)
+        kind, freqs, amplitude = reference_summary(exp.spec, exp.signal)
+        base = dict(experiment_id=exp.experiment_id, controller=exp.config.name, reference=kind,
+                    frequencies_hz=freqs, amplitude_um=amplitude, n_samples=exp.total)
         src = InProcessFeedForward(exp) if source is None else source.source(exp, options)
         sink = TelemetrySink(exp, io)
         guard = self.guard                        # the settings of this experiment, whatever changes meanwhile

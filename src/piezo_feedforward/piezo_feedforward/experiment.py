@@ -16,7 +16,7 @@ from piezo_core.validation import PiezoValueError
 
 from .feedforward import FeedForward
 
-__all__ = ["signal_from_spec", "reference_blocks", "ExperimentFeedForward", "warm_up"]
+__all__ = ["signal_from_spec", "reference_summary", "reference_blocks", "ExperimentFeedForward", "warm_up"]
 
 
 def signal_from_spec(spec):
@@ -32,6 +32,13 @@ def signal_from_spec(spec):
         return Recorded(np.asarray(spec["samples"], dtype=float), fs)
     d.setdefault("sample_rate_hz", fs)
     return make_signal(d)
+
+
+def reference_summary(spec, signal=None):
+    """(kind, nominal frequencies in Hz, nominal amplitude in um) of an experiment's reference."""
+    sig = signal if signal is not None else signal_from_spec(spec)
+    kind = json.loads(spec["reference_json"]).get("kind", "")
+    return str(kind), sig.frequencies, sig.nominal_amplitude
 
 
 def reference_blocks(signal, block_size):

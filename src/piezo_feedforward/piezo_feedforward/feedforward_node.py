@@ -71,7 +71,7 @@ class FeedForwardNode(Node):
             self.get_logger().error("experiment %s: %s" % (msg.experiment_id, exc))
             return
         out = FeedForwardBlock()
-        out.header.stamp = self.get_clock().now().to_msg()
+        out.header.stamp = msg.header.stamp          # the time of its samples, as the reference block's
         out.experiment_id = msg.experiment_id
         out.seq = msg.seq
         out.first_sample = msg.first_sample

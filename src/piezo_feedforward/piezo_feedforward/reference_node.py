@@ -9,7 +9,7 @@ from piezo_msgs.msg import ExperimentSpec, ReferenceBlock
 from rclpy.node import Node
 
 from piezo_ros.common import BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_REFERENCE, Param, ParameterSet, to_array_d
-from piezo_ros.conversions import spec_from_msg
+from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
 
 from .experiment import reference_blocks, signal_from_spec
 
@@ -61,7 +61,7 @@ class ReferenceNode(Node):
 
     def block_msg(self, spec, seq, first, pos, vel, acc, last):
         m = ReferenceBlock()
-        m.header.stamp = self.get_clock().now().to_msg()
+        m.header.stamp = time_msg(sample_time_ns(spec["t0_ns"], first, spec["sample_period_s"]))   # sample time
         m.experiment_id = spec["experiment_id"]
         m.seq = seq
         m.first_sample = first

@@ -30,6 +30,7 @@ class ActionCaller:
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
+        self.handle = None             # the goal in progress
 
     def _spin_until(self, future, timeout_s, what, gone_after_s=2.0):
         """Spin until ``future`` is done; a server that disappears (its node died) is an error
@@ -60,7 +61,25 @@ class ActionCaller:
                                       "goal")
             if not handle.accepted:
                 raise RuntimeError("goal rejected")
-            return self._spin_until(handle.get_result_async(), timeout_s, "result").result
+            self.handle = handle              # kept if the wait is interrupted: cancel() needs it
+            res = self._spin_until(handle.get_result_async(), timeout_s, "result").result
+            self.handle = None
+            if feedback is not None:          # feedback sent just before the result may come just after it
+                end = time.monotonic() + 0.2
+                while time.monotonic() < end:
+                    self.executor.spin_once(timeout_sec=0.02)
+            return res
+
+    def cancel(self, timeout_s=5.0):
+        """Cancel the goal in progress (after an interrupted :meth:`call`); waits for its answer."""
+        handle, self.handle = self.handle, None
+        if handle is None:
+            return
+        try:
+            self._spin_until(handle.cancel_goal_async(), timeout_s, "cancel")
+            self._spin_until(handle.get_result_async(), timeout_s, "result after cancel")
+        except (TimeoutError, RuntimeError):
+            pass
 
     def close(self):
         self.executor.shutdown()
@@ -82,12 +101,14 @@ def call_service(client, req, timeout_s=30.0):
 
 
 class SpunNode:
-    """rclpy initialised, one node, a background multi-threaded executor; a context manager."""
+    """rclpy initialised, one node, a background multi-threaded executor; a context manager.
+    rclpy is shut down at :meth:`close` only if this object initialised it."""
 
     def __init__(self, name="piezo_client"):
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
-        if not rclpy.ok():
+        self.owns_rclpy = not rclpy.ok()
+        if self.owns_rclpy:
             rclpy.init()
         self.node = rclpy.create_node("%s_%d" % (name, os.getpid()))
         self.executor = MultiThreadedExecutor(num_threads=4)
@@ -99,7 +120,8 @@ class SpunNode:
         import rclpy
         self.executor.shutdown()
         self.node.destroy_node()
-        rclpy.try_shutdown()
+        if self.owns_rclpy:
+            rclpy.try_shutdown()
 
     def __enter__(self):
         return self.node

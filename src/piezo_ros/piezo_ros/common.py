@@ -6,10 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MODEL", "TOPIC_EXPERIMENT",
-           "TOPIC_METRICS", "TOPIC_LOCKSTEP_MEASUREMENT", "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
+           "TOPIC_METRICS", "TOPIC_SAMPLES", "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
+           "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
            "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",
            "STAGE_PARAMS", "stage_from_params", "MODEL_PARAMS", "model_from_params", "Outbox",
@@ -21,6 +22,8 @@ TOPIC_TELEMETRY = "/piezo/telemetry"
 TOPIC_MODEL = "/piezo/model"
 TOPIC_EXPERIMENT = "/piezo/experiment"
 TOPIC_METRICS = "/piezo/metrics"
+TOPIC_SAMPLES = "/piezo/samples"            # decimated per-sample scalars (LoopSample), for plotting
+SAMPLE_TOPIC_RATE_HZ = 1000.0               # their default rate (loop node and recorder)
 TOPIC_LOCKSTEP_MEASUREMENT = "/piezo/lockstep/measurement"   # plant -> feedback, one sample each
 TOPIC_LOCKSTEP_COMMAND = "/piezo/lockstep/command"           # feedback -> plant, one sample each
 ACTION_EXPERIMENT = "/piezo/run_experiment"
@@ -35,6 +38,8 @@ BLOCK_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPo
 # The identified model: latched, the last one reaches late joiners.
 LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Decimated per-sample data for plotting tools: the sensor-data profile (best effort, shallow).
+SAMPLE_QOS = qos_profile_sensor_data
 # Experiment announcements: latched too, a few kept.
 SPEC_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=16,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -1,15 +1,19 @@
 """Model dict (piezo_core.model_file) <-> piezo_msgs/PiezoModel, telemetry blocks, experiment specs
 and results."""
+import struct
+
 import numpy as np
+from builtin_interfaces.msg import Time
 from piezo_msgs.action import RunExperiment
-from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LinearModel, NotchParams, PIParams, PiezoModel,
-                            TelemetryBlock, TrackingMetrics)
+from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LinearModel, LoopSample, NotchParams, PIParams,
+                            PiezoModel, TelemetryBlock, TrackingMetrics)
 
 from piezo_core.model_file import SCHEMA_VERSION, validate_model
 
 from .common import as_numpy, to_array_d, to_array_u32
 
-__all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg", "experiment_result_msg"]
+__all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg", "experiment_result_msg",
+           "time_msg", "stamp_ns", "sample_time_ns", "decimation", "loop_sample_msgs", "loop_samples_cdr"]
 
 
 def _pi_msg(m, key):
@@ -107,9 +111,11 @@ def telemetry_msg(rec, experiment_id, seq, total, period_s, last, extra_flags=0,
     return msg
 
 
-def spec_msg(spec):
+def spec_msg(spec, stamp=None):
     """ExperimentSpec from a dict with the same keys."""
     msg = ExperimentSpec()
+    if stamp is not None:
+        msg.header.stamp = stamp
     for k in ("experiment_id", "controller", "reference_json", "bag_path"):
         setattr(msg, k, str(spec.get(k, "")))
     msg.samples = to_array_d(spec.get("samples", ()))
@@ -125,7 +131,8 @@ def spec_from_msg(msg):
     return {"experiment_id": msg.experiment_id, "controller": msg.controller, "reference_json": msg.reference_json,
             "samples": as_numpy(msg.samples).copy(), "total_samples": int(msg.total_samples),
             "sample_period_s": msg.sample_period_s, "settle_samples": int(msg.settle_samples),
-            "block_size": int(msg.block_size), "model_version": int(msg.model_version), "bag_path": msg.bag_path}
+            "block_size": int(msg.block_size), "model_version": int(msg.model_version), "bag_path": msg.bag_path,
+            "t0_ns": stamp_ns(msg.header.stamp)}
 
 
 def experiment_result_msg(res, stamp=None):
@@ -135,7 +142,8 @@ def experiment_result_msg(res, stamp=None):
     if res.metrics is not None:
         m = res.metrics
         out.metrics = TrackingMetrics(experiment_id=res.experiment_id, controller=res.controller,
-                                      reference=res.reference, e_pv_um=m.e_pv_um, e_rms_um=m.e_rms_um,
+                                      reference=res.reference, frequencies_hz=list(res.frequencies_hz),
+                                      amplitude_um=float(res.amplitude_um), e_pv_um=m.e_pv_um, e_rms_um=m.e_rms_um,
                                       e_max_abs_um=m.e_max_abs_um, first_sample=m.first_sample, n_samples=m.n_samples,
                                       samples_received=res.samples_received, lost_blocks=res.lost_blocks,
                                       complete=res.lost_blocks == 0 and res.samples_received == res.n_samples)
@@ -144,3 +152,80 @@ def experiment_result_msg(res, stamp=None):
     if res.position_um is not None:
         out.position_um = to_array_d(res.position_um)
     return out
+
+
+# ---- sample time ------------------------------------------------------------------------------
+# Every message of an experiment is stamped with the time of its samples: the experiment starts at
+# its ExperimentSpec's stamp t0 and sample k is at t0 + k T (in real time that is the wall clock;
+# a simulation runs ahead of it).  The recorder logs every message at its stamp.
+def time_msg(ns):
+    """builtin_interfaces/Time of ``ns`` nanoseconds."""
+    sec, nanosec = divmod(int(ns), 10 ** 9)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def stamp_ns(stamp):
+    return int(stamp.sec) * 10 ** 9 + int(stamp.nanosec)
+
+
+def sample_time_ns(t0_ns, k, period_s):
+    """Time of sample ``k`` of an experiment that started at ``t0_ns``."""
+    return int(t0_ns) + int(round(int(k) * float(period_s) * 1e9))
+
+
+def decimation(sample_rate_hz, rate_hz):
+    """Every how many samples one LoopSample is taken (0: none)."""
+    return 0 if rate_hz <= 0 else max(1, int(round(sample_rate_hz / rate_hz)))
+
+
+def _decimated(first, n, every):
+    """Indices i in a block (sample k = first + i) of the samples with k % every == 0."""
+    return np.arange((-int(first)) % every, n, every) if every > 0 else np.zeros(0, dtype=np.int64)
+
+
+def loop_sample_msgs(experiment_id, t0_ns, period_s, every, first, reference_um, position_um, error_um, u_v, u_ff_v,
+                     flags, limit=None):
+    """LoopSample messages of the samples k of a block with k % every == 0, stamped with their time
+    (at most ``limit`` of them, evenly spread, when given)."""
+    out = []
+    idx = _decimated(first, len(position_um), every)
+    if limit is not None and idx.size > limit:
+        idx = idx[np.linspace(0, idx.size - 1, int(limit)).astype(np.int64)] if limit > 0 else idx[:0]
+    for i in idx:
+        k = int(first) + int(i)
+        m = LoopSample(experiment_id=experiment_id, sample=k, reference_um=float(reference_um[i]),
+                       position_um=float(position_um[i]), error_um=float(error_um[i]), u_v=float(u_v[i]),
+                       u_ff_v=float(u_ff_v[i]), flags=int(flags[i]))
+        m.header.stamp = time_msg(sample_time_ns(t0_ns, k, period_s))
+        out.append(m)
+    return out
+
+
+def loop_samples_cdr(experiment_id, t0_ns, period_s, every, first, reference_um, position_um, error_um, u_v, u_ff_v,
+                     flags):
+    """The LoopSamples of :func:`loop_sample_msgs` as serialized CDR (little endian) -- what
+    ``rclpy.serialization.serialize_message`` gives, built for a whole block at once with numpy
+    (per message in Python that costs 40 us; here well under 1 us).  Returns [(stamp_ns, bytes)]."""
+    idx = _decimated(first, len(position_um), every)
+    if idx.size == 0:
+        return []
+    eid = experiment_id.encode()
+    # data offsets (after the 4-byte encapsulation header): stamp 0..8, frame_id "" 8..13,
+    # experiment_id at 16 (length, bytes, NUL), then sample (uint64, 8-aligned), 5 float64, flags
+    o8 = -(-(21 + len(eid)) // 8) * 8
+    names = ["sec", "nanosec", "sample", "reference_um", "position_um", "error_um", "u_v", "u_ff_v", "flags"]
+    dt = np.dtype({"names": names, "formats": ["<i4", "<u4", "<u8"] + ["<f8"] * 5 + ["<u4"],
+                   "offsets": [4, 8] + [4 + o8 + 8 * j for j in range(6)] + [4 + o8 + 48], "itemsize": 4 + o8 + 52})
+    rec = np.zeros(idx.size, dt)
+    raw = rec.view(np.uint8).reshape(idx.size, dt.itemsize)
+    prefix = (b"\x00\x01\x00\x00" + bytes(8) + struct.pack("<I", 1) + b"\x00" + bytes(3)
+              + struct.pack("<I", len(eid) + 1) + eid + b"\x00")
+    raw[:, :len(prefix)] = np.frombuffer(prefix, np.uint8)
+    k = int(first) + idx
+    t = int(t0_ns) + np.round(k * float(period_s) * 1e9).astype(np.int64)
+    rec["sec"], rec["nanosec"] = t // 10 ** 9, t % 10 ** 9
+    rec["sample"] = k
+    for name, arr in zip(names[3:8], (reference_um, position_um, error_um, u_v, u_ff_v)):
+        rec[name] = np.asarray(arr, dtype=np.float64)[idx]
+    rec["flags"] = np.asarray(flags, dtype=np.uint32)[idx]
+    return [(int(ti), raw[j].tobytes()) for j, ti in enumerate(t)]

@@ -1,0 +1,368 @@
+"""The Python entry point: a session with the node graph, used as a context manager.
+
+::
+
+    from piezo_bringup.session import Session
+    from piezo_core.signals import Sine
+
+    with Session("sim") as s:                      # starts the graph (or Session(attach=True))
+        s.identify()                               # the paper's identification, through the loop
+        r = s.run(Sine(40.0, 2.0, 6.0, duration_s=1.8, ramp_s=0.2, fade_s=0.1), "composite", settle_s=0.8)
+        print(r.metrics.e_rms_um, r.position_um[:5])
+
+A session starts the ``sim``, ``multi`` or ``bridge`` graph with the project's launcher (its loop
+node brought up *active* through the lifecycle services) -- or attaches to a running one -- and
+talks to it only through its actions, services and topics: experiments with the project's
+``Signal`` objects (or sample arrays), identification, models loaded, saved and applied.  Every
+call shows its progress (``progress=False`` for none) and an experiment returns an
+:class:`ExperimentData` with numpy arrays of every signal, its metrics and the bag path.  What a
+session started it stops -- on leaving the ``with`` block, on an exception and on Ctrl-C (a
+running goal is canceled first: the loop ramps to its safe voltage).
+"""
+import json
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Session", "ExperimentData", "SessionError"]
+
+
+class SessionError(RuntimeError):
+    """An experiment or identification the graph refused or could not finish; says why."""
+
+
+@dataclass
+class ExperimentData:
+    """One experiment as the graph ran it (arrays per sample; um, V)."""
+
+    experiment_id: str
+    controller: str
+    success: bool
+    message: str
+    sample_rate_hz: float
+    reference_um: np.ndarray
+    u_ff_v: np.ndarray
+    u_fb_v: np.ndarray
+    u_v: np.ndarray
+    position_um: np.ndarray
+    error_um: np.ndarray
+    flags: np.ndarray
+    metrics: object = None               # piezo_core.metrics.TrackingMetrics (success only)
+    flags_seen: int = 0
+    bag_path: str = ""
+    frequencies_hz: list = field(default_factory=list)
+    amplitude_um: float = 0.0
+
+    @property
+    def time_s(self):
+        return np.arange(self.position_um.size) / self.sample_rate_hz
+
+
+class _Collector:
+    """Telemetry blocks of the experiments a session runs, kept until they are taken."""
+
+    FIELDS = ("reference_um", "u_ff_v", "u_fb_v", "u_v", "position_um", "error")
+
+    def __init__(self, node):
+        from piezo_msgs.msg import TelemetryBlock
+        from piezo_ros.common import BLOCK_QOS, TOPIC_TELEMETRY
+        self.node = node
+        self.lock = threading.Condition()
+        self.wanted = {}               # experiment_id -> list of blocks
+        self.sub = node.create_subscription(TelemetryBlock, TOPIC_TELEMETRY, self._on_block, BLOCK_QOS)
+
+    def expect(self, exp_id):
+        with self.lock:
+            self.wanted[exp_id] = []
+
+    def _on_block(self, msg):
+        from piezo_ros.common import as_numpy
+        with self.lock:
+            blocks = self.wanted.get(msg.experiment_id)
+            if blocks is None:
+                return
+            blocks.append((int(msg.first_sample), msg.sample_period_s, msg.last,
+                           [as_numpy(getattr(msg, f)).copy() for f in self.FIELDS],
+                           as_numpy(msg.flags, np.uint32).copy()))
+            self.lock.notify_all()
+
+    def take(self, exp_id, timeout_s):
+        """The arrays of an experiment once its last block is in (or what came within ``timeout_s``)."""
+        end = time.monotonic() + timeout_s
+        with self.lock:
+            while not any(b[2] for b in self.wanted.get(exp_id, ())) and time.monotonic() < end:
+                self.lock.wait(0.05)
+            blocks = sorted(self.wanted.pop(exp_id, []), key=lambda b: b[0])
+        if not blocks:
+            return None
+        cols = [np.concatenate([b[3][i] for b in blocks]) for i in range(len(self.FIELDS))]
+        return 1.0 / blocks[0][1], cols, np.concatenate([b[4] for b in blocks])
+
+    def publishers(self):
+        return self.sub.get_publisher_count()
+
+
+class Session:
+    """A session with the node graph; see the module docstring.
+
+    Parameters
+    ----------
+    graph : {"sim", "multi", "bridge"}
+        The graph to start (``piezo_bringup.launcher.GRAPHS``).
+    attach : bool
+        Do not start anything: use the graph that is running (same ROS_DOMAIN_ID).
+    params : dict, optional
+        Parameter overrides, node -> {name: value}, for the nodes started.
+    params_file : str, optional
+        Parameter YAML of the nodes (default: piezo_bringup's graph.yaml).
+    log_dir : str, optional
+        Where the nodes' logs go (default: a fresh temporary folder).
+    progress : bool or callable
+        Show progress on stderr; or a callable that takes each progress line.
+    """
+
+    def __init__(self, graph="sim", attach=False, params=None, params_file=None, log_dir=None, progress=True):
+        from .launcher import GRAPHS
+        if graph not in GRAPHS:
+            raise ValueError("unknown graph %r (known: %s)" % (graph, ", ".join(GRAPHS)))
+        self.graph, self.attach, self.params, self.params_file = graph, bool(attach), dict(params or {}), params_file
+        self.log_dir = log_dir
+        self.progress = progress
+        self.launcher = None
+        self._spun = None
+        self._count = 0
+        self._callers = {}
+        self.model = None              # the latest model on /piezo/model
+
+    # ---- start and stop ---------------------------------------------------------------------------
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def start(self, timeout_s=60.0):
+        """Start the graph (unless attached) and the session's own node; returns self."""
+        import tempfile
+        from piezo_ros.client import SpunNode
+        from .launcher import GRAPHS, TELEMETRY_LISTENERS, Launcher
+        try:
+            if not self.attach:
+                log_dir = self.log_dir or tempfile.mkdtemp(prefix="piezo-session-")
+                self.launcher = Launcher(self.params_file, log_dir)
+                listeners = sum(n in GRAPHS[self.graph] for n in TELEMETRY_LISTENERS)
+                over = {k: dict(v) for k, v in self.params.items()}
+                # the loop waits for this session's telemetry subscription too
+                over.setdefault("loop_node", {}).setdefault("min_telemetry_subscribers", listeners + 1)
+                self._say("starting the %s graph (logs in %s)" % (self.graph, log_dir))
+                self.launcher.start_graph(self.graph, over)
+                self.launcher.wait_ready(timeout_s)
+            self._spun = SpunNode("piezo_session")
+            node = self._spun.node
+            self._collector = _Collector(node)
+            self._watch_model(node)
+            end = time.monotonic() + timeout_s
+            while self._collector.publishers() < 1:           # matched with the loop's telemetry
+                if time.monotonic() > end:
+                    raise TimeoutError("no loop node publishes telemetry (is the graph running on ROS_DOMAIN_ID %s?)"
+                                       % os.environ.get("ROS_DOMAIN_ID", "0"))
+                time.sleep(0.02)
+            self._say("graph ready: %s" % ", ".join(sorted(node.get_node_names())))
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self):
+        """Stop what the session started; returns the exit codes of the processes it started."""
+        for c in self._callers.values():
+            c.close()
+        self._callers = {}
+        codes = {}
+        if self.launcher is not None:
+            codes = self.launcher.stop(check=False)
+            self.launcher = None
+            bad = {k: v for k, v in codes.items() if v != 0}
+            if bad:
+                self._say("WARNING: nodes exited uncleanly: %s" % bad)
+        if self._spun is not None:
+            self._spun.close()
+            self._spun = None
+        return codes
+
+    # ---- experiments ------------------------------------------------------------------------------
+    def run(self, reference, controller="composite", settle_s=0.0, bag=None, experiment_id=None, timeout_s=600.0,
+            quiet=False):
+        """Run one experiment; returns :class:`ExperimentData` (raises SessionError if it fails).
+
+        ``reference``: a ``piezo_core.signals.Signal`` (the samples it describes), a JSON signal
+        spec as a dict, or an array of samples (um; V for ``open_loop``).  ``bag``: a folder to
+        record the experiment into (the recorder of the graph writes it; the call returns once it
+        is closed).  ``quiet``: no progress lines for this call.
+        """
+        say = (lambda text: None) if quiet else self._say
+        from piezo_msgs.action import RunExperiment
+        from piezo_ros.common import to_array_d
+        ref_json, samples = _reference(reference)
+        exp_id = experiment_id or "session-%d-%d" % (os.getpid(), self._next())
+        bag_path = os.path.abspath(bag) if bag else ""
+        goal = RunExperiment.Goal(experiment_id=exp_id, controller=controller, reference_json=ref_json,
+                                  samples=to_array_d(samples), settle_s=float(settle_s), bag_path=bag_path)
+        self._collector.expect(exp_id)
+        res = self._call(RunExperiment, "/piezo/run_experiment", goal, timeout_s,
+                         self._experiment_progress(exp_id, say))
+        got = self._collector.take(exp_id, 30.0 if res.success else 2.0)
+        if not res.success:
+            raise SessionError("experiment %s (%s) failed: %s" % (exp_id, controller, res.message))
+        if got is None:
+            raise SessionError("experiment %s: no telemetry reached this session" % exp_id)
+        fs, (r, uff, ufb, u, y, e), flags = got
+        if y.size != res.n_samples:
+            raise SessionError("experiment %s: %d of %d samples of telemetry arrived"
+                               % (exp_id, y.size, res.n_samples))
+        from piezo_core.metrics import TrackingMetrics
+        m = res.metrics
+        met = TrackingMetrics(m.e_pv_um, m.e_rms_um, m.e_max_abs_um, int(m.first_sample), int(m.n_samples))
+        say("%s %-16s e_pv %.4f um  e_rms %.4f um (%d samples)" % (exp_id, controller, met.e_pv_um, met.e_rms_um,
+                                                                   y.size))
+        if bag_path:
+            self._wait_bag(bag_path)
+            say("recorded: %s" % bag_path)
+        return ExperimentData(exp_id, controller, True, res.message, fs, r, uff, ufb, u, y, e, flags, met,
+                              int(res.flags_seen), bag_path, list(m.frequencies_hz), float(m.amplitude_um))
+
+    def identify(self, model_path=None, timeout_s=900.0, **settings):
+        """The identification through the loop (Identify action of the ident node); returns the
+        model dict, which the graph applies from its next experiment on.  ``settings``: fields of
+        the Identify goal (``iterations``, ``swarm_size``, ``seed``, ...)."""
+        from piezo_core.model_file import load_model
+        from piezo_msgs.action import Identify
+        goal = Identify.Goal(model_path=os.path.abspath(model_path) if model_path else "", **settings)
+        last = [-1.0]
+
+        def fb(msg):
+            f = msg.feedback
+            if f.progress - last[0] >= 0.1 or f.progress >= 1.0:
+                last[0] = f.progress
+                self._say("identification: %-20s %3.0f %%" % (f.stage, 100 * f.progress))
+        res = self._call(Identify, "/piezo/identify", goal, timeout_s, fb)
+        if not res.success:
+            raise SessionError("identification failed: %s" % res.message)
+        model = load_model(res.model_path)
+        self._say("identified model v%d -> %s" % (model["model_version"], res.model_path))
+        self._wait_model(model["model_version"])
+        return model
+
+    # ---- models -----------------------------------------------------------------------------------
+    @staticmethod
+    def load_model(path):
+        """A model YAML (validated)."""
+        from piezo_core.model_file import load_model
+        return load_model(path)
+
+    @staticmethod
+    def save_model(model, path):
+        from piezo_core.model_file import save_model
+        save_model(model, path)
+        return path
+
+    def apply_model(self, model, timeout_s=10.0):
+        """Publish ``model`` on /piezo/model (latched): the loop and feed-forward nodes apply it from
+        their next experiment on.  Its ``model_version`` must exceed the one in use."""
+        from piezo_core.model_file import validate_model
+        from piezo_ros.conversions import model_to_msg
+        m = validate_model(model)
+        if self.model is not None and m["model_version"] <= self.model["model_version"]:
+            raise ValueError("model_version %d does not exceed the graph's model v%d"
+                             % (m["model_version"], self.model["model_version"]))
+        from rclpy.duration import Duration
+        self._model_pub.publish(model_to_msg(m, self._spun.node.get_clock().now().to_msg()))
+        # received by every matched node (the loop, the feed-forward node) before the next goal
+        if not self._model_pub.wait_for_all_acked(Duration(seconds=timeout_s)):
+            raise SessionError("model v%d not acknowledged by the graph within %.0f s"
+                               % (m["model_version"], timeout_s))
+        self._wait_model(m["model_version"], timeout_s)
+        return m
+
+    # ---- internals --------------------------------------------------------------------------------
+    def _watch_model(self, node):
+        from piezo_msgs.msg import PiezoModel
+        from piezo_ros.common import LATCHED_QOS, TOPIC_MODEL
+        from piezo_ros.conversions import msg_to_model
+
+        def on_model(msg):
+            try:
+                m = msg_to_model(msg)
+            except ValueError:
+                return
+            if self.model is None or m["model_version"] >= self.model["model_version"]:
+                self.model = m
+        self._model_sub = node.create_subscription(PiezoModel, TOPIC_MODEL, on_model, LATCHED_QOS)
+        self._model_pub = node.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
+
+    def _wait_model(self, version, timeout_s=10.0):
+        end = time.monotonic() + timeout_s
+        while (self.model is None or self.model["model_version"] < version) and time.monotonic() < end:
+            time.sleep(0.02)
+
+    def _call(self, action_type, name, goal, timeout_s, feedback):
+        from piezo_ros.client import ActionCaller
+        caller = self._callers.get(name)
+        if caller is None:
+            caller = self._callers[name] = ActionCaller(action_type, name, "piezo_session")
+        try:
+            return caller.call(goal, timeout_s, feedback)
+        except KeyboardInterrupt:
+            self._say("interrupted: canceling the running goal")
+            caller.cancel()
+            raise
+
+    def _experiment_progress(self, exp_id, say):
+        last = [-1.0]
+
+        def fb(msg):
+            f = msg.feedback
+            frac = f.samples_done / max(f.samples_total, 1)
+            if frac - last[0] >= 0.25 or frac >= 1.0:
+                last[0] = frac
+                say("%s: %3.0f %%  e_rms so far %.4f um" % (exp_id, 100 * frac, f.e_rms_so_far_um))
+        return fb
+
+    def _wait_bag(self, path, timeout_s=30.0):
+        """Until the recorder has closed the experiment's bag (its metadata.yaml is written)."""
+        end = time.monotonic() + timeout_s
+        while not os.path.exists(os.path.join(path, "metadata.yaml")):
+            if time.monotonic() > end:
+                raise SessionError("bag %s not closed by the recorder within %.0f s (is a recorder_node running?)"
+                                   % (path, timeout_s))
+            time.sleep(0.05)
+
+    def _next(self):
+        self._count += 1
+        return self._count
+
+    def _say(self, text):
+        if callable(self.progress):
+            self.progress(text)
+        elif self.progress:
+            print("session: %s" % text, file=sys.stderr, flush=True)
+
+
+def _reference(reference):
+    """(reference_json, samples) of a Signal, a spec dict or an array of samples."""
+    from piezo_core.signals import Recorded, Signal
+    if isinstance(reference, Recorded):
+        return json.dumps({"kind": "samples"}), np.asarray(reference.samples, dtype=float)
+    if isinstance(reference, Signal):
+        return json.dumps(reference.describe()), np.zeros(0)
+    if isinstance(reference, dict):
+        return json.dumps(reference), np.zeros(0)
+    arr = np.asarray(reference, dtype=float)
+    if arr.ndim != 1 or arr.size == 0:
+        raise ValueError("reference must be a Signal, a signal spec dict or a 1-D array of samples")
+    return json.dumps({"kind": "samples"}), arr

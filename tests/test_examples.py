@@ -1,0 +1,170 @@
+"""The examples/ scripts run against the real graph (processes, DDS) and print their numbers; the
+first gives exactly what the campaign (`make run`, here on its 40 Hz rows) reports; the campaign's
+HTML report holds every table whole; the session always stops what it started."""
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import wait_for
+from test_campaign_report import assert_html_tables_whole
+from test_graph import Telemetry
+
+pytestmark = pytest.mark.ros
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+EXAMPLES = os.path.join(ROOT, "examples")
+
+
+def _run(args, cwd, timeout=600):
+    p = subprocess.run([sys.executable] + args, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    print(p.stdout)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return p.stdout
+
+
+@pytest.fixture(scope="module")
+def campaign_40hz(tmp_path_factory):
+    """The campaign on its 40 Hz reference with pi_notch and composite (the full one is `make run`)."""
+    import yaml
+    from piezo_bringup.campaign import load_campaign_config
+    tmp = tmp_path_factory.mktemp("campaign")
+    cfg = load_campaign_config()
+    cfg["references"] = [r for r in cfg["references"] if r["name"] == "sine_40hz"]
+    cfg["controllers"] = ["pi_notch", "composite"]
+    path = tmp / "campaign_40hz.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = _run(["-m", "piezo_bringup.campaign", "--config", str(path), "--out", str(tmp / "results")], tmp)
+    folder = out.strip().splitlines()[-1].split("-> ")[1]
+    return folder
+
+
+def test_paper_40hz_example_reproduces_the_campaign_exactly(campaign_40hz, tmp_path):
+    out = _run([os.path.join(EXAMPLES, "paper_40hz_comparison.py")], tmp_path)
+    got = {m[0]: (float(m[1]), float(m[2])) for m in re.findall(r"(\w+)\s+e_pv_um=(\S+) e_rms_um=(\S+)", out)}
+    summary = json.load(open(os.path.join(campaign_40hz, "summary.json")))
+    rows = {r["controller"]: r for r in summary["tracking"]
+            if r["reference"] == "sine" and r["frequencies_hz"] == [40.0]}
+    assert set(got) == {"pi_notch", "composite"}
+    for ctrl, (pv, rms) in got.items():
+        assert abs(pv - rows[ctrl]["e_pv_um"]) <= 1e-12 and abs(rms - rows[ctrl]["e_rms_um"]) <= 1e-12, ctrl
+    assert got["composite"][1] < 0.1 * got["pi_notch"][1]
+
+
+def test_campaign_html_report_has_every_table_whole(campaign_40hz):
+    html = open(os.path.join(campaign_40hz, "report.html")).read()
+    md = open(os.path.join(campaign_40hz, "report.md")).read()
+    assert_html_tables_whole(html, md)
+    assert html.count("data:image/png;base64,") >= 9
+
+
+def test_identify_and_save_model_example(tmp_path):
+    from piezo_core.model_file import load_model
+    out = _run([os.path.join(EXAMPLES, "identify_and_save_model.py"), "stage.yaml"], tmp_path)
+    m = load_model(str(tmp_path / "stage.yaml"))
+    assert "model v%d saved" % m["model_version"] in out and m["linear"]["f_n_hz"] == pytest.approx(95.76, rel=0.01)
+
+
+def test_record_and_reanalyse_example(tmp_path):
+    out = _run([os.path.join(EXAMPLES, "record_and_reanalyse.py"), "bags/exp"], tmp_path)
+    assert "replay: e_pv_um=" in out and (tmp_path / "bags" / "exp" / "metadata.yaml").exists()
+    assert (tmp_path / "bags" / "exp_error.png").stat().st_size > 1000
+
+
+def test_session_stops_what_it_started_on_an_exception_and_on_ctrl_c(tmp_path):
+    """An exception inside the ``with`` block, and SIGINT in the middle of an experiment: the graph
+    processes are gone afterwards, the running goal is canceled (the loop ramps to safe)."""
+    script = tmp_path / "s.py"
+    script.write_text(
+        "import os, sys\n"
+        "from piezo_bringup.session import Session\n"
+        "from piezo_core.signals import Sine\n"
+        "mode = sys.argv[1]\n"
+        "try:\n"
+        "    with Session('sim', params={'loop_node': {'realtime': True}}) as s:\n"
+        "        print('pids', ' '.join(str(p.pid) for p in s.launcher.procs.values()), flush=True)\n"
+        "        if mode == 'raise':\n"
+        "            raise ValueError('boom')\n"
+        "        s.run(Sine(40.0, 2.0, 6.0, duration_s=30.0), 'composite')\n"
+        "except ValueError as exc:\n"
+        "    print('raised', exc, flush=True)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted', flush=True)\n")
+    for mode in ("raise", "interrupt"):
+        p = subprocess.Popen([sys.executable, str(script), mode], cwd=tmp_path, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
+        pids, lines = [], []
+        end = time.monotonic() + 90
+        while time.monotonic() < end:
+            line = p.stdout.readline()
+            lines.append(line)
+            if line.startswith("pids"):
+                pids = [int(x) for x in line.split()[1:]]
+            if mode == "interrupt" and "e_rms so far" in line:     # the experiment runs: Ctrl-C now
+                p.send_signal(signal.SIGINT)
+                break
+            if mode == "raise" and (line.startswith("raised") or not line):
+                break
+        out = "".join(lines) + p.communicate(timeout=60)[0]
+        assert p.returncode == 0, out
+        assert ("raised boom" if mode == "raise" else "interrupted") in out, out
+        assert pids and not any(_alive(pid) for pid in pids), (mode, out)
+        if mode == "interrupt":
+            assert "canceling the running goal" in out, out
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return not open("/proc/%d/stat" % pid).read().split()[2] == "Z"
+
+
+def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path):
+    from piezo_bringup.launcher import Launcher
+    from piezo_bringup.session import Session, SessionError
+    from piezo_core.signals import Sine
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start_graph("sim", {"loop_node": {"min_telemetry_subscribers": 0}})
+        la.wait_ready(60)
+        with Session(attach=True, progress=False) as s:
+            r = s.run(Sine(40.0, 2.0, 6.0, duration_s=0.6, ramp_s=0.1), "composite", settle_s=0.3)
+            assert r.success and r.position_um.size == 12000 and r.reference_um.size == 12000
+            assert abs(r.metrics.e_rms_um - float((r.error_um[6000:] ** 2).mean() ** 0.5)) <= 1e-12
+            assert list(r.frequencies_hz) == [40.0] and s.model["model_version"] == 0
+            with pytest.raises(SessionError, match="unknown controller"):
+                s.run(Sine(40.0, 2.0, 6.0, duration_s=0.1), "magic")
+            # a model saved, loaded and applied: the next experiment runs it
+            m = dict(s.model, model_version=7, pi=dict(s.model["pi"], ki=200.0))
+            s.save_model(m, str(tmp_path / "m.yaml"))
+            applied = s.apply_model(s.load_model(str(tmp_path / "m.yaml")))
+            assert applied["model_version"] == 7 and s.model["pi"]["ki"] == 200.0
+            tel = Telemetry(ros)
+            r2 = s.run(Sine(40.0, 2.0, 6.0, duration_s=0.6, ramp_s=0.1), "composite", settle_s=0.3,
+                       experiment_id="after-apply")
+            assert wait_for(lambda: any(x.experiment_id == "after-apply" for x in tel.specs), 10)
+            assert [x for x in tel.specs if x.experiment_id == "after-apply"][0].model_version == 7
+            assert r2.metrics.e_rms_um != r.metrics.e_rms_um                  # another PI: other samples
+            tel.close()
+            with pytest.raises(ValueError, match="does not exceed"):
+                s.apply_model(m)
+        assert all(p.poll() is None for p in la.procs.values())          # not the session's to stop
+    finally:
+        codes = la.stop()
+    assert all(c == 0 for c in codes.values()), codes
+
+
+def test_a_session_brings_the_graph_up_with_the_loop_active(ros, tmp_path):
+    from piezo_bringup.session import Session
+    from test_lifecycle import _state
+    with Session("sim", log_dir=str(tmp_path / "logs"), progress=False) as s:
+        assert _state(ros) == "active"
+        procs = list(s.launcher.procs.values())
+    assert all(p.poll() is not None for p in procs)

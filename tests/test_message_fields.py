@@ -1,0 +1,71 @@
+"""Every field a message declares is set whenever it has a value: one message of each type the
+graph sends, taken from a live multi-process graph (real DDS), walked field by field."""
+import json
+
+import pytest
+
+from conftest import ActionCaller, unset_fields, wait_for
+from test_graph import SINE
+
+pytestmark = pytest.mark.ros
+
+# fields that legitimately hold their default in this experiment, and why
+ALLOWED = {
+    "ExperimentSpec": {"samples": "a sine carries no samples", "bag_path": "no bag was asked for",
+                       "model_version": "the paper's stated model is version 0"},
+    "ReferenceBlock": set(),
+    "FeedForwardBlock": {"model_version": "the paper's stated model is version 0"},
+    "TelemetryBlock": set(),
+    "TrackingMetrics": {"lost_blocks": "none lost"},
+    "PiezoModel": {"pi_tuned.kp": "the paper's model has no auto-tuned PI (has_pi_tuned false)",
+                   "pi_tuned.ki": "", "pi_tuned.anti_windup": "", "pi_tuned.kb": "", "pi_tuned.u_fb_min_v": "",
+                   "pi_tuned.u_fb_max_v": "", "pi_tuned_target_phase_margin_deg": "", "pi.kb": "conditional: no kb",
+                   "pi_without_notch.kb": "", "model_version": "version 0", "u_min_v": "the range starts at 0 V",
+                   "header.stamp.nanosec": "may be 0"},
+    "Result": {"position_um": "only for samples references", "lost_blocks": "none lost",
+               "metrics.lost_blocks": "none lost", "metrics.header.stamp.nanosec": "may be 0"},
+    "Feedback": set(),
+}
+
+
+def test_every_message_type_of_the_graph_has_every_field_with_a_value_set(ros, tmp_path):
+    from piezo_bringup.launcher import GRAPHS, Launcher
+    from piezo_msgs.action import RunExperiment
+    from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock, TelemetryBlock, \
+        TrackingMetrics
+    from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SPEC_QOS
+    got = {}
+    topics = [(ExperimentSpec, "/piezo/experiment", SPEC_QOS), (ReferenceBlock, "/piezo/reference", BLOCK_QOS),
+              (FeedForwardBlock, "/piezo/feedforward", BLOCK_QOS), (TelemetryBlock, "/piezo/telemetry", BLOCK_QOS),
+              (TrackingMetrics, "/piezo/metrics", 10), (PiezoModel, "/piezo/model", LATCHED_QOS)]
+
+    def keep(m):
+        if getattr(m, "seq", 1) >= 1:          # a later block: seq and first_sample are not 0 by nature
+            got.setdefault(type(m).__name__, m)
+    subs = [ros.create_subscription(t, name, keep, qos) for t, name, qos in topics]
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        for n in ("loop_node", "reference_node", "feedforward_node", "monitor_node"):
+            p = GRAPHS["multi"][n]
+            la.start(n, dict(p, min_telemetry_subscribers=2) if n == "loop_node" else p)
+        la.wait_ready(60)
+        cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
+        fb = []
+        try:
+            res = cli.call(RunExperiment.Goal(experiment_id="fields", controller="composite", settle_s=0.5,
+                                              reference_json=json.dumps(SINE)), 120, feedback=fb.append)
+        finally:
+            cli.close()
+        assert res.success, res.message
+        assert wait_for(lambda: len(got) == len(topics), 30), sorted(got)
+    finally:
+        for s in subs:
+            ros.destroy_subscription(s)
+        la.stop()
+    got["Result"], got["Feedback"] = res, fb[-1].feedback
+    no_frame = {"header.frame_id", "metrics.header.frame_id"}     # none of this is spatial data
+    for name, msg in got.items():
+        assert unset_fields(msg, set(ALLOWED[name]) | no_frame) == [], name
+    m = got["TrackingMetrics"]
+    assert list(m.frequencies_hz) == [40.0] and m.amplitude_um == 2.0 and m.reference == "sine"
+    assert list(res.metrics.frequencies_hz) == [40.0] and res.metrics.amplitude_um == 2.0
