@@ -21,6 +21,8 @@ BAD_GOALS = [  # (controller, reference_json or dict, settle_s, words the refusa
     ("composite", SINE, float("nan"), "settle_s"),
     ("composite", SINE, 5.0, "leaves no samples"),
     ("composite", {"kind": "samples"}, 0.0, "sample"),
+    ("composite", dict(SINE, duration_s=1e9), 0.5, "longer than the longest experiment"),
+    ("composite", dict(SINE, offset=60.0), 0.5, "beyond what the stage can reach"),
 ]
 
 

@@ -253,3 +253,42 @@ def test_bridge_plant_against_a_live_target_equals_the_simulation():
 def sim_metrics(io):
     from piezo_core.metrics import compute_metrics
     return compute_metrics(io.cat("error_um"), settle_samples=4000)
+
+
+@pytest.mark.parametrize("ref, words", [
+    (dict(SINE, duration_s=1e9), "longer than the longest experiment, 600 s"),
+    (dict(SINE, offset=60.0), "beyond what the stage can reach with [0, 10] V"),
+    (dict(SINE, amplitude=float("nan")), "non-finite"),
+    (dict(SINE, frequency_hz=-40.0), "frequencies must lie in"),
+    (dict(SINE, duration_s=-1.0), "duration_s"),
+    (dict(SINE, ramp_s=float("inf")), "ramp"),
+])
+def test_bad_references_are_refused_with_a_message_that_says_why(ref, words):
+    res = _runner().run(_request("composite", ref))
+    assert res.status == "refused" and res.message and words in res.message, res.message
+
+
+def test_the_reachable_travel_comes_from_the_model_and_a_voltage_record_is_checked_against_the_command_range():
+    from piezo_feedback.runner import TRAVEL_MARGIN, model_travel_um
+    from piezo_core.bouc_wen import BoucWen, BoucWenParams
+    m = default_model_dict()
+    lo, hi = model_travel_um(m)
+    up = np.linspace(0.0, 10.0, 4000)
+    bw = m["bouc_wen"]
+    w = BoucWen(BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"])).process(np.r_[up, up[::-1], up])
+    x = w * m["linear"]["num"][-1] / m["linear"]["den"][-1]
+    span = x.max() - x.min()
+    assert lo == pytest.approx(x.min() - TRAVEL_MARGIN * span) and hi == pytest.approx(x.max() + TRAVEL_MARGIN * span)
+    assert 12.0 < hi < 16.0                                     # about 13 um for 10 V (the estimate)
+    res = _runner().run(ExperimentRequest("open_loop", '{"kind": "samples"}', [1.0, 12.0]))
+    assert res.status == "refused" and "beyond the command range [0, 10] V" in res.message
+
+
+def test_an_experiment_that_saturates_says_so_in_its_answer():
+    ref = dict(SINE, offset=7.0, amplitude=6.9, frequency_hz=10.0)
+    io = Recording()
+    res = _runner().run(_request("composite", ref, settle_s=0.2), io)
+    share = np.count_nonzero(io.cat("flags") & flags.SATURATED) / N
+    assert res.success and share > 0.01
+    assert "saturated in %.1f %% of the samples" % (100 * share) in res.message, res.message
+    assert _runner().run(_request(settle_s=0.2)).message == "ok"              # the nominal 2 um sine does not

@@ -200,7 +200,8 @@ class LoopNode(LifecycleNode):
             return RunExperiment.Result(success=False, message=why)
         g = goal_handle.request
         options = RunOptions(block_size=self.params["block_size"], realtime=self.params["realtime"],
-                             feedforward_timeout_s=self.params["feedforward_timeout_s"])
+                             feedforward_timeout_s=self.params["feedforward_timeout_s"],
+                             max_experiment_s=self.params["max_experiment_s"])
         req = ExperimentRequest(g.controller, g.reference_json, as_numpy(g.samples), g.settle_s, g.experiment_id,
                                 g.bag_path)
         res = self.runner.run(req, GoalIO(self, goal_handle), self.feedforward, options)

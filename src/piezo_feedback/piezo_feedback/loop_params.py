@@ -22,6 +22,8 @@ PARAMS = {
     "publish_model": Param(True, "publish the loaded model on /piezo/model at start", **_START),
     "block_size": Param(1000, "samples per block (telemetry message)", (10, 100000)),
     "realtime": Param(False, "pace blocks by the wall clock (else as fast as possible)"),
+    "max_experiment_s": Param(600.0, "the longest experiment accepted, s (a longer goal is refused with the reason)",
+                              (0.001, 1e6)),
     "sample_topic_rate_hz": Param(SAMPLE_TOPIC_RATE_HZ, "rate of the decimated per-sample topic /piezo/samples, Hz "
                                                         "(every round(fs / rate)-th sample; 0: off)", (0.0, 1e6)),
     "publish_clock": Param(True, "publish /clock (simulated time)"),

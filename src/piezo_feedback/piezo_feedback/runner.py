@@ -47,9 +47,53 @@ from .notch import notch_sos
 
 __all__ = ["ExperimentRequest", "RunOptions", "Experiment", "ExperimentResult", "ExperimentIO", "Stop",
            "FeedForwardError", "InProcessFeedForward", "BufferedFeedForward", "TelemetrySink", "Plant",
-           "PlantOutcome", "SimulatedPlant", "BridgePlant", "LoopRunner", "PROGRESS_EVERY_BLOCKS"]
+           "PlantOutcome", "SimulatedPlant", "BridgePlant", "LoopRunner", "model_travel_um", "PROGRESS_EVERY_BLOCKS",
+           "SATURATION_WARN", "TRAVEL_MARGIN"]
 
 PROGRESS_EVERY_BLOCKS = 20          # progress is reported every this many blocks (and at the end)
+SATURATION_WARN = 0.01              # a successful answer says so when more samples than this saturated
+TRAVEL_MARGIN = 0.05                # the reachable travel is widened by this share of its span
+RANGE_CHECK_BLOCK = 100000          # a reference's range is evaluated block by block (bounded memory)
+
+
+def _requested_duration(reference_json, n_samples, fs):
+    """The duration a request asks for, s, read before any sample is computed (inf if unreadable:
+    the signal's own validation then says what is wrong)."""
+    try:
+        d = json.loads(reference_json)
+    except (ValueError, TypeError):
+        return 0.0
+    if not isinstance(d, dict):
+        return 0.0
+    if d.get("kind") == "samples":
+        return n_samples / fs
+    try:
+        return float(d.get("duration_s", 0.0))
+    except (TypeError, ValueError):
+        return 0.0
+
+
+def _signal_range(sig):
+    """(min, max) of a signal's samples, evaluated block by block."""
+    lo, hi = np.inf, -np.inf
+    for first in range(0, sig.n_samples, RANGE_CHECK_BLOCK):
+        pos = sig.evaluate(first, min(RANGE_CHECK_BLOCK, sig.n_samples - first))[0]
+        lo, hi = min(lo, float(pos.min())), max(hi, float(pos.max()))
+    return lo, hi
+
+
+def model_travel_um(model, margin=TRAVEL_MARGIN, sweep_samples=4000):
+    """(low, high) positions, um, that ``model``'s command range reaches: its Bouc-Wen (Eq. 1) over
+    a slow voltage sweep u_min -> u_max -> u_min -> u_max, times the linear model's DC gain, widened
+    by ``margin`` of the span."""
+    from piezo_core.bouc_wen import BoucWen, BoucWenParams
+    lim, bw, lin = model["limits"], model["bouc_wen"], model["linear"]
+    up = np.linspace(lim["u_min_v"], lim["u_max_v"], sweep_samples)
+    v = np.concatenate([up, up[::-1], up])
+    w = BoucWen(BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"]), v0_v=v[0]).process(v)
+    x = w * (lin["num"][-1] / lin["den"][-1])
+    span = float(x.max() - x.min())
+    return float(x.min()) - margin * span, float(x.max()) + margin * span
 
 
 @dataclass(frozen=True)
@@ -86,6 +130,8 @@ class RunOptions:
     ----------
     block_size : int
         Samples per block (one telemetry message).
+    max_experiment_s : float
+        The longest experiment accepted, s (a longer one is refused before anything is computed).
     realtime : bool
         Simulation paced by the wall clock (a bridge target always is).
     feedforward_timeout_s : float
@@ -95,12 +141,15 @@ class RunOptions:
     block_size: int = 1000
     realtime: bool = False
     feedforward_timeout_s: float = 10.0
+    max_experiment_s: float = 600.0
 
     def __post_init__(self):
         if not 1 <= int(self.block_size) <= 10 ** 7:
             raise PiezoValueError("block_size must be in [1, 1e7], got %r" % (self.block_size,))
         if not (require_finite("feedforward_timeout_s [s]", self.feedforward_timeout_s) > 0):
             raise PiezoValueError("feedforward_timeout_s must be > 0 s")
+        if not (require_finite("max_experiment_s [s]", self.max_experiment_s) > 0):
+            raise PiezoValueError("max_experiment_s must be > 0 s")
 
 
 @dataclass
@@ -329,6 +378,7 @@ class TelemetrySink:
         self.done = 0              # samples delivered (a ramp may run past the end)
         self.seq = 0
         self._sum_sq = 0.0         # of the error delivered so far (progress)
+        self.saturated = 0         # samples of the experiment whose command was clipped at the range
         self._pending = []
 
     @property
@@ -361,6 +411,7 @@ class TelemetrySink:
             self.position[a:a + m] = rec.position_um[:m]
         if n:
             self.flags_seen |= int(np.bitwise_or.reduce(rec.flags))
+            self.saturated += int(np.count_nonzero(rec.flags[:m] & F.SATURATED))
         self.io.block(rec, self.seq, final)
         self.done = a + n
         self.seq += 1
@@ -634,13 +685,34 @@ class LoopRunner:
                 "controller": request.controller, "reference_json": request.reference_json, "samples": samples,
                 "sample_period_s": 1.0 / fs, "block_size": int(options.block_size), "bag_path": request.bag_path,
                 "model_version": int(self.model["model_version"])}
+        config = controller_config(self.model, request.controller)
+        longest = float(options.max_experiment_s)
+        duration = _requested_duration(request.reference_json, samples.size, fs)
+        if duration > longest:
+            raise PiezoValueError("the reference lasts %.4g s, longer than the longest experiment, %.4g s "
+                                  "(parameter max_experiment_s)" % (duration, longest))
         sig = signal_from_spec(dict(spec))
         spec["total_samples"] = sig.n_samples
-        pos = sig.evaluate(0, sig.n_samples)[0]
-        lo, hi = self.guard.soft_min_um, self.guard.soft_max_um
-        if pos.size and (pos.min() < lo or pos.max() > hi):
-            raise PiezoValueError("reference spans [%.4g, %.4g] um, beyond the position soft limits [%.4g, %.4g] um"
-                                  % (pos.min(), pos.max(), lo, hi))
+        if sig.n_samples > longest * fs:
+            raise PiezoValueError("the reference has %d samples, more than the longest experiment, %.4g s at %g Hz "
+                                  "(parameter max_experiment_s)" % (sig.n_samples, longest, fs))
+        lo, hi = _signal_range(sig)
+        if config.open_loop_voltage:           # the "reference" is the voltage itself
+            u_lo, u_hi = config.pi.u_min_v, config.pi.u_max_v
+            if lo < u_lo or hi > u_hi:
+                raise PiezoValueError("the voltage record spans [%.4g, %.4g] V, beyond the command range [%.4g, "
+                                      "%.4g] V" % (lo, hi, u_lo, u_hi))
+        else:
+            s_lo, s_hi = self.guard.soft_min_um, self.guard.soft_max_um
+            if lo < s_lo or hi > s_hi:
+                raise PiezoValueError("reference spans [%.4g, %.4g] um, beyond the position soft limits [%.4g, "
+                                      "%.4g] um" % (lo, hi, s_lo, s_hi))
+            r_lo, r_hi = self.reachable_um()
+            if lo < r_lo or hi > r_hi:
+                raise PiezoValueError("reference spans [%.4g, %.4g] um, beyond what the stage can reach with [%.4g, "
+                                      "%.4g] V: [%.4g, %.4g] um (model v%d's travel, %g %% margin)"
+                                      % (lo, hi, config.pi.u_min_v, config.pi.u_max_v, r_lo, r_hi,
+                                         self.model["model_version"], 100 * TRAVEL_MARGIN))
         settle = float(request.settle_s)
         if not np.isfinite(settle) or settle < 0:
             raise PiezoValueError("settle_s must be finite and >= 0, got %r" % request.settle_s)
@@ -648,7 +720,15 @@ class LoopRunner:
         if spec["settle_samples"] >= sig.n_samples:
             raise PiezoValueError("settle_s %.3g s leaves no samples of a %.3g s experiment"
                                   % (settle, sig.n_samples / fs))
-        return Experiment(spec, sig, controller_config(self.model, request.controller), self.model)
+        return Experiment(spec, sig, config, self.model)
+
+    def reachable_um(self):
+        """Positions the model's command range can move the stage to, um, widened by TRAVEL_MARGIN of
+        the span: the static Bouc-Wen loop (Eq. 1) swept over [u_min, u_max] times G's DC gain."""
+        key = (self.model["model_version"], id(self.model))
+        if getattr(self, "_travel_key", None) != key:
+            self._travel_key, self._travel = key, model_travel_um(self.model)
+        return self._travel
 
     def run(self, request, io=None, source=None, options=RunOptions()):
         """Run one experiment; returns an :class:`ExperimentResult` (never raises for a bad request
@@ -670,9 +750,9 @@ class LoopRunner:
                     raise PiezoValueError("servo is off: controller %r needs feedback" % request.controller)
                 if source is not None and self.plant.kind == "bridge":
                     raise PiezoValueError("a bridge streams the feed-forward computed in process")
-            except ValueError as exc:
-                return ExperimentResult("refused", str(exc), experiment_id=request.experiment_id,
-                                        controller=request.controller)
+            except Exception as exc:            # whatever is behind it, the answer says what is wrong
+                return ExperimentResult("refused", str(exc) or "%s (no message)" % type(exc).__name__,
+                                        experiment_id=request.experiment_id, controller=request.controller)
             return self._run(exp, io, source, options)
         finally:
             self.busy.release()
@@ -705,5 +785,9 @@ class LoopRunner:
             return ExperimentResult("canceled" if out.stop.canceled else "stopped", "%s; %s" % (out.stop.reason, how),
                                     **common)
         met = compute_metrics(sink.error, settle_samples=exp.spec["settle_samples"])
-        return ExperimentResult("succeeded", "ok (%s)" % out.message if out.message else "ok", metrics=met,
-                                position_um=sink.position, **common)
+        text = "ok (%s)" % out.message if out.message else "ok"
+        share = sink.saturated / max(exp.total, 1)
+        if share > SATURATION_WARN:
+            text += "; but the command saturated in %.1f %% of the samples: the stage could not follow this " \
+                    "reference" % (100 * share)
+        return ExperimentResult("succeeded", text, metrics=met, position_um=sink.position, **common)
