@@ -172,3 +172,25 @@ def test_crash_sigint_mid_experiment_every_node_exits_0_and_the_loop_ramps(ros, 
         assert "action server is gone" in str(out.get("error")), out
     u = np.concatenate([b[5] for b in blocks])
     assert blocks[-1][6] and u[-1] == 0.0                               # the last block: at the safe voltage
+
+
+def test_crash_monitor_killed_the_loop_says_nobody_watches(ros, tmp_path):
+    """The watcher watched: the monitor killed, the loop node's /diagnostics (piezo/loop) goes ERROR
+    naming it once the DDS lease has run out; the loop still runs experiments."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from piezo_bringup.launcher import Launcher
+    diag = Diagnostics(ros)
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start("loop_node", {"diagnostics_period_s": 0.2, "min_telemetry_subscribers": 0})
+        la.start("monitor_node")
+        la.wait_ready(60)
+        assert wait_for(lambda: diag.has("piezo/loop", DiagnosticStatus.OK, "monitor monitor_node up"), 30)
+        la.procs["monitor_node"].send_signal(signal.SIGKILL)
+        assert wait_for(lambda: diag.has("piezo/loop", DiagnosticStatus.ERROR, "monitor gone: monitor_node"), 30)
+        assert run_experiment(ros, "unwatched", "composite", SINE).success
+    finally:
+        diag.close()
+        codes = la.stop(check=False)
+    assert codes["monitor_node"] == -signal.SIGKILL and codes["loop_node"] == 0
+    assert "monitor gone: monitor_node" in open(tmp_path / "logs" / "loop_node.log").read()

@@ -15,6 +15,7 @@ guard, safe-state and soft-limit parameters apply from the next experiment.
 import threading
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezo_msgs.action import RunExperiment
 from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, LoopSample, PiezoModel, TelemetryBlock
 from piezo_msgs.srv import ResetLoop, SetServo
@@ -60,6 +61,9 @@ class LoopNode(LifecycleNode):
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
         self.pub_clock = self.create_publisher(Clock, "/clock", 10)
         self.pub_samples = self.create_publisher(LoopSample, TOPIC_SAMPLES, SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.monitor_seen = self.monitor_gone = False
+        self.create_timer(self.params["diagnostics_period_s"], self._diagnostics)
         io = ReentrantCallbackGroup()
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
         self.feedforward = None
@@ -140,6 +144,30 @@ class LoopNode(LifecycleNode):
         if self.worker.stopping.is_set():
             return "loop shutting down"
         return "loop deactivated" if self.deactivating.is_set() else None
+
+    def _diagnostics(self):
+        """piezo/loop: the lifecycle state and the monitor -- the watcher watched (a monitor that was up
+        and is gone leaves nobody checking the telemetry)."""
+        st = DiagnosticStatus(name="piezo/loop", hardware_id="piezo_loop")
+        name = self.params["watch_monitor"]
+        if name and name in self.get_node_names():
+            if self.monitor_gone:
+                self.get_logger().warning("monitor %s is back" % name)
+            self.monitor_seen, self.monitor_gone = True, False
+        elif name and self.monitor_seen and not self.monitor_gone:
+            self.monitor_gone = True
+            self.get_logger().error("monitor gone: %s (nobody checks the telemetry)" % name)
+        if self.monitor_gone:
+            st.level, st.message = DiagnosticStatus.ERROR, "monitor gone: %s (nobody checks the telemetry)" % name
+        elif self.runner is not None and self.runner.fault_reason:
+            st.level, st.message = DiagnosticStatus.ERROR, "fault latched: %s" % self.runner.fault_reason
+        else:
+            st.level, st.message = DiagnosticStatus.OK, "%s%s" % (
+                self.state, "; monitor %s %s" % (name, "up" if self.monitor_seen else "not seen yet") if name else "")
+        st.values = [KeyValue(key="state", value=self.state), KeyValue(key="monitor", value=name or "none")]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(arr)
 
     def _inactive(self):
         """Why nothing may run now, or None."""

@@ -20,6 +20,9 @@ PARAMS = {
     "bridge_port": Param(47800, "bridge target UDP port", (1, 65535), **_START),
     "feedforward_source": Param("inprocess", "inprocess | topic", choices=("inprocess", "topic"), **_START),
     "publish_model": Param(True, "publish the loaded model on /piezo/model at start", **_START),
+    "watch_monitor": Param("monitor_node", "the monitor the loop watches: once seen and then gone from the graph, "
+                                           "the loop's /diagnostics (piezo/loop) says so ('' = none)", **_START),
+    "diagnostics_period_s": Param(1.0, "period of the loop's /diagnostics, s", (0.05, 60.0), **_START),
     "block_size": Param(1000, "samples per block (telemetry message)", (10, 100000)),
     "realtime": Param(False, "pace blocks by the wall clock (else as fast as possible)"),
     "max_experiment_s": Param(600.0, "the longest experiment accepted, s (a longer goal is refused with the reason)",
