@@ -22,6 +22,10 @@ if "ROS_DOMAIN_ID" not in os.environ:
         break
 
 
+# the bridge key of the tests (protocol version 2); never a key to use anywhere else
+BRIDGE_TEST_KEY = bytes.fromhex("000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f")
+
+
 def wait_for(cond, timeout_s=30.0, period_s=0.02):
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:

@@ -139,15 +139,16 @@ def test_sensor_fault_on_the_bridge_target_ends_the_run_with_the_reason():
     from piezo_core.stage import SimulatedStage, load_stage_profile
     from piezo_feedback.bridge import BridgeClient
     from piezo_feedback.notch import notch_sos
+    from conftest import BRIDGE_TEST_KEY
     from piezo_plant_sim.target import TargetEmulator
     sp = load_stage_profile("paper_stage").with_changes(sensor_fault={"kind": "nan", "at_s": AT_S})
-    t = TargetEmulator(SimulatedStage(sp), port=0)
+    t = TargetEmulator(SimulatedStage(sp), port=0, key=BRIDGE_TEST_KEY)
     stop = threading.Event()
     th = threading.Thread(target=t.serve, args=(stop,), daemon=True)
     th.start()
     _, cfg = _loop(None)
     r = _sine(1.0)
-    cli = BridgeClient(port=t.address[1])
+    cli = BridgeClient(port=t.address[1], key=BRIDGE_TEST_KEY)
     got = []
     try:
         cli.configure(FS, notch_sos(cfg.notches, FS), cfg.pi.wire_config())

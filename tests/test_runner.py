@@ -226,12 +226,14 @@ def test_model_handed_over_from_another_thread_applies_from_the_next_experiment(
 def test_bridge_plant_against_a_live_target_equals_the_simulation():
     from piezo_feedback.bridge import BridgeClient
     from piezo_feedback.runner import BridgePlant
+    from conftest import BRIDGE_TEST_KEY
     from piezo_plant_sim.target import TargetEmulator
-    target = TargetEmulator("paper_stage", port=0)
+    target = TargetEmulator("paper_stage", port=0, key=BRIDGE_TEST_KEY)
     stop = threading.Event()
     th = threading.Thread(target=target.serve, args=(stop,), daemon=True)
     th.start()
-    runner = LoopRunner(BridgePlant(BridgeClient(port=target.address[1]), load_stage_profile("paper_stage")),
+    runner = LoopRunner(BridgePlant(BridgeClient(port=target.address[1], key=BRIDGE_TEST_KEY),
+                                    load_stage_profile("paper_stage")),
                         default_model_dict())
     try:
         io = Recording()

@@ -15,6 +15,8 @@ loop_node:
     plant: sim                     # sim | bridge
     bridge_host: 127.0.0.1
     bridge_port: 47800
+    bridge_key_file: ""            # the bridge's pre-shared key (protocol v2); the launcher makes one for the emulator
+    bridge_allow_v1: false         # unauthenticated protocol v1: loopback only, when explicitly allowed
 reference_node:
   ros__parameters:
     blocks_per_tick: 50
@@ -43,6 +45,8 @@ target_emulator:
     safe_voltage_v: 0.0
     safe_slew_v_per_s: 2000.0
     telemetry_samples: 200
+    key_file: ""                   # the same key as loop_node.bridge_key_file
+    allow_v1: false
 feedback_node:
   ros__parameters:
     model_file: ""

@@ -1,7 +1,11 @@
 """Hardware-bridge experiment: the loop node drives a real-time target over UDP.
 
-    ros2 launch piezo_bringup bridge.launch.py                 # with the target emulator
-    ros2 launch piezo_bringup bridge.launch.py emulator:=false  # with your own target on bridge_port
+    python3 -m piezo_core.bridge_key new ~/.config/piezo/bridge.key      # once: a key, mode 600
+    ros2 launch piezo_bringup bridge.launch.py key_file:=$HOME/.config/piezo/bridge.key          # emulator
+    ros2 launch piezo_bringup bridge.launch.py key_file:=... emulator:=false  # your target on bridge_port
+
+The bridge speaks protocol version 2 (HMAC-SHA256 with the pre-shared key in ``key_file``); the
+target must hold the same key (docs/bridge_protocol.md).
 """
 import os
 
@@ -19,9 +23,12 @@ def generate_launch_description():
     params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
     return LaunchDescription([
         DeclareLaunchArgument("emulator", default_value="true"),
-        Node(package="piezo_plant_sim", executable="target_emulator", name="target_emulator", parameters=[params],
+        DeclareLaunchArgument("key_file", description="the bridge's pre-shared key: hex text, mode 600 "
+                                                      "(python3 -m piezo_core.bridge_key new FILE)"),
+        Node(package="piezo_plant_sim", executable="target_emulator", name="target_emulator",
+             parameters=[params, {"key_file": LaunchConfiguration("key_file")}],
              condition=IfCondition(LaunchConfiguration("emulator"))),
-        *managed_loop_node([params, {"plant": "bridge"}]),
+        *managed_loop_node([params, {"plant": "bridge", "bridge_key_file": LaunchConfiguration("key_file")}]),
         Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
              parameters=[params, {"watch_nodes": "target_emulator,loop_node,recorder_node"}]),
         Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),

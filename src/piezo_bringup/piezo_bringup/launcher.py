@@ -114,6 +114,17 @@ class Launcher:
         self.log_dir = log_dir
         self.procs = {}
         self._logs = []
+        self._key_dir = None
+
+    def bridge_key_file(self):
+        """A bridge key made for this launcher's emulator graph: a new random key in a private
+        temporary directory (mode 700, the file 600), removed again by :meth:`stop`."""
+        if self._key_dir is None:
+            import tempfile
+            from piezo_core.bridge_protocol import write_key
+            self._key_dir = tempfile.mkdtemp(prefix="piezo-bridge-")
+            write_key(os.path.join(self._key_dir, "bridge.key"))
+        return os.path.join(self._key_dir, "bridge.key")
 
     def start(self, name, overrides=None, node_name=None):
         pkg, exe = NODES[name]
@@ -133,17 +144,26 @@ class Launcher:
         """Start the nodes of ``GRAPHS[graph]``; ``overrides`` maps node -> {param: value}.
 
         The loop node is told how many telemetry subscribers of the graph to wait for before
-        an experiment streams (monitor, recorder); the monitor which nodes to watch.
+        an experiment streams (monitor, recorder); the monitor which nodes to watch.  A graph with
+        the target emulator shares one bridge key between emulator and loop node: the overrides'
+        ``key_file`` (emulator) or ``bridge_key_file`` (loop node), else :meth:`bridge_key_file`.
         """
         nodes = GRAPHS[graph]
+        overrides = overrides or {}
         listeners = sum(n in nodes for n in TELEMETRY_LISTENERS)
+        key = {}
+        if "target_emulator" in nodes:
+            given = (overrides.get("target_emulator", {}).get("key_file")
+                     or overrides.get("loop_node", {}).get("bridge_key_file"))
+            key = {"target_emulator": {"key_file": given or self.bridge_key_file()},
+                   "loop_node": {"bridge_key_file": given or self.bridge_key_file()}}
         for name, params in nodes.items():
-            p = dict(params)
+            p = dict(params, **key.get(name, {}))
             if name == "loop_node":
                 p["min_telemetry_subscribers"] = listeners
             if name == "monitor_node":
                 p["watch_nodes"] = ",".join(n for n in nodes if n != "monitor_node")
-            self.start(name, dict(p, **(overrides or {}).get(name, {})))
+            self.start(name, dict(p, **overrides.get(name, {})))
 
     def wait_ready(self, timeout_s=60.0, node=None, activate=True):
         """Wait until every started node appears in the ROS graph, then (``activate``) configure and
@@ -195,6 +215,10 @@ class Launcher:
             f.close()
         self._logs = []
         self.procs = {}
+        if self._key_dir is not None:
+            import shutil
+            shutil.rmtree(self._key_dir, ignore_errors=True)
+            self._key_dir = None
         bad = {n: c for n, c in codes.items() if c != 0}
         if check and bad:
             raise RuntimeError("nodes exited uncleanly: %s" % bad)

@@ -8,7 +8,15 @@ It reports lost telemetry frames (sequence gaps), late samples (the target's und
 dropped frames; a missing target is a TimeoutError.  A FAULT from the target during a run ends
 it: :meth:`BridgeClient.run` returns with ``fault`` set to the target's reason, after every
 telemetry frame that came before it was delivered (the target sends them first).
+
+Protocol version 2 (the default, ``key`` given): every :meth:`BridgeClient.configure` opens a
+new session (HELLO / WELCOME, fresh nonces) before its CONFIG, so a restarted target is found
+again and frames captured in an earlier session are worth nothing.  Telemetry, STATUS and
+FAULT are accepted only with the session's valid tag, from the target's address, with a
+growing sequence number; anything else is dropped and counted.  Version 1 (no key) only with
+``allow_v1=True`` and a loopback target.
 """
+import secrets
 import socket
 import struct
 import time
@@ -28,41 +36,76 @@ class BridgeRun:
         self.dropped_frames = 0
         self.target_dropped = 0
         self.frames_received = 0
+        self.auth_rejected = 0           # of the dropped frames: without a valid tag of this session
+        self.replay_rejected = 0         # ... with a sequence number already seen
         self.fault = ""              # the target's FAULT text, if it ended the run
 
 
 class BridgeClient:
+    """The PC end of the bridge to the target at ``host:port``.
+
+    ``key``: the pre-shared key (bytes, e.g. :func:`piezo_core.bridge_protocol.load_key`), for
+    protocol version 2.  Without it, ``allow_v1=True`` speaks the unauthenticated version 1, to a
+    loopback target only.
+    """
+
     def __init__(self, host="127.0.0.1", port=47800, frame_samples=200, lookahead_s=0.25, heartbeat_s=0.05,
-                 timeout_s=2.0):
+                 timeout_s=2.0, key=None, allow_v1=False):
+        if key is None and not allow_v1:
+            raise ValueError("the bridge needs a key (protocol version 2): give bridge_key_file; unauthenticated "
+                             "version 1 only when allowed (allow_v1), on loopback")
+        if key is None and not bp.is_loopback(host):
+            raise ValueError("unauthenticated bridge protocol version 1 is for a loopback target only, got %s"
+                             % host)
         self.target = (host, int(port))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind(("127.0.0.1" if bp.is_loopback(host) else "0.0.0.0", 0))
         self.sock.settimeout(0.005)
         self.frame_samples = int(frame_samples)
         self.lookahead_s = float(lookahead_s)
         self.heartbeat_s = float(heartbeat_s)
         self.timeout_s = float(timeout_s)
+        self.hello_codec = bp.V2Codec(key) if key is not None else None
+        self._key = key
+        self.codec = bp.V1Codec() if key is None else None      # version 2: the session's
         self.seq = {}
+        self.rx_seq = bp.SeqCheck()
+        self.hellos = 0
         self.experiment = 0
+
+    @property
+    def version(self):
+        return bp.VERSION_1 if self.hello_codec is None else bp.VERSION_2
 
     def _send(self, ftype, payload=b""):
         s = self.seq.get(ftype, 0)
-        self.sock.sendto(bp.encode(ftype, s, payload), self.target)
+        self.sock.sendto(self.codec.encode(ftype, s, payload), self.target)
         self.seq[ftype] = s + 1
 
-    def _recv(self, stats=None):
-        """One decoded frame from the target, or None (dropping and counting anything malformed)."""
+    def _datagram(self):
         try:
             data, addr = self.sock.recvfrom(65536)
         except socket.timeout:
+            return None, None
+        return data, addr
+
+    def _recv(self, stats=None):
+        """One decoded frame of the target's session, or None (dropping and counting anything else)."""
+        data, addr = self._datagram()
+        if data is None:
             return None
         try:
             if addr[1] != self.target[1]:
-                raise bp.FrameError("foreign source %s" % (addr,))
-            return bp.decode(data)
-        except bp.FrameError:
+                raise bp.ForeignError("foreign source %s" % (addr,))
+            ftype, seq, payload = self.codec.decode(data)
+            self.rx_seq.check(ftype, seq)
+            self.rx_seq.accept(ftype, seq)
+            return ftype, seq, payload
+        except bp.FrameError as exc:
             if stats is not None:
                 stats.dropped_frames += 1
+                stats.auth_rejected += isinstance(exc, bp.AuthError)
+                stats.replay_rejected += isinstance(exc, bp.ReplayError)
             return None
 
     def _wait_status(self, what):
@@ -75,10 +118,41 @@ class BridgeClient:
                 raise RuntimeError("target fault: %s" % f[2][4:].decode(errors="replace"))
         raise TimeoutError("target %s:%d did not answer %s within %.1f s" % (self.target + (what, self.timeout_s)))
 
+    def _open_session(self):
+        """HELLO with a fresh nonce; the WELCOME that echoes it (tagged with the key) gives the session."""
+        nonce = secrets.token_bytes(bp.NONCE_BYTES)
+        self.sock.sendto(self.hello_codec.encode(bp.HELLO, self.hellos, bp.hello_payload(nonce)), self.target)
+        self.hellos += 1
+        end = time.monotonic() + self.timeout_s
+        while time.monotonic() < end:
+            data, addr = self._datagram()
+            if data is None or addr[1] != self.target[1]:
+                continue
+            try:
+                ftype, _, payload = self.hello_codec.decode(data)
+                if ftype != bp.WELCOME:
+                    continue
+                echoed, target_nonce = bp.parse_welcome(payload)
+            except bp.FrameError:
+                continue                            # an old session's frame, a forgery: not the answer
+            if echoed != nonce:
+                continue                            # an answer to an earlier HELLO
+            sid, session_key = bp.derive_session(self._key, nonce, target_nonce)
+            self.codec = bp.V2Codec(session_key, sid)
+            self.seq = {}
+            self.rx_seq.reset()
+            return
+        raise TimeoutError("target %s:%d did not answer HELLO within %.1f s (is it running, with the same key?)"
+                           % (self.target + (self.timeout_s,)))
+
     def configure(self, sample_rate_hz, sos, pi):
         """Download the notch sections and the PI (a mapping of ``bp.PI_FIELDS``, e.g.
-        ``PIParams.wire_config()``); waits for the target's STATUS."""
+        ``PIParams.wire_config()``); waits for the target's STATUS.  Version 2: in a new session."""
         self.fs = float(sample_rate_hz)
+        if self.version == bp.VERSION_2:
+            self._open_session()
+        else:
+            self.rx_seq.reset()
         self._send(bp.CONFIG, bp.config_payload(sample_rate_hz, sos, pi))
         self._wait_status("CONFIG")
 

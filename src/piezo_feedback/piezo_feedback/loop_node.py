@@ -87,8 +87,12 @@ class LoopNode(LifecycleNode):
         try:
             stage = stage_from_params(self.params)
             if self.params["plant"] == "bridge":
+                from piezo_core import bridge_protocol as bp
                 from .bridge import BridgeClient
-                plant = BridgePlant(BridgeClient(self.params["bridge_host"], self.params["bridge_port"]), stage)
+                key_file = self.params["bridge_key_file"]
+                plant = BridgePlant(BridgeClient(self.params["bridge_host"], self.params["bridge_port"],
+                                                 key=bp.load_key(key_file) if key_file else None,
+                                                 allow_v1=self.params["bridge_allow_v1"]), stage)
             else:
                 plant = SimulatedPlant(stage)
             self.runner = LoopRunner(plant, model_from_params(self.params), guard_from(self.params.values, stage))

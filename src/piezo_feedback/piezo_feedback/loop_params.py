@@ -18,6 +18,10 @@ PARAMS = {
                    choices=("sim", "bridge"), **_START),
     "bridge_host": Param("127.0.0.1", "bridge target address", **_START),
     "bridge_port": Param(47800, "bridge target UDP port", (1, 65535), **_START),
+    "bridge_key_file": Param("", "file holding the bridge's pre-shared key (hex, mode 600; protocol version 2)",
+                             **_START),
+    "bridge_allow_v1": Param(False, "allow the unauthenticated bridge protocol version 1 (loopback target only) "
+                                    "when no bridge_key_file is given", **_START),
     "feedforward_source": Param("inprocess", "inprocess | topic", choices=("inprocess", "topic"), **_START),
     "publish_model": Param(True, "publish the loaded model on /piezo/model at start", **_START),
     "watch_monitor": Param("monitor_node", "the monitor the loop watches: once seen and then gone from the graph, "

@@ -574,7 +574,7 @@ class BridgePlant(Plant):
             return PlantOutcome(stop=why[0])
         details = {"frames_received": stats.frames_received, "lost_frames": stats.lost_frames,
                    "late_samples": stats.late_samples, "dropped_frames": stats.dropped_frames,
-                   "target_dropped": stats.target_dropped}
+                   "auth_rejected": stats.auth_rejected, "target_dropped": stats.target_dropped}
         msg = ("bridge: %d telemetry frames, %d lost, %d late samples, %d dropped here, %d dropped by the target"
                % (stats.frames_received, stats.lost_frames, stats.late_samples, stats.dropped_frames,
                   stats.target_dropped))

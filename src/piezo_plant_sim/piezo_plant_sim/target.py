@@ -14,8 +14,16 @@ FAULT (code 2) with the reason.  SERVO off during an experiment ramps the output
 voltage the same way and ends the experiment there (no FAULT: the PC asked for it).
 A START resets the simulated stage to rest -- a simulation convenience, so that bridge and
 simulation runs start alike; real hardware cannot.
+
+Protocol version 2 (given a ``key``): a client opens a session with HELLO (the target answers
+WELCOME with its nonce) and its first frame in that session must be a CONFIG; from then on the
+target obeys only frames of that session, from that address, with a valid tag and a growing
+sequence number.  Everything else is refused and counted (``auth_rejected``,
+``replay_rejected``, ``foreign_rejected`` in STATUS).  Version 1 (no key) only with
+``allow_v1=True``, on loopback.
 """
 import collections
+import secrets
 import socket
 import struct
 import time
@@ -39,9 +47,17 @@ class TargetEmulator:
 
     def __init__(self, stage="paper_stage", host="127.0.0.1", port=0, telemetry_samples=200,
                  heartbeat_timeout_s=0.5, safe_voltage_v=0.0, safe_slew_v_per_s=2000.0, chunk_samples=20,
-                 guard=None):
+                 guard=None, key=None, allow_v1=False):
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError("the target emulator binds to loopback only, got host %r" % host)
+        if key is None and not allow_v1:
+            raise ValueError("the bridge target needs a key (protocol version 2); unauthenticated version 1 "
+                             "only with allow_v1=True, on loopback")
+        self.version = bp.VERSION_1 if key is None else bp.VERSION_2
+        self._key = key
+        self.hello_codec = bp.V2Codec(key) if key is not None else None
+        self.codec = bp.V1Codec() if key is None else None      # version 2: the session's, after CONFIG
+        self.pending = {}                                       # version 2: session id -> (address, codec)
         self.stage = stage if isinstance(stage, SimulatedStage) else SimulatedStage(stage)
         self.fs = self.stage.params.sample_rate_hz
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -59,7 +75,7 @@ class TargetEmulator:
         self.fault = 0
         self.servo_on = True
         self.last_rx = time.monotonic()
-        self.rx_seq = {}
+        self.rx_seq = bp.SeqCheck()
         self.tx_seq = collections.Counter()
         self.counts = collections.Counter()
         self.buffer = {}
@@ -68,13 +84,15 @@ class TargetEmulator:
     # ---- frames in ---------------------------------------------------------------------------
     def _send(self, ftype, payload=b""):
         if self.client is not None:
-            self.sock.sendto(bp.encode(ftype, self.tx_seq[ftype], payload), self.client)
+            self.sock.sendto(self.codec.encode(ftype, self.tx_seq[ftype], payload), self.client)
             self.tx_seq[ftype] += 1
 
     def _status(self):
-        self._send(bp.STATUS, bp.status_payload(frames_ok=self.counts["ok"], frames_dropped=self.counts["dropped"],
-                                                underrun_samples=self.counts["underrun_samples"],
-                                                servo_on=self.servo_on, fault=self.fault))
+        c = self.counts
+        self._send(bp.STATUS, bp.status_payload(
+            self.version, frames_ok=c["ok"], frames_dropped=c["dropped"], underrun_samples=c["underrun_samples"],
+            servo_on=self.servo_on, fault=self.fault, auth_rejected=c["auth_rejected"],
+            replay_rejected=c["replay_rejected"], foreign_rejected=c["foreign_rejected"]))
 
     def poll(self):
         """Handle every datagram waiting on the socket."""
@@ -84,29 +102,78 @@ class TargetEmulator:
             except (BlockingIOError, InterruptedError):
                 return
             try:
-                ftype, seq, payload = bp.decode(data)
-                if self.client is not None and addr != self.client and ftype != bp.CONFIG:
-                    raise bp.FrameError("foreign source %s" % (addr,))
-                last = self.rx_seq.get(ftype)
-                if last is not None and seq <= last and ftype != bp.CONFIG:
-                    raise bp.FrameError("duplicate or out-of-order frame %d after %d" % (seq, last))
-                self._handle(ftype, payload, addr)
-                self.rx_seq[ftype] = seq
+                if self.version == bp.VERSION_1:
+                    self._receive_v1(data, addr)
+                else:
+                    self._receive_v2(data, addr)
                 self.counts["ok"] += 1
                 self.last_rx = time.monotonic()
             except bp.FrameError as exc:
                 self.counts["dropped"] += 1
                 self.counts["dropped: " + str(exc).split(":")[0][:40]] += 1
+                for kind, key in ((bp.AuthError, "auth_rejected"), (bp.ReplayError, "replay_rejected"),
+                                  (bp.ForeignError, "foreign_rejected")):
+                    if isinstance(exc, kind):
+                        self.counts[key] += 1
 
-    def _handle(self, ftype, payload, addr):
+    def _receive_v1(self, data, addr):
+        ftype, seq, payload = self.codec.decode(data)
+        if self.client is not None and addr != self.client and ftype != bp.CONFIG:
+            raise bp.ForeignError("foreign source %s" % (addr,))
+        if ftype != bp.CONFIG:
+            self.rx_seq.check(ftype, seq)
+        self._handle(ftype, payload, addr)
+        if ftype == bp.CONFIG:                    # a (re)starting client counts from 0 again
+            self.rx_seq.reset()
+        self.rx_seq.accept(ftype, seq)
+
+    def _receive_v2(self, data, addr):
+        version, ftype, sid = bp.peek_header(data)
+        if version == bp.VERSION_2 and ftype == bp.HELLO:
+            _, _, payload = self.hello_codec.decode(data)
+            self._hello(bp.parse_hello(payload), addr)
+            return
+        if self.codec is not None and sid == self.codec.session:
+            if addr != self.client:
+                raise bp.ForeignError("foreign source %s for the session of %s" % (addr, self.client))
+            ftype, seq, payload = self.codec.decode(data)
+            self.rx_seq.check(ftype, seq)
+            self._handle(ftype, payload, addr)
+            self.rx_seq.accept(ftype, seq)
+            return
+        if sid in self.pending:
+            peer, codec = self.pending[sid]
+            if addr != peer:
+                raise bp.ForeignError("foreign source %s for the session opened by %s" % (addr, peer))
+            ftype, seq, payload = codec.decode(data)
+            if ftype != bp.CONFIG:
+                raise bp.FrameError("a new session starts with CONFIG, got type %d" % ftype)
+            self._handle(ftype, payload, addr, codec=codec)      # the session starts if CONFIG is taken
+            del self.pending[sid]
+            self.rx_seq.reset()
+            self.rx_seq.accept(ftype, seq)
+            return
+        self.hello_codec.decode(data)       # raises what is wrong: malformed, version 1, unknown session, bad tag
+        raise bp.AuthError("frame type %d outside a session (only HELLO opens one)" % ftype)
+
+    def _hello(self, client_nonce, addr):
+        if self.running:
+            raise bp.FrameError("HELLO during an experiment")
+        target_nonce = secrets.token_bytes(bp.NONCE_BYTES)
+        sid, session_key = bp.derive_session(self._key, client_nonce, target_nonce)
+        self.pending[sid] = (addr, bp.V2Codec(session_key, sid))
+        while len(self.pending) > 8:                               # the oldest unfinished handshakes go
+            del self.pending[next(iter(self.pending))]
+        self.sock.sendto(self.hello_codec.encode(bp.WELCOME, 0, bp.welcome_payload(client_nonce, target_nonce)),
+                         addr)
+
+    def _handle(self, ftype, payload, addr, codec=None):
         if ftype == bp.CONFIG:
             fs, sos, pi = bp.parse_config(payload)
             if abs(fs - self.fs) > 1e-9:
                 raise bp.FrameError("CONFIG at %g Hz, the target runs at %g Hz" % (fs, self.fs))
             if self.running:
                 raise bp.FrameError("CONFIG during an experiment")
-            self.client = addr
-            self.rx_seq = {}
             lo, hi = self.stage.params.dac_range_v
             if not lo <= pi["u_min_v"] < pi["u_max_v"] <= hi:
                 raise bp.FrameError("CONFIG refused: command range [%g, %g] V beyond the amplifier input range "
@@ -116,6 +183,10 @@ class TargetEmulator:
                                        self.stage, self.guard)
             except PiezoValueError as exc:
                 raise bp.FrameError("CONFIG refused: %s" % exc) from None
+            self.client = addr
+            if codec is not None:                   # version 2: the session that sent it is the session now
+                self.codec = codec
+                self.tx_seq.clear()                 # each session counts from 0
             self._status()
         elif self.loop is None:
             raise bp.FrameError("frame before CONFIG")

@@ -33,6 +33,10 @@ class TargetEmulatorNode(Node):
             "safe_slew_v_per_s": Param(2000.0, "slew of the ramp to the safe voltage, V/s", (1.0, 1e6),
                                        read_only=True),
             "telemetry_samples": Param(200, "samples per telemetry frame", (10, 2000), read_only=True),
+            "key_file": Param("", "file holding the bridge's pre-shared key (hex, mode 600; protocol version 2)",
+                              read_only=True),
+            "allow_v1": Param(False, "without key_file, speak the unauthenticated protocol version 1 "
+                                     "(the emulator binds loopback only)", read_only=True),
         }))
         from piezo_core.stage import SimulatedStage
         stage = stage_from_params(self.params)
@@ -40,13 +44,16 @@ class TargetEmulatorNode(Node):
                                      telemetry_samples=self.params["telemetry_samples"],
                                      heartbeat_timeout_s=self.params["heartbeat_timeout_s"],
                                      safe_voltage_v=self.params["safe_voltage_v"],
-                                     safe_slew_v_per_s=self.params["safe_slew_v_per_s"])
+                                     safe_slew_v_per_s=self.params["safe_slew_v_per_s"],
+                                     key=bp.load_key(self.params["key_file"]) if self.params["key_file"] else None,
+                                     allow_v1=self.params["allow_v1"])
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.target.serve, args=(self.stop,), daemon=True)
         self.thread.start()
         self.pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._diagnostics)
-        self.get_logger().info("target emulator on udp://%s:%d, stage %s" % (self.target.address + (stage.name,)))
+        self.get_logger().info("target emulator on udp://%s:%d, stage %s, protocol version %d"
+                               % (self.target.address + (stage.name, self.target.version)))
 
     def _diagnostics(self):
         st = DiagnosticStatus(name="piezo/target_emulator", hardware_id="udp:%d" % self.target.address[1])
