@@ -431,6 +431,7 @@ def _configured_peer(target):
     peer = Peer(target.address).open_session()
     peer.send(bp.CONFIG, _config())
     assert bp.parse_status(peer.codec.decode(peer.sock.recvfrom(65536)[0])[2])["auth_rejected"] == 0
+    assert wait_for_value(lambda: target.counts["ok"], 2)        # counted just after the answer went out
     return peer
 
 
@@ -530,6 +531,7 @@ def test_forged_source_a_valid_tag_from_another_address_moves_nothing_and_is_cou
     old_peer = Peer(target.address).open_session()  # an old session's frames (a valid tag, once)
     old = _attack_frames(old_peer)
     old_peer.close()
+    assert wait_for_value(lambda: target.counts["ok"], 3)         # HELLO, CONFIG, the old peer's HELLO
     before = _snapshot(target)
     for f in current + old:
         other.sock.sendto(f, target.address)

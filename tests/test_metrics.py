@@ -31,3 +31,42 @@ def test_window():
         steady_state_window(1000, 2000)
     with pytest.raises(ValueError, match="non-finite"):
         e_rms([0.0, float("nan")])
+
+
+def test_accumulator_equals_the_whole_array_bit_for_bit_whatever_the_blocks():
+    """Constant-memory metrics: any split into blocks gives compute_metrics' bits; against numpy's
+    two-pass formulas to 1e-12 relative."""
+    from piezo_core.metrics import MetricsAccumulator
+    rng = np.random.default_rng(7)
+    e = rng.normal(0.0, 0.01, 50000) + 0.003 * np.sin(np.arange(50000) / 300.0)
+    whole = compute_metrics(e, settle_samples=1234)
+    for sizes in ([1000], [1], [4096], [777, 5000, 3], list(rng.integers(1, 9000, 40))):
+        acc = MetricsAccumulator(1234)
+        first = 0
+        k = 0
+        while first < e.size:
+            n = int(sizes[k % len(sizes)])
+            acc.add(first, e[first:first + n])
+            first += n
+            k += 1
+        assert acc.result() == whole, sizes
+    ew = e[1234:]
+    assert whole.e_rms_um == pytest.approx(np.sqrt(np.mean(ew * ew)), rel=1e-12)
+    assert whole.e_pv_um == ew.max() - ew.min() and whole.e_max_abs_um == np.abs(ew).max()
+    assert (whole.first_sample, whole.n_samples) == (1234, e.size - 1234)
+
+
+def test_accumulator_gaps_order_and_bad_values():
+    from piezo_core.metrics import MetricsAccumulator
+    acc = MetricsAccumulator(0)
+    acc.add(0, [1.0, -1.0])
+    acc.add(10, [2.0])                                  # a lost block: skipped, not an error
+    m = acc.result()
+    assert (m.n_samples, m.e_pv_um, m.e_max_abs_um) == (3, 3.0, 2.0)
+    assert m.e_rms_um == pytest.approx(math.sqrt(6.0 / 3))
+    with pytest.raises(ValueError, match="out of order"):
+        acc.add(5, [0.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        acc.add(20, [np.nan])
+    with pytest.raises(ValueError, match="no error samples"):
+        MetricsAccumulator(5).result()

@@ -223,7 +223,8 @@ def test_model_handed_over_from_another_thread_applies_from_the_next_experiment(
     assert not runner.offer_model(new)                           # the same model again: nothing to do
 
 
-def test_bridge_plant_against_a_live_target_equals_the_simulation():
+@pytest.mark.parametrize("block_size", [1000, 333])      # 333: blocks that do not align with the 200-sample frames
+def test_bridge_plant_against_a_live_target_equals_the_simulation(block_size):
     from piezo_feedback.bridge import BridgeClient
     from piezo_feedback.runner import BridgePlant
     from conftest import BRIDGE_TEST_KEY
@@ -237,9 +238,9 @@ def test_bridge_plant_against_a_live_target_equals_the_simulation():
                         default_model_dict())
     try:
         io = Recording()
-        res = runner.run(_request(settle_s=0.2), io, options=RunOptions(block_size=1000))
+        res = runner.run(_request(settle_s=0.2), io, options=RunOptions(block_size=block_size))
         sim = Recording()
-        assert _runner().run(_request(settle_s=0.2), sim).success
+        assert _runner().run(_request(settle_s=0.2), sim, options=RunOptions(block_size=block_size)).success
     finally:
         stop.set()
         th.join(2)

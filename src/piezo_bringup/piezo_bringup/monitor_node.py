@@ -16,7 +16,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezo_msgs.msg import ExperimentSpec, TelemetryBlock, TrackingMetrics
 from rclpy.node import Node
 
-from piezo_core.metrics import e_max_abs, e_pv, e_rms
+from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
 from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
                               Param, ParameterSet, as_numpy)
@@ -25,6 +25,7 @@ from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
 
 F = TelemetryBlock
+KEEP_EXPERIMENTS = 256          # announcements and tallies kept (the oldest go)
 
 
 class ExperimentTally:
@@ -38,7 +39,7 @@ class ExperimentTally:
         self.next_sample = 0
         self.received = 0
         self.lost_blocks = 0
-        self.errors = []
+        self.accumulator = MetricsAccumulator(self.settle)      # constant memory, whatever the length
         self.flag_counts = {F.FLAG_SATURATED: 0, F.FLAG_SLEW_LIMITED: 0, F.FLAG_FF_UNDERRUN: 0, F.FLAG_SENSOR_FAULT: 0,
                             F.FLAG_OVERRUN: 0}
         self.fault_sample = None     # first sample flagged SENSOR_FAULT
@@ -55,13 +56,13 @@ class ExperimentTally:
         self.next_seq = seq + 1
         self.next_sample = first + error.size
         self.received += error.size
-        hit = np.flatnonzero(flags & F.FLAG_SENSOR_FAULT)
-        if hit.size and self.fault_sample is None:
+        hit = np.flatnonzero((flags & F.FLAG_SENSOR_FAULT) | ~np.isfinite(error))
+        if hit.size and self.fault_sample is None:      # no metrics from a fault (or a non-finite error) on
             self.fault_sample = first + int(hit[0])
         lo = max(self.settle - first, 0)
         hi = error.size if self.fault_sample is None else max(min(self.fault_sample - first, error.size), 0)
         if lo < hi:
-            self.errors.append(error[lo:hi])
+            self.accumulator.add(first + lo, error[lo:hi])
         for bit in self.flag_counts:
             self.flag_counts[bit] += int(np.count_nonzero(flags & bit))
         self.done = bool(last)
@@ -72,10 +73,10 @@ class ExperimentTally:
         return self.done and self.lost_blocks == 0 and self.received == self.total
 
     def metrics(self):
-        e = np.concatenate(self.errors) if self.errors else np.zeros(0)
-        if e.size == 0:
+        if self.accumulator.n == 0:
             return float("nan"), float("nan"), float("nan"), 0
-        return e_pv(e), e_rms(e), e_max_abs(e), e.size
+        m = self.accumulator.result()
+        return m.e_pv_um, m.e_rms_um, m.e_max_abs_um, m.n_samples
 
 
 class MonitorNode(Node):
@@ -103,6 +104,8 @@ class MonitorNode(Node):
 
     def _on_spec(self, msg):
         self.specs[msg.experiment_id] = spec_from_msg(msg)
+        while len(self.specs) > KEEP_EXPERIMENTS:          # bounded, however many experiments run
+            self.specs.pop(next(iter(self.specs)))
         for m in self.early.release(msg.experiment_id):
             self._on_telemetry(m)
 
@@ -123,7 +126,7 @@ class MonitorNode(Node):
             spec = self.specs.get(msg.experiment_id, {})
             t = self.tallies[msg.experiment_id] = ExperimentTally(msg.experiment_id, msg.total_samples,
                                                                   spec.get("settle_samples", 0))
-            while len(self.tallies) > 256:
+            while len(self.tallies) > KEEP_EXPERIMENTS:
                 self.tallies.pop(next(iter(self.tallies)))
         had_fault = t.fault_sample is not None
         gap = t.add(int(msg.seq), int(msg.first_sample), as_numpy(msg.error), as_numpy(msg.flags, np.uint32),

@@ -21,6 +21,7 @@ import socket
 import struct
 import time
 
+import numpy as np
 
 from piezo_core import bridge_protocol as bp
 
@@ -162,18 +163,36 @@ class BridgeClient:
         self._send(bp.SERVO, struct.pack("<I", 1 if on else 0))
 
     def run(self, r, uff, mode, on_samples, should_stop=None):
-        """Run one experiment; ``on_samples(first, u, y, flags)`` gets telemetry in order.  Returns BridgeRun.
+        """Run one experiment of the samples ``r`` (reference, um) and ``uff`` (feed-forward, V); see
+        :meth:`run_stream`."""
+        r, uff = np.asarray(r, dtype=float), np.asarray(uff, dtype=float)
+        return self.run_stream(r.size, lambda a, n: (r[a:a + n], uff[a:a + n]), mode, on_samples, should_stop)
+
+    def run_stream(self, total, source, mode, on_samples, should_stop=None):
+        """Run one experiment of ``total`` samples; ``source(first, n)`` gives the next ``(reference,
+        u_ff)`` samples, asked for in order and only ``lookahead_s`` ahead of the target (constant
+        memory, whatever the length); ``on_samples(first, u, y, flags)`` gets telemetry in order.
+        Returns BridgeRun.
 
         ``should_stop()`` true aborts the run: the target is told servo off (it ramps to its
         safe output) and a RuntimeError says at which sample.
         """
         self.experiment += 1
-        total = r.size
+        total = int(total)
         stats = BridgeRun()
         self._send(bp.START, bp.start_payload(self.experiment, total, mode))
         status0 = self._wait_status("START")
-        t0 = time.monotonic()
+        # the target's clock starts with the first STREAM frame: the first lookahead is computed first
         sent = 0
+        first_frames = []
+        while sent < min(total, int(self.lookahead_s * self.fs)):
+            n = min(self.frame_samples, total - sent)
+            first_frames.append(bp.stream_payload(self.experiment, sent, *source(sent, n)))
+            sent += n
+        t0 = time.monotonic()
+        for payload in first_frames:
+            self._send(bp.STREAM, payload)
+        del first_frames
         received = 0
         last_seq = None
         last_hb = 0.0
@@ -190,7 +209,8 @@ class BridgeClient:
             ahead = min(total, int((now - t0 + self.lookahead_s) * self.fs))
             while sent < ahead:
                 n = min(self.frame_samples, total - sent)
-                self._send(bp.STREAM, bp.stream_payload(self.experiment, sent, r[sent:sent + n], uff[sent:sent + n]))
+                r, uff = source(sent, n)
+                self._send(bp.STREAM, bp.stream_payload(self.experiment, sent, r, uff))
                 sent += n
             if now - last_hb >= self.heartbeat_s:
                 self._send(bp.HEARTBEAT, struct.pack("<d", now))

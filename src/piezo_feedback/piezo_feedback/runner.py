@@ -27,6 +27,7 @@ ramps the output to the guard's safe voltage at its bounded slew first; the bloc
 of the ramp are delivered.  Identification and learning trials use the same runner (see
 ``piezo_ident.identify.SimulatedRunner``).
 """
+import collections
 import itertools
 import json
 import threading
@@ -35,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from piezo_core import flags as F
-from piezo_core.metrics import compute_metrics
+from piezo_core.metrics import MetricsAccumulator
 from piezo_core.stage import SimulatedStage, StageParams
 from piezo_core.validation import PiezoValueError, require_finite
 from piezo_feedforward.experiment import ExperimentFeedForward, reference_summary, signal_from_spec, warm_up
@@ -367,12 +368,14 @@ class _BufferedSource:
 # ---- telemetry ---------------------------------------------------------------------------------
 class TelemetrySink:
     """Collects a plant's records into blocks of ``block_size``, hands them to ``io`` in order, and
-    keeps what the result needs (error for the metrics, flags, the position of ``samples`` runs)."""
+    keeps what the result needs in constant memory (the metrics accumulated, flags, counts), and
+    the position of ``samples`` runs (identification's records, as long as the goal's samples)."""
 
     def __init__(self, experiment, io):
         self.exp, self.io = experiment, io
         total = experiment.total
-        self.error = np.empty(total)
+        self.metrics = MetricsAccumulator(experiment.spec["settle_samples"])
+        self.nonfinite_at = None   # the first sample whose error is not finite (no metrics from there on)
         self.position = np.empty(total) if experiment.reference_kind == "samples" else None
         self.flags_seen = 0
         self.done = 0              # samples delivered (a ramp may run past the end)
@@ -405,8 +408,13 @@ class TelemetrySink:
         a, n, total = rec.first_sample, len(rec), self.exp.total
         m = max(0, min(n, total - a))
         e = rec.error_um[:m]
-        self.error[a:a + m] = e
-        self._sum_sq += float(np.dot(e, e))
+        if self.nonfinite_at is None:
+            bad = np.flatnonzero(~np.isfinite(e))
+            if bad.size:                             # a sensor fault: the experiment ends without metrics
+                self.nonfinite_at = a + int(bad[0])
+                e = e[:bad[0]]
+            self.metrics.add(a, e)
+            self._sum_sq += float(np.dot(e, e))
         if self.position is not None:
             self.position[a:a + m] = rec.position_um[:m]
         if n:
@@ -524,6 +532,67 @@ class SimulatedPlant(Plant):
         return PlantOutcome(fault=fault, stop=why)
 
 
+class _StreamWindow:
+    """Reference and feed-forward samples streamed to the target, kept until its telemetry of them
+    is back (a bridge's lookahead: bounded)."""
+
+    def __init__(self):
+        self._pieces = collections.deque()      # (first, r, uff), contiguous, in order
+
+    def put(self, first, r, uff):
+        self._pieces.append((first, np.asarray(r, dtype=float), np.asarray(uff, dtype=float)))
+
+    def take(self, first, n):
+        """Samples first .. first + n - 1 (streamed before); everything before them is forgotten."""
+        while self._pieces and self._pieces[0][0] + self._pieces[0][1].size <= first:
+            self._pieces.popleft()
+        rs, us = [], []
+        for a, r, uff in self._pieces:
+            if a >= first + n:
+                break
+            lo, hi = max(first - a, 0), min(first + n - a, r.size)
+            rs.append(r[lo:hi])
+            us.append(uff[lo:hi])
+        r = np.concatenate(rs) if len(rs) != 1 else rs[0]
+        if r.size != n:
+            raise RuntimeError("bridge: telemetry for samples %d..%d that were not streamed" % (first, first + n - 1))
+        return r, (np.concatenate(us) if len(us) != 1 else us[0])
+
+
+class _Courier:
+    """Hands records to a sink from a thread of its own, in order: the real-time client loop only
+    queues them.  :meth:`close` waits until everything queued is delivered (and re-raises what the
+    sink raised)."""
+
+    def __init__(self, sink):
+        import queue
+        self.sink, self.q, self.error = sink, queue.SimpleQueue(), None
+        self.thread = threading.Thread(target=self._deliver, name="bridge-courier", daemon=True)
+        self.thread.start()
+
+    def put(self, record, final):
+        if self.error is not None:
+            raise RuntimeError("bridge: delivering telemetry failed: %s" % self.error)
+        self.q.put((record, final))
+
+    def _deliver(self):
+        while True:
+            item = self.q.get()
+            if item is None:
+                return
+            if self.error is None:
+                try:
+                    self.sink.add(item[0], final=item[1])
+                except Exception as exc:          # told to the client loop and at close
+                    self.error = exc
+
+    def close(self):
+        self.q.put(None)
+        self.thread.join()
+        if self.error is not None:
+            raise RuntimeError("bridge: delivering telemetry failed: %s" % self.error) from self.error
+
+
 class BridgePlant(Plant):
     """A real-time target over the hardware bridge (``piezo_feedback.bridge.BridgeClient``): it
     closes the loop with the downloaded notch/PI and limits; this side streams and relays.
@@ -548,8 +617,22 @@ class BridgePlant(Plant):
 
     def run(self, experiment, source, sink, stop, guard, options):
         total = experiment.total
-        r, uff, _ = source.block(0, total, None)
+        window = _StreamWindow()           # what was streamed and has not come back yet (the lookahead)
         why = []
+
+        chunk = max(int(options.block_size), 1)
+        ahead = []                         # the feed-forward, computed a block at a time, sent a frame at a time
+
+        def stream(first, n):               # asked for in order
+            a, r, uff = ahead[0] if ahead else (first, np.zeros(0), np.zeros(0))
+            if first + n > a + r.size:      # the rest of the block, and the next one
+                end = a + r.size
+                r2, u2, _ = source.block(end, min(max(chunk, n), total - end), None)
+                a, r, uff = first, np.concatenate([r[first - a:], r2]), np.concatenate([uff[first - a:], u2])
+                ahead[:] = [(a, r, uff)]
+            r, uff = r[first - a:first - a + n], uff[first - a:first - a + n]
+            window.put(first, r, uff)
+            return r, uff
 
         def should_stop():
             if not why:
@@ -558,17 +641,20 @@ class BridgePlant(Plant):
                     why.append(s)
             return bool(why)
 
+        courier = _Courier(sink)           # publishing never holds up the client's real-time loop
+
         def on_samples(first, u, y, f):
-            b = first + u.size
-            sink.add(LoopRecord(first, r[first:b], uff[first:b], u, y, None, f), final=b >= total)
+            r, uff = window.take(first, u.size)
+            courier.put(LoopRecord(first, r, uff, u, y, None, f), first + u.size >= total)
 
         try:
-            stats = self.client.run(r, uff, experiment.mode, on_samples, should_stop=should_stop)
+            stats = self.client.run_stream(total, stream, experiment.mode, on_samples, should_stop=should_stop)
         except RuntimeError:
             if not why:
                 raise
             stats = None
         finally:
+            courier.close()
             sink.finish()                  # what arrived is delivered (and recorded), whatever happened
         if stats is None:
             return PlantOutcome(stop=why[0])
@@ -784,7 +870,10 @@ class LoopRunner:
         if out.stop is not None:
             return ExperimentResult("canceled" if out.stop.canceled else "stopped", "%s; %s" % (out.stop.reason, how),
                                     **common)
-        met = compute_metrics(sink.error, settle_samples=exp.spec["settle_samples"])
+        if sink.nonfinite_at is not None:
+            return ExperimentResult("failed", "the error is not finite from sample %d on: no metrics"
+                                    % sink.nonfinite_at, **common)
+        met = sink.metrics.result()
         text = "ok (%s)" % out.message if out.message else "ok"
         share = sink.saturated / max(exp.total, 1)
         if share > SATURATION_WARN:

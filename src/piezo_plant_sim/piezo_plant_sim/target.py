@@ -80,6 +80,14 @@ class TargetEmulator:
         self.counts = collections.Counter()
         self.buffer = {}
         self.u_last = self.stage.params.dac_range_v[0]
+        self._warm_up()
+
+    def _warm_up(self):
+        """Load (or compile) the kernel now, on a copy of the stage: a target that compiled during its
+        first experiment would fall silent for seconds."""
+        from piezo_core.model_file import default_model_dict
+        from piezo_feedback.runner import SimulatedPlant
+        SimulatedPlant(self.stage.params).warm_up(default_model_dict(), self.guard)
 
     # ---- frames in ---------------------------------------------------------------------------
     def _send(self, ftype, payload=b""):
