@@ -5,9 +5,10 @@ SHELL := /bin/bash
 PYTEST_ARGS ?=
 RUN_ARGS ?=
 BENCH_ARGS ?=
+SOAK_ARGS ?=
 ENV := tools/with-env.sh
 
-.PHONY: setup test run bench clean distclean
+.PHONY: setup test run bench soak clean distclean
 
 setup:
 	@tools/setup.sh
@@ -20,6 +21,10 @@ run: setup
 
 bench: setup
 	@$(ENV) python bench/bench.py $(BENCH_ARGS)
+
+# endurance (about 20 minutes): bridge 10 min real time, a 1 h simulated experiment, 1000 experiments
+soak: setup
+	@$(ENV) python bench/soak.py $(SOAK_ARGS)
 
 clean:
 	rm -rf build install log .venv/.piezo-stamps/build

@@ -18,7 +18,7 @@ from rclpy.node import Node
 
 from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
-from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
+from piezo_ros.common import (telemetry_acker, BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
                               Param, ParameterSet, as_numpy)
 from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
 
@@ -96,6 +96,7 @@ class MonitorNode(Node):
         self.create_subscription(TelemetryBlock, TOPIC_TELEMETRY, self._on_telemetry, BLOCK_QOS)
         self.specs = {}
         self.tallies = {}
+        self.acker = telemetry_acker(self)      # flow control: a simulation waits for what it processed
         self.early = EarlyMessages()   # telemetry that came before its experiment's announcement
         self.last = None
         self.alarm = None
@@ -103,6 +104,8 @@ class MonitorNode(Node):
         self.create_timer(0.5, self._unannounced)
 
     def _on_spec(self, msg):
+        if msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies:
+            self.acker.announce(msg.experiment_id)
         self.specs[msg.experiment_id] = spec_from_msg(msg)
         while len(self.specs) > KEEP_EXPERIMENTS:          # bounded, however many experiments run
             self.specs.pop(next(iter(self.specs)))
@@ -143,6 +146,7 @@ class MonitorNode(Node):
         self.last = t
         if msg.last:
             self.publish_metrics(t)
+        self.acker.processed(msg.experiment_id, int(msg.seq), msg.last)
 
     def publish_metrics(self, t):
         pv, rms, mx, n = t.metrics()

@@ -26,7 +26,7 @@ import importlib
 
 from rclpy.node import Node
 
-from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param, ParameterSet
+from piezo_ros.common import telemetry_acker, BLOCK_QOS, LATCHED_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param, ParameterSet
 from piezo_ros.conversions import decimation, loop_samples_cdr, stamp_ns
 
 from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore
@@ -68,8 +68,9 @@ class RecorderNode(Node):
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
         self.bags = {}          # experiment_id -> _ExperimentBag
         self.early = EarlyMessages(self.params["max_early_messages"])   # (topic, t, data) before the spec
-        self.unrecorded = set()  # experiments announced without a bag_path, or whose bag is closed
+        self.unrecorded = {}     # experiments announced without a bag_path, or whose bag is closed (the newest)
         self.latest_model = None
+        self.acker = telemetry_acker(self)      # flow control: a simulation waits for what was recorded
         for topic, ty in RECORDED_TOPICS.items():
             pkg, _, name = ty.split("/")
             cls = getattr(importlib.import_module(pkg + ".msg"), name)
@@ -97,16 +98,19 @@ class RecorderNode(Node):
         if topic == "/piezo/experiment":
             if exp_id in self.bags or exp_id in self.unrecorded:
                 return                   # announced again (a latched spec re-delivered): nothing new
+            self.acker.announce(exp_id)
             if msg.bag_path:
                 self._open(exp_id, msg.bag_path, now, data, msg)
             else:
-                self.unrecorded.add(exp_id)
+                self._unrecorded(exp_id)
                 self.early.discard(exp_id)
             return
         bag = self.bags.get(exp_id)
         if bag is None:
             if exp_id not in self.unrecorded:
                 self.early.hold(exp_id, (topic, now, data))
+            elif topic == "/piezo/telemetry":
+                self.acker.processed(exp_id, int(msg.seq), msg.last)     # not recorded: nothing to wait for
             return
         self._write(exp_id, bag, topic, now, data, msg)
 
@@ -118,6 +122,8 @@ class RecorderNode(Node):
                                            msg.reference_um, msg.position_um, msg.error, msg.u_v, msg.u_ff_v,
                                            msg.flags):
                 bag.writer.write("/piezo/samples", t, cdr)
+        if topic == "/piezo/telemetry":
+            self.acker.processed(exp_id, int(msg.seq), msg.last)
         if topic == "/piezo/telemetry" and msg.last:
             bag.telemetry_done = True
             bag.close_at = time.monotonic() + self.params["close_after_s"]
@@ -131,7 +137,7 @@ class RecorderNode(Node):
             w = BagWriter(path, self.ts)
         except (OSError, FileExistsError) as exc:
             self.get_logger().error("experiment %s not recorded: %s" % (exp_id, exc))
-            self.unrecorded.add(exp_id)
+            self._unrecorded(exp_id)
             return
         every = decimation(1.0 / spec.sample_period_s, self.params["sample_topic_rate_hz"])
         bag = self.bags[exp_id] = _ExperimentBag(w, stamp_ns(spec.header.stamp), every)
@@ -141,6 +147,11 @@ class RecorderNode(Node):
         for topic, t, data in self.early.release(exp_id):
             if exp_id in self.bags:
                 self._write(exp_id, bag, topic, t, data, self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic]))
+
+    def _unrecorded(self, exp_id, keep=4096):
+        self.unrecorded[exp_id] = True
+        while len(self.unrecorded) > keep:          # bounded, however many experiments run
+            self.unrecorded.pop(next(iter(self.unrecorded)))
 
     def _flush(self):
         for b in self.bags.values():
@@ -160,7 +171,7 @@ class RecorderNode(Node):
 
     def _close(self, exp_id):
         bag = self.bags.pop(exp_id, None)
-        self.unrecorded.add(exp_id)      # what comes after the close is not held for a bag that will not reopen
+        self._unrecorded(exp_id)      # what comes after the close is not held for a bag that will not reopen
         if bag is not None:
             bag.writer.close()
             self.get_logger().info("bag %s closed (%d messages)" % (bag.writer.path, bag.writer.count))

@@ -3,7 +3,9 @@
 The runner (piezo_feedback.runner) runs the experiment; :class:`GoalIO` publishes what it hands over
 -- the ExperimentSpec, every TelemetryBlock, the decimated LoopSamples, ``/clock`` in simulation --
 all stamped with their samples' time (the experiment's start + k T), answers progress as action
-feedback, and tells the runner when the goal is canceled or the node stops.
+feedback, and tells the runner when the goal is canceled or the node stops.  A simulation (not
+real time) keeps within the flow-control window of its consumers (piezo_ros.flow) before each
+block, so no queue grows with the experiment's length.
 """
 import time
 
@@ -22,7 +24,9 @@ class GoalIO(ExperimentIO):
 
     def __init__(self, node, goal_handle):
         self.node, self.goal = node, goal_handle
-        self.clock = node.params["publish_clock"] and node.runner.plant.kind == "sim"
+        sim = node.runner.plant.kind == "sim"
+        self.clock = node.params["publish_clock"] and sim
+        self.flow = sim and not node.params["realtime"]
 
     def wait_ready(self):
         node, need = self.node, self.node.params["min_telemetry_subscribers"]
@@ -45,6 +49,11 @@ class GoalIO(ExperimentIO):
 
     def block(self, rec, seq, final):
         s, node = self.spec, self.node
+        if self.flow:
+            for c in node.consumers.wait_room(s["experiment_id"], seq,
+                                              abort=lambda: self.canceled() or self.stopping() is not None):
+                node.get_logger().warning("experiment %s: consumer %s acknowledged nothing for %.3g s: not waited "
+                                          "for any more" % (s["experiment_id"], c, node.consumers.timeout_s))
         stamp = time_msg(sample_time_ns(self.t0_ns, rec.first_sample, s["sample_period_s"]))
         node.pub_tel.publish(telemetry_msg(rec, s["experiment_id"], seq, s["total_samples"], s["sample_period_s"],
                                            final, stamp=stamp))

@@ -17,17 +17,18 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezo_msgs.action import RunExperiment
-from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, LoopSample, PiezoModel, TelemetryBlock
+from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, LoopSample, PiezoModel, TelemetryAck, TelemetryBlock
 from piezo_msgs.srv import ResetLoop, SetServo
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock
 
-from piezo_ros.common import (ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SAMPLE_QOS, SERVICE_RESET, SERVICE_SERVO,
+from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SAMPLE_QOS, SERVICE_RESET, SERVICE_SERVO,
                               SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES,
-                              TOPIC_TELEMETRY, ParameterSet, as_numpy, model_from_params, stage_from_params)
+                              TOPIC_TELEMETRY, TOPIC_TELEMETRY_ACK, ParameterSet, as_numpy, model_from_params, stage_from_params)
 from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_model
+from piezo_ros.flow import ConsumerWindow
 from piezo_ros.lifecycle import guard_change_state
 from piezo_ros.node_main import Worker
 
@@ -66,6 +67,10 @@ class LoopNode(LifecycleNode):
         self.create_timer(self.params["diagnostics_period_s"], self._diagnostics)
         io = ReentrantCallbackGroup()
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
+        self.consumers = ConsumerWindow(self.params["flow_window_blocks"], self.params["consumer_timeout_s"])
+        self.create_subscription(TelemetryAck, TOPIC_TELEMETRY_ACK,
+                                 lambda m: self.consumers.ack(m.experiment_id, m.consumer, m.seq), ACK_QOS,
+                                 callback_group=io)
         self.feedforward = None
         if self.params["feedforward_source"] == "topic":
             sub = self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS,

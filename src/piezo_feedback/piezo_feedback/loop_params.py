@@ -5,6 +5,7 @@ others are read for every experiment, and the sensor guard, safe-state and soft-
 applied from the next experiment on (:func:`guard_from`).
 """
 from piezo_ros.common import MODEL_PARAMS, SAMPLE_TOPIC_RATE_HZ, STAGE_PARAMS, Param
+from piezo_ros.flow import ACK_EVERY, WINDOW_BLOCKS
 
 from .guard import GuardParams
 
@@ -40,6 +41,11 @@ PARAMS = {
                                           "telemetry subscribers are matched: a block sent before is lost to them",
                                        (0, 1000)),
     "subscriber_timeout_s": Param(10.0, "longest wait for the telemetry subscribers, s", (0.0, 600.0)),
+    "flow_window_blocks": Param(WINDOW_BLOCKS, "simulation: run at most this many telemetry blocks ahead of the "
+                                               "slowest consumer that acknowledges (TelemetryAck); real time: unused",
+                                (ACK_EVERY, 10 ** 6), **_START),
+    "consumer_timeout_s": Param(5.0, "a consumer silent this long while waited for is given up for the experiment, s",
+                                (0.1, 600.0), **_START),
     "sensor_min_um": Param(-24.9, "lowest valid measurement, um (below: sensor fault)", (-1e6, 1e6)),
     "sensor_max_um": Param(24.9, "highest valid measurement, um (above: sensor fault)", (-1e6, 1e6)),
     "sensor_stuck_samples": Param(-1, "identical measurements in a row that make a stuck sensor (0 off, -1 auto: "

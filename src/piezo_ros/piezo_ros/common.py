@@ -9,7 +9,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MODEL", "TOPIC_EXPERIMENT",
-           "TOPIC_METRICS", "TOPIC_SAMPLES", "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
+           "TOPIC_METRICS", "TOPIC_SAMPLES", "TOPIC_TELEMETRY_ACK", "ACK_QOS", "telemetry_acker", "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
            "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
            "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",
@@ -23,6 +23,7 @@ TOPIC_MODEL = "/piezo/model"
 TOPIC_EXPERIMENT = "/piezo/experiment"
 TOPIC_METRICS = "/piezo/metrics"
 TOPIC_SAMPLES = "/piezo/samples"            # decimated per-sample scalars (LoopSample), for plotting
+TOPIC_TELEMETRY_ACK = "/piezo/telemetry_ack"  # consumers' progress: flow control of simulations (piezo_ros.flow)
 SAMPLE_TOPIC_RATE_HZ = 1000.0               # their default rate (loop node and recorder)
 TOPIC_LOCKSTEP_MEASUREMENT = "/piezo/lockstep/measurement"   # plant -> feedback, one sample each
 TOPIC_LOCKSTEP_COMMAND = "/piezo/lockstep/command"           # feedback -> plant, one sample each
@@ -40,6 +41,9 @@ LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=History
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Decimated per-sample data for plotting tools: the sensor-data profile (best effort, shallow).
 SAMPLE_QOS = qos_profile_sensor_data
+# Consumers' acknowledgements: reliable, a few kept (each supersedes the one before).
+ACK_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=50,
+                     durability=DurabilityPolicy.VOLATILE)
 # Experiment announcements: latched too, a few kept.
 SPEC_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=16,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -257,3 +261,17 @@ class EarlyMessages:
         """Experiments whose first held message is older than ``seconds``."""
         now = time.monotonic()
         return [k for k, t in self._since.items() if now - t > seconds]
+
+
+def telemetry_acker(node):
+    """A :class:`piezo_ros.flow.Acker` publishing ``node``'s TelemetryAcks on TOPIC_TELEMETRY_ACK."""
+    from piezo_msgs.msg import TelemetryAck
+    from .flow import Acker
+    pub = node.create_publisher(TelemetryAck, TOPIC_TELEMETRY_ACK, ACK_QOS)
+    name = node.get_name()
+
+    def publish(experiment_id, seq):
+        msg = TelemetryAck(consumer=name, experiment_id=experiment_id, seq=int(seq))
+        msg.header.stamp = node.get_clock().now().to_msg()
+        pub.publish(msg)
+    return Acker(publish)

@@ -1,0 +1,286 @@
+"""`make soak`: endurance of the node graph, in the bench's row format (``results/bench/soak.json``).
+
+Three runs, each on a freshly launched graph, every node process watched once a second
+(resident memory, open file descriptors, threads from ``/proc``):
+
+* ``bridge_10min``: the bridge graph (target emulator, loop node, monitor, recorder) in real time,
+  one recorded composite experiment of ``--bridge-s`` (600 s) at 20 kHz: lost telemetry frames,
+  late samples (the target's underruns) and frames dropped must all be 0.
+* ``sim_1h``: the simulated graph, one recorded composite experiment of ``--hour-s`` (3600 s) of
+  stage time: every telemetry block in the bag, the metrics complete, and each node's peak memory
+  within ``PEAK_BOUND_MB`` of its idle memory (measured after a warm-up experiment).
+* ``sim_1000``: ``--experiments`` (1000) consecutive recorded 0.1 s experiments through the
+  simulated graph: all succeed, every bag closed.
+
+For each run and node: growth of resident memory, descriptors and threads from the first tenth
+of the run to the last (the maximum over each tenth), each against its stated bound.  Exit code 1
+if a bound is exceeded or an experiment failed.
+"""
+import argparse
+import datetime
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+
+import yaml
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+PEAK_BOUND_MB = 100.0           # one long experiment: a node's peak above its idle memory
+RSS_GROWTH_BOUND_MB = 25.0      # first tenth -> last tenth of a run
+FD_GROWTH_BOUND = 0
+THREAD_GROWTH_BOUND = 0
+SINE = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "ramp_s": 0.2, "fade_s": 0.1}
+
+
+def row(name, value, unit, bound, n_samples=None):
+    """A bench row whose baseline is the bound the value must stay under (ratio = bound / value)."""
+    ratio = None if value is None or not value or bound is None else bound / value
+    return {"name": name, "value": value, "unit": unit, "baseline": None if bound is None else "bound",
+            "baseline_value": bound, "ratio": ratio, "n_samples": n_samples}
+
+
+def proc_stats(pid):
+    """(resident MB, open descriptors, threads) of process ``pid``, or None once it is gone."""
+    try:
+        with open("/proc/%d/status" % pid) as f:
+            st = dict(line.split(":", 1) for line in f if ":" in line)
+        fds = len(os.listdir("/proc/%d/fd" % pid))
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return int(st["VmRSS"].split()[0]) / 1024.0, fds, int(st["Threads"])
+
+
+class Watch:
+    """Samples every process of a launcher once per ``period_s`` in a thread of its own."""
+
+    def __init__(self, procs, period_s=1.0):
+        self.pids = {name: p.pid for name, p in procs.items()}
+        self.samples = {name: [] for name in self.pids}        # (t, rss_mb, fds, threads)
+        self.period_s = period_s
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop.is_set():
+            t = time.monotonic()
+            for name, pid in self.pids.items():
+                s = proc_stats(pid)
+                if s is not None:
+                    self.samples[name].append((t,) + s)
+            self.stop.wait(self.period_s)
+
+    def now(self, name):
+        return self.samples[name][-1][1:] if self.samples[name] else (float("nan"),) * 3
+
+    def window(self, name, t0, t1):
+        return [s for s in self.samples[name] if t0 <= s[0] <= t1]
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+
+
+def growth_rows(run, watch, t0, t1, rows, failures):
+    """First tenth -> last tenth of [t0, t1] for every node: RSS, descriptors, threads."""
+    span = t1 - t0
+    for name in watch.pids:
+        w = watch.window(name, t0, t1)
+        first = [s for s in w if s[0] <= t0 + span / 10]
+        last = [s for s in w if s[0] >= t1 - span / 10]
+        if not first or not last:
+            failures.append("%s %s: no samples of the run" % (run, name))
+            continue
+        for i, (what, unit, bound) in enumerate((("rss_growth_mb", "MB", RSS_GROWTH_BOUND_MB),
+                                                 ("fd_growth", "descriptors", FD_GROWTH_BOUND),
+                                                 ("thread_growth", "threads", THREAD_GROWTH_BOUND)), start=1):
+            a, b = max(s[i] for s in first), max(s[i] for s in last)
+            g = b - a
+            rows.append(row("soak_%s_%s_%s" % (run, name, what), g,
+                            "%s, max of the last tenth - max of the first (%.4g -> %.4g)" % (unit, a, b), bound))
+            if g > bound:
+                failures.append("%s %s: %s %.4g > bound %g" % (run, name, what, g, bound))
+
+
+class Runner:
+    """One launched graph, its watch, an action caller with progress on stderr."""
+
+    def __init__(self, graph, overrides, log_dir):
+        from piezo_bringup.launcher import Launcher
+        from piezo_msgs.action import RunExperiment
+        from piezo_ros.client import ActionCaller
+        self.Goal = RunExperiment.Goal
+        self.la = Launcher(log_dir=log_dir)
+        self.la.start_graph(graph, overrides)
+        self.la.wait_ready(90)
+        self.watch = Watch(self.la.procs)
+        self.caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_soak")
+        self._last_print = 0.0
+
+    def run(self, eid, ref, bag, timeout_s, settle_s=0.5, progress=True):
+        def fb(msg):
+            f = msg.feedback
+            now = time.monotonic()
+            if progress and now - self._last_print > 10.0:
+                self._last_print = now
+                mem = ", ".join("%s %.0f MB" % (n, self.watch.now(n)[0]) for n in self.watch.pids)
+                print("soak: %s %5.1f %% (%d of %d samples); %s" % (eid, 100.0 * f.samples_done / max(f.samples_total, 1),
+                                                                   f.samples_done, f.samples_total, mem),
+                      file=sys.stderr, flush=True)
+        goal = self.Goal(experiment_id=eid, controller="composite", reference_json=json.dumps(ref),
+                         settle_s=settle_s, bag_path=bag or "")
+        return self.caller.call(goal, timeout_s, feedback=fb)
+
+    def close(self):
+        self.watch.close()
+        self.caller.close()
+        return self.la.stop(check=False)
+
+
+def wait_bag(bag, timeout_s=120.0):
+    meta = os.path.join(bag, "metadata.yaml")
+    end = time.monotonic() + timeout_s
+    while not os.path.exists(meta) and time.monotonic() < end:
+        time.sleep(0.1)
+    if not os.path.exists(meta):
+        return None
+    with open(meta) as f:
+        info = yaml.safe_load(f)["rosbag2_bagfile_information"]
+    return {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
+
+
+def telemetry_blocks(samples, block=1000):
+    return -(-samples // block)
+
+
+def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=None):
+    """One experiment of ``seconds``, recorded; peak memory above idle (after a warm-up experiment)."""
+    r = Runner(graph, overrides, os.path.join(tmp, run, "logs"))
+    codes = {}
+    try:
+        warm = r.run(run + "-warm", dict(SINE, duration_s=1.0), os.path.join(tmp, run, "warm"), 60, progress=False)
+        if not warm.success:
+            failures.append("%s: warm-up experiment failed: %s" % (run, warm.message))
+        wait_bag(os.path.join(tmp, run, "warm"))
+        time.sleep(3.0)
+        idle = {n: r.watch.now(n)[0] for n in r.watch.pids}
+        bag = os.path.join(tmp, run, "bag")
+        t0 = time.monotonic()
+        res = r.run(run, dict(SINE, duration_s=seconds), bag, seconds * 2 + 600)
+        t1 = time.monotonic()
+        counts = wait_bag(bag, 600) or {}
+        time.sleep(2.0)
+    finally:
+        codes = r.close()
+    n = int(seconds * 20000)
+    if not res.success:
+        failures.append("%s: %s" % (run, res.message))
+    print("soak: %s: %s (%.0f s wall, %.3g x real time)" % (run, res.message, t1 - t0, seconds / (t1 - t0)),
+          file=sys.stderr, flush=True)
+    rows.append(row("soak_%s_x_realtime" % run, seconds / (t1 - t0), "x real time (%g s of stage time)" % seconds,
+                    None, n))
+    rows.append(row("soak_%s_lost_blocks" % run, float(res.lost_blocks), "telemetry blocks/frames lost", 0.0, n))
+    in_bag = counts.get("/piezo/telemetry", 0)
+    rows.append(row("soak_%s_blocks_missing_in_bag" % run, float(telemetry_blocks(n) - in_bag),
+                    "telemetry blocks missing in the bag (of %d)" % telemetry_blocks(n), 0.0, n))
+    if res.lost_blocks or in_bag != telemetry_blocks(n):
+        failures.append("%s: %d lost, %d of %d blocks in the bag" % (run, res.lost_blocks, in_bag,
+                                                                     telemetry_blocks(n)))
+    if "bridge" in res.message:
+        import re
+        for what in ("lost", "late samples", "dropped here", "dropped by the target"):
+            m = re.search(r"(\d+) %s" % what, res.message)
+            v = float(m.group(1)) if m else -1.0
+            rows.append(row("soak_%s_%s" % (run, what.replace(" ", "_")), v, "(of the run)", 0.0, n))
+            if v != 0:
+                failures.append("%s: %s = %g" % (run, what, v))
+    for name in r.watch.pids:
+        peak = max(s[1] for s in r.watch.window(name, t0, t1))
+        rows.append(row("soak_%s_%s_peak_above_idle_mb" % (run, name), peak - idle[name],
+                        "MB (idle %.0f MB, peak %.0f MB)" % (idle[name], peak), peak_bound, n))
+        if peak_bound is not None and peak - idle[name] > peak_bound:
+            failures.append("%s %s: peak %.0f MB above idle > %g" % (run, name, peak - idle[name], peak_bound))
+    growth_rows(run, r.watch, t0, t1, rows, failures)
+    if any(c != 0 for c in codes.values()):
+        failures.append("%s: exit codes %s" % (run, codes))
+
+
+def soak_many(run, count, tmp, rows, failures):
+    r = Runner("sim", {}, os.path.join(tmp, run, "logs"))
+    bad = []
+    try:
+        t0 = time.monotonic()
+        for i in range(count):
+            bag = os.path.join(tmp, run, "bags", "e%04d" % i)
+            res = r.run("%s-%04d" % (run, i), dict(SINE, duration_s=0.4), bag, 120, settle_s=0.1, progress=False)
+            if not res.success:
+                bad.append("%d: %s" % (i, res.message))
+            if (i + 1) % 50 == 0:
+                mem = ", ".join("%s %.0f MB/%d fd/%d thr" % ((n,) + tuple(r.watch.now(n))) for n in r.watch.pids)
+                print("soak: %s %d of %d; %s" % (run, i + 1, count, mem), file=sys.stderr, flush=True)
+        t1 = time.monotonic()
+        closed = sum(wait_bag(os.path.join(tmp, run, "bags", "e%04d" % i), 30) is not None for i in range(count))
+    finally:
+        codes = r.close()
+    rows.append(row("soak_%s_experiments_per_s" % run, count / (t1 - t0), "experiments/s (0.4 s each, recorded)",
+                    None, None))
+    rows.append(row("soak_%s_failed" % run, float(len(bad)), "experiments not succeeded (of %d)" % count, 0.0))
+    rows.append(row("soak_%s_bags_not_closed" % run, float(count - closed), "bags without metadata (of %d)" % count,
+                    0.0))
+    if bad or closed != count:
+        failures.append("%s: %d failed (%s), %d bags not closed" % (run, len(bad), "; ".join(bad[:3]),
+                                                                     count - closed))
+    growth_rows(run, r.watch, t0, t1, rows, failures)
+    if any(c != 0 for c in codes.values()):
+        failures.append("%s: exit codes %s" % (run, codes))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", action="append", choices=("bridge_10min", "sim_1h", "sim_1000"),
+                    help="run only these (repeatable; default all)")
+    ap.add_argument("--bridge-s", type=float, default=600.0)
+    ap.add_argument("--hour-s", type=float, default=3600.0)
+    ap.add_argument("--experiments", type=int, default=1000)
+    ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench"))
+    a = ap.parse_args(argv)
+    which = a.only or ["bridge_10min", "sim_1h", "sim_1000"]
+    rows, failures = [], []
+    with tempfile.TemporaryDirectory(prefix="piezo-soak-") as tmp:
+        if "bridge_10min" in which:
+            print("soak: bridge graph, %g s real time at 20 kHz, recorded" % a.bridge_s, file=sys.stderr, flush=True)
+            soak_long("bridge_10min", "bridge", {"loop_node": {"max_experiment_s": a.bridge_s + 10, "bridge_port": 47988},
+                                                 "target_emulator": {"port": 47988}}, a.bridge_s, tmp, rows, failures)
+        if "sim_1h" in which:
+            print("soak: simulated graph, one %g s experiment, recorded" % a.hour_s, file=sys.stderr, flush=True)
+            soak_long("sim_1h", "sim", {"loop_node": {"max_experiment_s": a.hour_s + 10}}, a.hour_s, tmp, rows,
+                      failures, peak_bound=PEAK_BOUND_MB)
+        if "sim_1000" in which:
+            print("soak: %d consecutive experiments through the simulated graph" % a.experiments, file=sys.stderr,
+                  flush=True)
+            soak_many("sim_1000", a.experiments, tmp, rows, failures)
+    rows.append(row("soak_bounds_exceeded", float(len(failures)), "bounds exceeded or runs failed", 0.0))
+    os.makedirs(a.out, exist_ok=True)
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    doc = json.dumps(rows, indent=1) + "\n"
+    name = "soak.json" if not a.only else "soak-%s.json" % "-".join(which)
+    for n in (name, "soak-%s.json" % stamp):
+        with open(os.path.join(a.out, n), "w") as f:
+            f.write(doc)
+    w = max(len(r_["name"]) for r_ in rows)
+    for r_ in rows:
+        v = "%12.5g" % r_["value"] if r_["value"] is not None else "%12s" % "-"
+        b = "" if r_["baseline_value"] is None else "bound %g" % r_["baseline_value"]
+        print("%-*s %s  %-14s %s" % (w, r_["name"], v, b, r_["unit"]))
+    for f in failures:
+        print("soak: FAILED: %s" % f)
+    print("soak: wrote %s" % os.path.join(a.out, name))
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
