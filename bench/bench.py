@@ -320,23 +320,27 @@ def bench_shutdowns(tmp, n):
     from piezo_msgs.action import RunExperiment
     from piezo_ros.client import ActionCaller
     bad, unanswered = 0, 0
-    ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 60.0}
+    # 600 s of stage time: never over before the SIGINT
+    ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 600.0}
     for i in range(n):
         la = Launcher(log_dir=os.path.join(tmp, "shutdown-%d" % i))
         la.start_graph("multi", {})
         la.wait_ready(60)
         caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_bench")
         out = {}
+        running = threading.Event()          # the first feedback: the experiment runs
 
         def go():
             try:
                 out["r"] = caller.call(RunExperiment.Goal(experiment_id="stop-%d" % i, controller="composite",
-                                                          reference_json=json.dumps(ref), settle_s=0.5), 60)
+                                                          reference_json=json.dumps(ref), settle_s=0.5), 60,
+                                       feedback=lambda fb: running.set())
             except Exception as exc:         # noqa: BLE001 -- counted
                 out["r"] = exc
         th = threading.Thread(target=go, daemon=True)
         th.start()
-        time.sleep(1.0 + 0.3 * (i % 4))
+        running.wait(60)                     # SIGINT in the middle of the experiment, at a point that varies
+        time.sleep(0.05 + 0.37 * (i % 5))
         codes = la.stop(check=False)
         th.join(30)
         caller.close()
@@ -374,7 +378,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench"))
     ap.add_argument("--skip-graph", action="store_true", help="skip the ROS graph and bridge rows")
     ap.add_argument("--skip-campaign", action="store_true", help="skip the campaign row")
-    ap.add_argument("--shutdowns", type=int, default=10, help="SIGINTs to the graph mid-experiment (0: skip)")
+    ap.add_argument("--shutdowns", type=int, default=50, help="SIGINTs to the graph mid-experiment (0: skip)")
     a = ap.parse_args(argv)
     n = a.samples
     rows = []

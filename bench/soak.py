@@ -115,8 +115,12 @@ class Runner:
         from piezo_ros.client import ActionCaller
         self.Goal = RunExperiment.Goal
         self.la = Launcher(log_dir=log_dir)
-        self.la.start_graph(graph, overrides)
-        self.la.wait_ready(90)
+        try:
+            self.la.start_graph(graph, overrides)
+            self.la.wait_ready(90)
+        except BaseException:
+            self.la.stop(check=False)           # nothing left running
+            raise
         self.watch = Watch(self.la.procs)
         self.caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_soak")
         self._last_print = 0.0
@@ -128,8 +132,8 @@ class Runner:
             if progress and now - self._last_print > 10.0:
                 self._last_print = now
                 mem = ", ".join("%s %.0f MB" % (n, self.watch.now(n)[0]) for n in self.watch.pids)
-                print("soak: %s %5.1f %% (%d of %d samples); %s" % (eid, 100.0 * f.samples_done / max(f.samples_total, 1),
-                                                                   f.samples_done, f.samples_total, mem),
+                pct = 100.0 * f.samples_done / max(f.samples_total, 1)
+                print("soak: %s %5.1f %% (%d of %d samples); %s" % (eid, pct, f.samples_done, f.samples_total, mem),
                       file=sys.stderr, flush=True)
         goal = self.Goal(experiment_id=eid, controller="composite", reference_json=json.dumps(ref),
                          settle_s=settle_s, bag_path=bag or "")
@@ -232,8 +236,7 @@ def soak_many(run, count, tmp, rows, failures):
     rows.append(row("soak_%s_bags_not_closed" % run, float(count - closed), "bags without metadata (of %d)" % count,
                     0.0))
     if bad or closed != count:
-        failures.append("%s: %d failed (%s), %d bags not closed" % (run, len(bad), "; ".join(bad[:3]),
-                                                                     count - closed))
+        failures.append("%s: %d failed (%s), %d bags not closed" % (run, len(bad), "; ".join(bad[:3]), count - closed))
     growth_rows(run, r.watch, t0, t1, rows, failures)
     if any(c != 0 for c in codes.values()):
         failures.append("%s: exit codes %s" % (run, codes))
@@ -253,8 +256,9 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="piezo-soak-") as tmp:
         if "bridge_10min" in which:
             print("soak: bridge graph, %g s real time at 20 kHz, recorded" % a.bridge_s, file=sys.stderr, flush=True)
-            soak_long("bridge_10min", "bridge", {"loop_node": {"max_experiment_s": a.bridge_s + 10, "bridge_port": 47988},
-                                                 "target_emulator": {"port": 47988}}, a.bridge_s, tmp, rows, failures)
+            over = {"loop_node": {"max_experiment_s": a.bridge_s + 10, "bridge_port": 47988},
+                    "target_emulator": {"port": 47988}}
+            soak_long("bridge_10min", "bridge", over, a.bridge_s, tmp, rows, failures)
         if "sim_1h" in which:
             print("soak: simulated graph, one %g s experiment, recorded" % a.hour_s, file=sys.stderr, flush=True)
             soak_long("sim_1h", "sim", {"loop_node": {"max_experiment_s": a.hour_s + 10}}, a.hour_s, tmp, rows,

@@ -91,6 +91,7 @@ def test_malformed_goals_models_and_parameters_are_refused_and_nothing_is_lost(r
         res = run_experiment(ros, "good", "composite", SINE, bag_path=str(bag))
         assert res.success, res.message
         assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30)
+        assert wait_for(lambda: any(s.experiment_id == "good" for s in tel.specs), 30)   # another topic: any order
         spec = [s for s in tel.specs if s.experiment_id == "good"][0]
         assert spec.model_version == good["model_version"]
     finally:

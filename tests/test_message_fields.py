@@ -25,19 +25,21 @@ ALLOWED = {
     "Result": {"position_um": "only for samples references", "lost_blocks": "none lost",
                "metrics.lost_blocks": "none lost", "metrics.header.stamp.nanosec": "may be 0"},
     "Feedback": set(),
+    "TelemetryAck": set(),
 }
 
 
 def test_every_message_type_of_the_graph_has_every_field_with_a_value_set(ros, tmp_path):
     from piezo_bringup.launcher import GRAPHS, Launcher
     from piezo_msgs.action import RunExperiment
-    from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock, TelemetryBlock, \
-        TrackingMetrics
-    from piezo_ros.common import BLOCK_QOS, LATCHED_QOS, SPEC_QOS
+    from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock, TelemetryAck, \
+        TelemetryBlock, TrackingMetrics
+    from piezo_ros.common import ACK_QOS, BLOCK_QOS, LATCHED_QOS, SPEC_QOS
     got = {}
     topics = [(ExperimentSpec, "/piezo/experiment", SPEC_QOS), (ReferenceBlock, "/piezo/reference", BLOCK_QOS),
               (FeedForwardBlock, "/piezo/feedforward", BLOCK_QOS), (TelemetryBlock, "/piezo/telemetry", BLOCK_QOS),
-              (TrackingMetrics, "/piezo/metrics", 10), (PiezoModel, "/piezo/model", LATCHED_QOS)]
+              (TrackingMetrics, "/piezo/metrics", 10), (PiezoModel, "/piezo/model", LATCHED_QOS),
+              (TelemetryAck, "/piezo/telemetry_ack", ACK_QOS)]
 
     def keep(m):
         if getattr(m, "seq", 1) >= 1:          # a later block: seq and first_sample are not 0 by nature
@@ -49,6 +51,9 @@ def test_every_message_type_of_the_graph_has_every_field_with_a_value_set(ros, t
             p = GRAPHS["multi"][n]
             la.start(n, dict(p, min_telemetry_subscribers=2) if n == "loop_node" else p)
         la.wait_ready(60)
+        # every topic's publisher seen before the experiment: a block sent before would be lost to us
+        assert wait_for(lambda: all(s.get_publisher_count() >= 1 for s in subs), 30), \
+            [t[1] for t, s in zip(topics, subs) if not s.get_publisher_count()]
         cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
         fb = []
         try:

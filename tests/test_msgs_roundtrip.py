@@ -60,7 +60,7 @@ def echo():
 
 
 MSGS = ["ReferenceBlock", "FeedForwardBlock", "TelemetryBlock", "BoucWenParams", "LinearModel", "NotchParams",
-        "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec", "LoopSample"]     # every piezo_msgs message
+        "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec", "LoopSample", "TelemetryAck"]   # every one
 
 
 @pytest.mark.parametrize("name", MSGS)

@@ -205,6 +205,8 @@ class Launcher:
             try:
                 codes[name] = p.wait(max(end - time.monotonic(), 0.1))
             except subprocess.TimeoutExpired:
+                p.send_signal(signal.SIGUSR1)        # its threads' stacks into its log, to see where it hung
+                time.sleep(0.5)
                 p.terminate()
                 try:
                     codes[name] = p.wait(3.0)

@@ -18,8 +18,8 @@ from rclpy.node import Node
 
 from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
-from piezo_ros.common import (telemetry_acker, BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
-                              Param, ParameterSet, as_numpy)
+from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
+                              Param, ParameterSet, as_numpy, telemetry_acker)
 from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
 
 __all__ = ["MonitorNode", "ExperimentTally", "main"]

@@ -26,7 +26,8 @@ import importlib
 
 from rclpy.node import Node
 
-from piezo_ros.common import telemetry_acker, BLOCK_QOS, LATCHED_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param, ParameterSet
+from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param,
+                              ParameterSet, telemetry_acker)
 from piezo_ros.conversions import decimation, loop_samples_cdr, stamp_ns
 
 from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore

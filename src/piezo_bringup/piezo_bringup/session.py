@@ -134,6 +134,7 @@ class Session:
         self.progress = progress
         self.launcher = None
         self._spun = None
+        self._owns_rclpy = False
         self._count = 0
         self._callers = {}
         self.model = None              # the latest model on /piezo/model
@@ -149,9 +150,16 @@ class Session:
     def start(self, timeout_s=60.0):
         """Start the graph (unless attached) and the session's own node; returns self."""
         import tempfile
+        import rclpy
+        from rclpy.signals import SignalHandlerOptions
         from piezo_ros.client import SpunNode
         from .launcher import GRAPHS, TELEMETRY_LISTENERS, Launcher
         try:
+            if not rclpy.ok():
+                # without rclpy's SIGINT handler: Ctrl-C is Python's KeyboardInterrupt, so the session
+                # can still cancel the running goal (rclpy's handler would shut the context down first)
+                rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+                self._owns_rclpy = True
             if not self.attach:
                 log_dir = self.log_dir or tempfile.mkdtemp(prefix="piezo-session-")
                 self.launcher = Launcher(self.params_file, log_dir)
@@ -193,6 +201,10 @@ class Session:
         if self._spun is not None:
             self._spun.close()
             self._spun = None
+        if self._owns_rclpy:
+            import rclpy
+            rclpy.try_shutdown()
+            self._owns_rclpy = False
         return codes
 
     # ---- experiments ------------------------------------------------------------------------------

@@ -47,7 +47,8 @@ from .validation import PiezoValueError
 
 __all__ = ["MAGIC", "VERSION", "VERSION_1", "VERSION_2", "CONFIG", "START", "STREAM", "TELEMETRY", "HEARTBEAT",
            "SERVO", "FAULT", "STATUS", "HELLO", "WELCOME", "FrameError", "AuthError", "ReplayError", "ForeignError",
-           "encode", "decode", "V1Codec", "V2Codec", "SeqCheck", "peek_header", "derive_session", "hello_payload", "parse_hello",
+           "encode", "decode", "V1Codec", "V2Codec", "SeqCheck", "peek_header", "derive_session", "hello_payload",
+           "parse_hello",
            "welcome_payload", "parse_welcome", "load_key", "write_key", "is_loopback", "NONCE_BYTES", "TAG_BYTES",
            "config_payload", "parse_config", "start_payload", "parse_start", "stream_payload", "parse_stream",
            "telemetry_payload", "parse_telemetry", "MAX_FRAME_BYTES", "FAULT_HEARTBEAT_LOST", "FAULT_SENSOR",

@@ -73,8 +73,12 @@ class GoalIO(ExperimentIO):
                                                                        s["sample_period_s"]))))
 
     def progress(self, done, total, e_rms):
-        self.goal.publish_feedback(RunExperiment.Feedback(samples_done=done, samples_total=total,
-                                                          e_rms_so_far_um=e_rms))
+        fb = RunExperiment.Feedback(samples_done=done, samples_total=total, e_rms_so_far_um=e_rms)
+        ex = self.node.executor
+        if ex is None:
+            self.goal.publish_feedback(fb)
+        else:                       # sent from the executor's thread, as every other action-server call
+            ex.create_task(self.goal.publish_feedback, fb)
 
     def canceled(self):
         return self.goal.is_cancel_requested

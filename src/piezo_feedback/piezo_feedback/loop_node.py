@@ -24,9 +24,10 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallb
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock
 
-from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SAMPLE_QOS, SERVICE_RESET, SERVICE_SERVO,
-                              SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES,
-                              TOPIC_TELEMETRY, TOPIC_TELEMETRY_ACK, ParameterSet, as_numpy, model_from_params, stage_from_params)
+from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SAMPLE_QOS, SERVICE_RESET,
+                              SERVICE_SERVO, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES,
+                              TOPIC_TELEMETRY, TOPIC_TELEMETRY_ACK, ParameterSet, as_numpy, model_from_params,
+                              stage_from_params)
 from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_model
 from piezo_ros.flow import ConsumerWindow
 from piezo_ros.lifecycle import guard_change_state
@@ -228,13 +229,17 @@ class LoopNode(LifecycleNode):
 
     # ---- experiments ------------------------------------------------------------------------------
     async def _execute(self, goal_handle):
-        return await self.worker.run(self._execute_blocking, goal_handle)
+        # the experiment runs in the worker thread; the goal's end state is set here, in the executor's
+        # thread, like every other action-server call (rclpy's action server is not thread-safe)
+        status, result = await self.worker.run(self._execute_blocking, goal_handle)
+        {"succeeded": goal_handle.succeed, "canceled": goal_handle.canceled}.get(status, goal_handle.abort)()
+        self.get_logger().info("goal %s answered: %s" % (goal_handle.request.experiment_id or "(no id)", status))
+        return result
 
     def _execute_blocking(self, goal_handle):
         why = self._inactive()
         if why:
-            goal_handle.abort()
-            return RunExperiment.Result(success=False, message=why)
+            return "refused", RunExperiment.Result(success=False, message=why)
         g = goal_handle.request
         options = RunOptions(block_size=self.params["block_size"], realtime=self.params["realtime"],
                              feedforward_timeout_s=self.params["feedforward_timeout_s"],
@@ -247,8 +252,7 @@ class LoopNode(LifecycleNode):
                                     % (self.runner.fault_reason, self.runner.guard.safe_voltage_v))
         if not res.success:
             self.get_logger().error("experiment %s: %s" % (res.status, res.message))
-        {"succeeded": goal_handle.succeed, "canceled": goal_handle.canceled}.get(res.status, goal_handle.abort)()
-        return experiment_result_msg(res, self.get_clock().now().to_msg())
+        return res.status, experiment_result_msg(res, self.get_clock().now().to_msg())
 
     def close(self):
         self._release()

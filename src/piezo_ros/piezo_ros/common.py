@@ -9,7 +9,8 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MODEL", "TOPIC_EXPERIMENT",
-           "TOPIC_METRICS", "TOPIC_SAMPLES", "TOPIC_TELEMETRY_ACK", "ACK_QOS", "telemetry_acker", "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
+           "TOPIC_METRICS", "TOPIC_SAMPLES", "TOPIC_TELEMETRY_ACK", "ACK_QOS", "telemetry_acker",
+           "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
            "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
            "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",

@@ -92,6 +92,7 @@ def run_nodes(factories, args=None, stop_timeout_s=10.0):
     message on stderr), 1 if a callback raised.
     """
     faulthandler.enable()          # a crash in a C extension prints the Python stack to stderr
+    faulthandler.register(signal.SIGUSR1, all_threads=True)   # a hung process: the launcher asks for the stacks
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
