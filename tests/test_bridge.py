@@ -466,15 +466,17 @@ def test_auth_wrong_key_moves_nothing_and_is_counted(target):
     with pytest.raises(TimeoutError, match="did not answer HELLO"):
         cli.configure(20000.0, np.zeros((0, 6)), dict(zip(bp.PI_FIELDS, [1, 1, 5e-5, 0, 10, np.inf, 0, 0])))
     cli.close()
+    hellos = cli.hellos                     # sent again every 0.25 s until the timeout; each refused
+    assert hellos >= 1
     # frames in the live session (its id is on the wire) tagged with a wrong key, from the peer's own address
     forger = bp.V2Codec(wrong, peer.codec.session)
     for i, f in enumerate(_attack_frames(peer)):
         ftype, seq = struct.unpack_from("<HI", f, 6)
         peer.sock.sendto(forger.encode(ftype, seq + 100, f[24:-32]), target.address)
-    _settle(target, "auth_rejected", 5)
+    _settle(target, "auth_rejected", 4 + hellos)
     assert _snapshot(target) == before
     st = _status(peer)
-    assert st["auth_rejected"] == 5 and st["replay_rejected"] == 0 and st["foreign_rejected"] == 0, st
+    assert st["auth_rejected"] == 4 + hellos and st["replay_rejected"] == 0 and st["foreign_rejected"] == 0, st
     peer.close()
 
 

@@ -27,6 +27,8 @@ from piezo_core import bridge_protocol as bp
 
 __all__ = ["BridgeClient", "BridgeRun"]
 
+HELLO_RESEND_S = 0.25           # a HELLO not answered is sent again after this long (until timeout_s)
+
 
 class BridgeRun:
     """Counters of one bridge experiment."""
@@ -122,10 +124,14 @@ class BridgeClient:
     def _open_session(self):
         """HELLO with a fresh nonce; the WELCOME that echoes it (tagged with the key) gives the session."""
         nonce = secrets.token_bytes(bp.NONCE_BYTES)
-        self.sock.sendto(self.hello_codec.encode(bp.HELLO, self.hellos, bp.hello_payload(nonce)), self.target)
-        self.hellos += 1
         end = time.monotonic() + self.timeout_s
+        resend = 0.0
         while time.monotonic() < end:
+            if time.monotonic() >= resend:          # UDP: a HELLO (or its WELCOME) may be lost; same nonce again
+                self.sock.sendto(self.hello_codec.encode(bp.HELLO, self.hellos, bp.hello_payload(nonce)),
+                                 self.target)
+                self.hellos += 1
+                resend = time.monotonic() + HELLO_RESEND_S
             data, addr = self._datagram()
             if data is None or addr[1] != self.target[1]:
                 continue

@@ -39,7 +39,16 @@ from piezo_feedback.guard import FAULT_STOP, GuardParams
 from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
 from piezo_feedback.pi import PIController, PIParams
 
-__all__ = ["TargetEmulator"]
+__all__ = ["TargetEmulator", "warm_up_kernel"]
+
+
+def warm_up_kernel(stage="paper_stage", guard=None):
+    """Load (or compile) the loop kernel now, on a copy of the stage: a target that compiled during
+    its first experiment would fall silent for seconds."""
+    from piezo_core.model_file import default_model_dict
+    from piezo_feedback.runner import SimulatedPlant
+    plant = SimulatedPlant(stage)
+    plant.warm_up(default_model_dict(), guard or GuardParams.for_stage(plant.stage))
 
 
 class TargetEmulator:
@@ -80,14 +89,7 @@ class TargetEmulator:
         self.counts = collections.Counter()
         self.buffer = {}
         self.u_last = self.stage.params.dac_range_v[0]
-        self._warm_up()
-
-    def _warm_up(self):
-        """Load (or compile) the kernel now, on a copy of the stage: a target that compiled during its
-        first experiment would fall silent for seconds."""
-        from piezo_core.model_file import default_model_dict
-        from piezo_feedback.runner import SimulatedPlant
-        SimulatedPlant(self.stage.params).warm_up(default_model_dict(), self.guard)
+        warm_up_kernel(self.stage.params, self.guard)
 
     # ---- frames in ---------------------------------------------------------------------------
     def _send(self, ftype, payload=b""):

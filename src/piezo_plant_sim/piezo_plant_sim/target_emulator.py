@@ -14,7 +14,7 @@ from piezo_ros.common import STAGE_PARAMS, Param, ParameterSet, stage_from_param
 
 from piezo_core import bridge_protocol as bp
 
-from .target import TargetEmulator
+from .target import TargetEmulator, warm_up_kernel
 
 FAULT_TEXT = {bp.FAULT_HEARTBEAT_LOST: "heartbeat lost: output ramped to the safe voltage",
               bp.FAULT_SENSOR: "sensor fault: output ramped to the safe voltage", bp.FAULT_UNDERRUN: "underrun"}
@@ -24,6 +24,7 @@ __all__ = ["TargetEmulatorNode", "main"]
 
 class TargetEmulatorNode(Node):
     def __init__(self, **kw):
+        warm_up_kernel()        # before the node appears in the graph: once visible, it answers at once
         super().__init__("target_emulator", **kw)
         self.params = ParameterSet(self, dict(STAGE_PARAMS, **{
             "port": Param(47800, "UDP port on 127.0.0.1", (1024, 65535), read_only=True),
