@@ -170,6 +170,27 @@ def test_auth_right_key_closes_the_loop_exactly_like_the_kernel(target):
     assert target.version == 2 and target.counts["auth_rejected"] == 0
 
 
+def test_auth_consecutive_experiments_on_one_target_each_in_a_session_of_its_own(target):
+    from piezo_feedback.bridge import BridgeClient
+    from piezo_feedback.notch import notch_sos
+    _, m, (r, uff) = _composite_inputs(0.4)
+    cfg, rec = _kernel(m, r, uff)
+    cli = BridgeClient(port=target.address[1], key=KEY)
+    sessions = []
+    try:
+        for _ in range(3):
+            cli.configure(20000.0, notch_sos(cfg.notches, 20000.0), cfg.pi.wire_config())
+            sessions.append(cli.codec.session)
+            got = []
+            stats = cli.run(r, uff, 0, lambda first, u, y, f: got.append(y))
+            assert stats.lost_frames == 0 and stats.dropped_frames == 0 and not stats.fault
+            assert np.array_equal(np.concatenate(got), rec.position_um)
+    finally:
+        cli.close()
+    assert len(set(sessions)) == 3 and target.codec.session == sessions[-1]
+    assert target.counts["auth_rejected"] == target.counts["replay_rejected"] == 0
+
+
 def test_watchdog_heartbeat_loss_ramps_to_the_safe_voltage(target):
     import socket
     from piezo_feedback.notch import notch_sos

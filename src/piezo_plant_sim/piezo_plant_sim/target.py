@@ -66,7 +66,7 @@ class TargetEmulator:
         self._key = key
         self.hello_codec = bp.V2Codec(key) if key is not None else None
         self.codec = bp.V1Codec() if key is None else None      # version 2: the session's, after CONFIG
-        self.pending = {}                                       # version 2: session id -> (address, codec)
+        self.handshakes = {}                                      # version 2: session id -> (address, codec)
         self.stage = stage if isinstance(stage, SimulatedStage) else SimulatedStage(stage)
         self.fs = self.stage.params.sample_rate_hz
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -151,15 +151,15 @@ class TargetEmulator:
             self._handle(ftype, payload, addr)
             self.rx_seq.accept(ftype, seq)
             return
-        if sid in self.pending:
-            peer, codec = self.pending[sid]
+        if sid in self.handshakes:
+            peer, codec = self.handshakes[sid]
             if addr != peer:
                 raise bp.ForeignError("foreign source %s for the session opened by %s" % (addr, peer))
             ftype, seq, payload = codec.decode(data)
             if ftype != bp.CONFIG:
                 raise bp.FrameError("a new session starts with CONFIG, got type %d" % ftype)
             self._handle(ftype, payload, addr, codec=codec)      # the session starts if CONFIG is taken
-            del self.pending[sid]
+            del self.handshakes[sid]
             self.rx_seq.reset()
             self.rx_seq.accept(ftype, seq)
             return
@@ -171,9 +171,9 @@ class TargetEmulator:
             raise bp.FrameError("HELLO during an experiment")
         target_nonce = secrets.token_bytes(bp.NONCE_BYTES)
         sid, session_key = bp.derive_session(self._key, client_nonce, target_nonce)
-        self.pending[sid] = (addr, bp.V2Codec(session_key, sid))
-        while len(self.pending) > 8:                               # the oldest unfinished handshakes go
-            del self.pending[next(iter(self.pending))]
+        self.handshakes[sid] = (addr, bp.V2Codec(session_key, sid))
+        while len(self.handshakes) > 8:                               # the oldest unfinished handshakes go
+            del self.handshakes[next(iter(self.handshakes))]
         self.sock.sendto(self.hello_codec.encode(bp.WELCOME, 0, bp.welcome_payload(client_nonce, target_nonce)),
                          addr)
 

@@ -49,18 +49,30 @@ class TargetEmulatorNode(Node):
                                      key=bp.load_key(self.params["key_file"]) if self.params["key_file"] else None,
                                      allow_v1=self.params["allow_v1"])
         self.stop = threading.Event()
-        self.thread = threading.Thread(target=self.target.serve, args=(self.stop,), daemon=True)
+        self.died = ""                       # the real-time thread's exception, if it ever raises
+        self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
         self.pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._diagnostics)
         self.get_logger().info("target emulator on udp://%s:%d, stage %s, protocol version %d"
                                % (self.target.address + (stage.name, self.target.version)))
 
+    def _serve(self):
+        try:
+            self.target.serve(self.stop)
+        except Exception as exc:             # a bug, not bad input (that is dropped and counted): say so loudly
+            import traceback
+            self.died = "%s: %s" % (type(exc).__name__, exc)
+            self.get_logger().error("target thread died, the target no longer answers: %s\n%s"
+                                    % (self.died, traceback.format_exc()))
+
     def _diagnostics(self):
         st = DiagnosticStatus(name="piezo/target_emulator", hardware_id="udp:%d" % self.target.address[1])
-        st.level = DiagnosticStatus.ERROR if self.target.fault else DiagnosticStatus.OK
+        st.level = DiagnosticStatus.ERROR if self.target.fault or self.died else DiagnosticStatus.OK
         st.message = ("fault %d (%s)" % (self.target.fault, FAULT_TEXT.get(self.target.fault, "?"))
                       if self.target.fault else "ok")
+        if self.died:
+            st.message = "target thread died: %s" % self.died
         st.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(self.target.counts.items())]
         st.values.append(KeyValue(key="u_v", value=repr(self.target.u_last)))
         arr = DiagnosticArray(status=[st])
