@@ -51,6 +51,8 @@ def proc_stats(pid):
         fds = len(os.listdir("/proc/%d/fd" % pid))
     except (FileNotFoundError, ProcessLookupError):
         return None
+    if "VmRSS" not in st:                    # exited, not yet reaped
+        return None
     return int(st["VmRSS"].split()[0]) / 1024.0, fds, int(st["Threads"])
 
 
@@ -141,8 +143,10 @@ class Runner:
 
     def close(self):
         self.watch.close()
-        self.caller.close()
-        return self.la.stop(check=False)
+        try:
+            return self.la.stop(check=False)     # first: nothing of the graph is left running
+        finally:
+            self.caller.close()
 
 
 def wait_bag(bag, timeout_s=120.0):
@@ -252,6 +256,9 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench"))
     a = ap.parse_args(argv)
     which = a.only or ["bridge_10min", "sim_1h", "sim_1000"]
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)     # Ctrl-C: KeyboardInterrupt, graphs stopped
     rows, failures = [], []
     with tempfile.TemporaryDirectory(prefix="piezo-soak-") as tmp:
         if "bridge_10min" in which:

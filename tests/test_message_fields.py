@@ -25,21 +25,21 @@ ALLOWED = {
     "Result": {"position_um": "only for samples references", "lost_blocks": "none lost",
                "metrics.lost_blocks": "none lost", "metrics.header.stamp.nanosec": "may be 0"},
     "Feedback": set(),
-    "TelemetryAck": set(),
+    "BlockAck": set(),
 }
 
 
 def test_every_message_type_of_the_graph_has_every_field_with_a_value_set(ros, tmp_path):
     from piezo_bringup.launcher import GRAPHS, Launcher
     from piezo_msgs.action import RunExperiment
-    from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock, TelemetryAck, \
+    from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock, BlockAck, \
         TelemetryBlock, TrackingMetrics
     from piezo_ros.common import ACK_QOS, BLOCK_QOS, LATCHED_QOS, SPEC_QOS
     got = {}
     topics = [(ExperimentSpec, "/piezo/experiment", SPEC_QOS), (ReferenceBlock, "/piezo/reference", BLOCK_QOS),
               (FeedForwardBlock, "/piezo/feedforward", BLOCK_QOS), (TelemetryBlock, "/piezo/telemetry", BLOCK_QOS),
               (TrackingMetrics, "/piezo/metrics", 10), (PiezoModel, "/piezo/model", LATCHED_QOS),
-              (TelemetryAck, "/piezo/telemetry_ack", ACK_QOS)]
+              (BlockAck, "/piezo/block_ack", ACK_QOS)]
 
     def keep(m):
         if getattr(m, "seq", 1) >= 1:          # a later block: seq and first_sample are not 0 by nature

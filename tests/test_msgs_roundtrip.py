@@ -60,7 +60,7 @@ def echo():
 
 
 MSGS = ["ReferenceBlock", "FeedForwardBlock", "TelemetryBlock", "BoucWenParams", "LinearModel", "NotchParams",
-        "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec", "LoopSample", "TelemetryAck"]   # every one
+        "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec", "LoopSample", "BlockAck"]   # every one
 
 
 @pytest.mark.parametrize("name", MSGS)

@@ -18,7 +18,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TrackingMetrics.msg"
   "msg/ExperimentSpec.msg"
   "msg/LoopSample.msg"
-  "msg/TelemetryAck.msg"
+  "msg/BlockAck.msg"
   "srv/SetServo.srv"
   "srv/ResetLoop.srv"
   "action/RunExperiment.action"

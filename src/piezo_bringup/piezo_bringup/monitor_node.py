@@ -19,7 +19,7 @@ from rclpy.node import Node
 from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
 from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
-                              Param, ParameterSet, as_numpy, telemetry_acker)
+                              Param, ParameterSet, as_numpy, block_acker)
 from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
 
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
@@ -96,7 +96,7 @@ class MonitorNode(Node):
         self.create_subscription(TelemetryBlock, TOPIC_TELEMETRY, self._on_telemetry, BLOCK_QOS)
         self.specs = {}
         self.tallies = {}
-        self.acker = telemetry_acker(self)      # flow control: a simulation waits for what it processed
+        self.acker = block_acker(self, TOPIC_TELEMETRY)      # flow control: a simulation waits for what it processed
         self.early = EarlyMessages()   # telemetry that came before its experiment's announcement
         self.last = None
         self.alarm = None

@@ -27,7 +27,7 @@ import importlib
 from rclpy.node import Node
 
 from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param,
-                              ParameterSet, telemetry_acker)
+                              ParameterSet, block_acker)
 from piezo_ros.conversions import decimation, loop_samples_cdr, stamp_ns
 
 from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore
@@ -71,7 +71,7 @@ class RecorderNode(Node):
         self.early = EarlyMessages(self.params["max_early_messages"])   # (topic, t, data) before the spec
         self.unrecorded = {}     # experiments announced without a bag_path, or whose bag is closed (the newest)
         self.latest_model = None
-        self.acker = telemetry_acker(self)      # flow control: a simulation waits for what was recorded
+        self.acker = block_acker(self, "/piezo/telemetry")      # flow control: a simulation waits for what was recorded
         for topic, ty in RECORDED_TOPICS.items():
             pkg, _, name = ty.split("/")
             cls = getattr(importlib.import_module(pkg + ".msg"), name)

@@ -17,7 +17,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezo_msgs.action import RunExperiment
-from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, LoopSample, PiezoModel, TelemetryAck, TelemetryBlock
+from piezo_msgs.msg import BlockAck, ExperimentSpec, FeedForwardBlock, LoopSample, PiezoModel, TelemetryBlock
 from piezo_msgs.srv import ResetLoop, SetServo
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -26,8 +26,8 @@ from rosgraph_msgs.msg import Clock
 
 from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SAMPLE_QOS, SERVICE_RESET,
                               SERVICE_SERVO, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES,
-                              TOPIC_TELEMETRY, TOPIC_TELEMETRY_ACK, ParameterSet, as_numpy, model_from_params,
-                              stage_from_params)
+                              TOPIC_BLOCK_ACK, TOPIC_TELEMETRY, ParameterSet, as_numpy, model_from_params,
+                              block_acker, stage_from_params)
 from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_model
 from piezo_ros.flow import ConsumerWindow
 from piezo_ros.lifecycle import guard_change_state
@@ -69,14 +69,14 @@ class LoopNode(LifecycleNode):
         io = ReentrantCallbackGroup()
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
         self.consumers = ConsumerWindow(self.params["flow_window_blocks"], self.params["consumer_timeout_s"])
-        self.create_subscription(TelemetryAck, TOPIC_TELEMETRY_ACK,
-                                 lambda m: self.consumers.ack(m.experiment_id, m.consumer, m.seq), ACK_QOS,
-                                 callback_group=io)
+        self.create_subscription(BlockAck, TOPIC_BLOCK_ACK, self._on_ack, ACK_QOS, callback_group=io)
         self.feedforward = None
         if self.params["feedforward_source"] == "topic":
             sub = self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS,
                                            callback_group=io)
-            self.feedforward = BufferedFeedForward(lambda: sub.get_publisher_count() > 0, self._stop_reason)
+            acker = block_acker(self, TOPIC_FEEDFORWARD)        # the reference node paces itself by it
+            self.feedforward = BufferedFeedForward(lambda: sub.get_publisher_count() > 0, self._stop_reason,
+                                                   taken=acker.processed, announced=acker.announce)
         self.create_service(SetServo, SERVICE_SERVO, self._on_servo, callback_group=io)
         self.create_service(ResetLoop, SERVICE_RESET, self._on_reset, callback_group=io)
         ActionServer(self, RunExperiment, ACTION_EXPERIMENT, execute_callback=self._execute,
@@ -149,6 +149,10 @@ class LoopNode(LifecycleNode):
         if self.runner is not None:
             self.runner.plant.close()
             self.runner = None
+
+    def _on_ack(self, m):
+        if m.topic == TOPIC_TELEMETRY:
+            self.consumers.ack(m.experiment_id, m.consumer, m.seq)
 
     def _stop_reason(self):
         if self.worker.stopping.is_set():

@@ -42,7 +42,7 @@ PARAMS = {
                                        (0, 1000)),
     "subscriber_timeout_s": Param(10.0, "longest wait for the telemetry subscribers, s", (0.0, 600.0)),
     "flow_window_blocks": Param(WINDOW_BLOCKS, "simulation: run at most this many telemetry blocks ahead of the "
-                                               "slowest consumer that acknowledges (TelemetryAck); real time: unused",
+                                               "slowest consumer that acknowledges (BlockAck); real time: unused",
                                 (ACK_EVERY, 10 ** 6), **_START),
     "consumer_timeout_s": Param(5.0, "a consumer silent this long while waited for is given up for the experiment, s",
                                 (0.1, 600.0), **_START),

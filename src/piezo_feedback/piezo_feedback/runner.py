@@ -286,14 +286,18 @@ class BufferedFeedForward:
     :meth:`put` (any thread) stores a block; :meth:`source` gives the source of one experiment.
     ``publisher_alive()`` says whether anyone still publishes blocks (a source gone for 0.5 s
     ends the experiment); ``stopping()`` (a reason, or None) interrupts a wait.
+    ``announced(experiment_id)`` and ``taken(experiment_id, seq, last)`` tell the producers how far
+    the loop is (flow control, ``piezo_ros.flow``): they run at most a window of blocks ahead.
     """
 
     GONE_AFTER_S = 0.5
 
-    def __init__(self, publisher_alive=lambda: True, stopping=lambda: None, clock=time.monotonic):
+    def __init__(self, publisher_alive=lambda: True, stopping=lambda: None, clock=time.monotonic,
+                 taken=lambda experiment_id, seq, last: None, announced=lambda experiment_id: None):
         self.publisher_alive = publisher_alive
         self.stopping = stopping
         self.clock = clock
+        self.taken, self.announced = taken, announced
         self._blocks = {}
         self._cv = threading.Condition()
 
@@ -341,6 +345,7 @@ class BufferedFeedForward:
                 self._cv.wait(min(left, 0.1))
 
     def source(self, experiment, options):
+        self.announced(experiment.experiment_id)
         return _BufferedSource(self, experiment, options)
 
 
@@ -352,6 +357,8 @@ class _BufferedSource:
     def block(self, first, n, deadline):
         exp, timeout = self.exp, self.options.feedforward_timeout_s
         got = self.buffer.take(exp.experiment_id, first, n, exp.spec["model_version"], deadline)
+        # the loop is past this block (taken, or underrun in real time): the producers may go on
+        self.buffer.taken(exp.experiment_id, first // exp.block_size, first + n >= exp.total)
         if got is not None:
             self.starved = None
             return got[0], got[1], 0

@@ -9,7 +9,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MODEL", "TOPIC_EXPERIMENT",
-           "TOPIC_METRICS", "TOPIC_SAMPLES", "TOPIC_TELEMETRY_ACK", "ACK_QOS", "telemetry_acker",
+           "TOPIC_METRICS", "TOPIC_SAMPLES", "TOPIC_BLOCK_ACK", "ACK_QOS", "block_acker",
            "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
            "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
            "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
@@ -24,7 +24,7 @@ TOPIC_MODEL = "/piezo/model"
 TOPIC_EXPERIMENT = "/piezo/experiment"
 TOPIC_METRICS = "/piezo/metrics"
 TOPIC_SAMPLES = "/piezo/samples"            # decimated per-sample scalars (LoopSample), for plotting
-TOPIC_TELEMETRY_ACK = "/piezo/telemetry_ack"  # consumers' progress: flow control of simulations (piezo_ros.flow)
+TOPIC_BLOCK_ACK = "/piezo/block_ack"        # consumers' progress: flow control of simulations (piezo_ros.flow)
 SAMPLE_TOPIC_RATE_HZ = 1000.0               # their default rate (loop node and recorder)
 TOPIC_LOCKSTEP_MEASUREMENT = "/piezo/lockstep/measurement"   # plant -> feedback, one sample each
 TOPIC_LOCKSTEP_COMMAND = "/piezo/lockstep/command"           # feedback -> plant, one sample each
@@ -264,15 +264,21 @@ class EarlyMessages:
         return [k for k, t in self._since.items() if now - t > seconds]
 
 
-def telemetry_acker(node):
-    """A :class:`piezo_ros.flow.Acker` publishing ``node``'s TelemetryAcks on TOPIC_TELEMETRY_ACK."""
-    from piezo_msgs.msg import TelemetryAck
+_ACK_PUBLISHERS = {}
+
+
+def block_acker(node, topic):
+    """A :class:`piezo_ros.flow.Acker` publishing ``node``'s BlockAcks for the blocks of ``topic``
+    on TOPIC_BLOCK_ACK (one publisher per node, whatever the topics)."""
+    from piezo_msgs.msg import BlockAck
     from .flow import Acker
-    pub = node.create_publisher(TelemetryAck, TOPIC_TELEMETRY_ACK, ACK_QOS)
+    pub = _ACK_PUBLISHERS.get(id(node))
+    if pub is None:
+        pub = _ACK_PUBLISHERS[id(node)] = node.create_publisher(BlockAck, TOPIC_BLOCK_ACK, ACK_QOS)
     name = node.get_name()
 
     def publish(experiment_id, seq):
-        msg = TelemetryAck(consumer=name, experiment_id=experiment_id, seq=int(seq))
+        msg = BlockAck(consumer=name, topic=topic, experiment_id=experiment_id, seq=int(seq))
         msg.header.stamp = node.get_clock().now().to_msg()
         pub.publish(msg)
     return Acker(publish)

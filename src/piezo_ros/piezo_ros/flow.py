@@ -1,17 +1,19 @@
-"""Flow control of simulated experiments: the loop never runs more than a window of telemetry
-blocks ahead of its slowest consumer.
+"""Flow control of simulated experiments: a producer of blocks never runs more than a window of
+blocks ahead of its slowest consumer -- the loop ahead of monitor and recorder (telemetry), the
+reference node ahead of the loop (the loop acknowledges the feed-forward blocks it takes; the
+feed-forward node in between turns each reference block into one feed-forward block at once).
 
 A simulation computes samples faster than real time; reliable DDS with KEEP_ALL keeps every
 block that a slower subscriber has not taken yet -- in the writer's history and in the reader's
 -- so without flow control those queues, and the memory of every node, grow with the length of
-the experiment.  Consumers (monitor, recorder) publish a TelemetryAck every ``ACK_EVERY`` blocks
-they have processed (:class:`Acker`); the loop waits in :meth:`ConsumerWindow.wait_room` before
-publishing block ``seq`` until every consumer of the experiment is at most ``window`` blocks
-behind.  A consumer that acknowledges nothing for ``timeout_s`` while it is waited for is given up
-for that experiment (and said so), so a dead consumer never stalls the loop.  Real-time runs do
-not wait: the stage's clock does not stop.
+the experiment.  Consumers publish a BlockAck every ``ACK_EVERY`` blocks they have processed
+(:class:`Acker`); the loop waits in :meth:`ConsumerWindow.wait_room` before publishing block
+``seq`` until every consumer of the experiment is at most ``window`` blocks behind (the reference
+node, in a timer, asks :meth:`ConsumerWindow.has_room`).  A consumer that acknowledges nothing for
+``timeout_s`` while it is waited for is given up for that experiment (and said so), so a dead
+consumer never stalls a producer.  A real-time loop does not wait: the stage's clock does not stop.
 
-:class:`ConsumerWindow` holds no ROS: the loop node feeds it the acks it receives.
+:class:`ConsumerWindow` holds no ROS: the nodes feed it the acks they receive.
 """
 import threading
 import time
@@ -49,30 +51,40 @@ class ConsumerWindow:
         with self._cv:
             return {c: s for c, (s, _) in self._acks.get(experiment_id, {}).items()}
 
+    def _room(self, experiment_id, seq, newly):
+        """True if block ``seq`` may go; consumers silent for ``timeout_s`` are given up (into ``newly``)."""
+        now = self.clock()
+        given_up = self._given_up.setdefault(experiment_id, set())
+        behind = {c: (s, t) for c, (s, t) in self._acks.get(experiment_id, {}).items()
+                  if c not in given_up and seq - s > self.window}
+        for c, (s, t) in behind.items():
+            if now - t > self.timeout_s:
+                given_up.add(c)
+                newly.append(c)
+        return all(c in given_up for c in behind)
+
+    def has_room(self, experiment_id, seq):
+        """(may block ``seq`` go now, consumers given up by this call) -- for a producer that must not
+        block (a timer callback)."""
+        newly = []
+        with self._cv:
+            return self._room(experiment_id, seq, newly), newly
+
     def wait_room(self, experiment_id, seq, abort=lambda: False, poll_s=0.05):
         """Block until every consumer of ``experiment_id`` has processed block ``seq - window``
         (or has been silent for ``timeout_s``: then it is given up, and returned in the list);
         ``abort()`` true ends the wait.  Returns the consumers given up by this call."""
         newly = []
         with self._cv:
-            while True:
-                now = self.clock()
-                given_up = self._given_up.setdefault(experiment_id, set())
-                behind = {c: (s, t) for c, (s, t) in self._acks.get(experiment_id, {}).items()
-                          if c not in given_up and seq - s > self.window}
-                for c, (s, t) in behind.items():
-                    if now - t > self.timeout_s:
-                        given_up.add(c)
-                        newly.append(c)
-                if all(c in given_up for c in behind) or abort():
-                    return newly
+            while not self._room(experiment_id, seq, newly) and not abort():
                 self._cv.wait(poll_s)
+        return newly
 
 
 class Acker:
     """A consumer's acknowledgements: :meth:`announce` when it takes on an experiment,
     :meth:`processed` after each block (publishes every ``ACK_EVERY`` blocks and on the last).
-    ``publish(experiment_id, seq)`` sends one TelemetryAck."""
+    ``publish(experiment_id, seq)`` sends one BlockAck."""
 
     def __init__(self, publish, every=ACK_EVERY):
         self.publish, self.every = publish, int(every)
