@@ -28,7 +28,7 @@ class ReferenceNode(Node):
             # a deeper window than the telemetry's: the feed-forward node sits in between, and a shallow
             # one starved the loop (100 blocks: about half the throughput of 1000 here)
             "flow_window_blocks": Param(4 * WINDOW_BLOCKS, "run at most this many blocks ahead of the loop's "
-                                                       "acknowledged feed-forward blocks", (ACK_EVERY, 10 ** 6),
+                                                           "acknowledged feed-forward blocks", (ACK_EVERY, 10 ** 6),
                                         read_only=True),
             "consumer_timeout_s": Param(5.0, "a loop silent this long is not waited for, s", (0.1, 600.0),
                                         read_only=True),
