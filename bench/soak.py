@@ -12,8 +12,10 @@ Three runs, each on a freshly launched graph, every node process watched once a 
 * ``sim_1000``: ``--experiments`` (1000) consecutive recorded 0.1 s experiments through the
   simulated graph: all succeed, every bag closed.
 
-For each run and node: growth of resident memory, descriptors and threads from the first tenth
-of the run to the last (the maximum over each tenth), each against its stated bound.  Exit code 1
+For each run and node: growth of resident memory (the maximum over each tenth), descriptors and
+threads (the minimum over each tenth: what stays open between experiments, an open bag or a running
+experiment's thread is not a leak) from the first tenth of the run to the last, each against its
+stated bound.  Exit code 1
 if a bound is exceeded or an experiment failed.
 """
 import argparse
@@ -88,7 +90,8 @@ class Watch:
 
 
 def growth_rows(run, watch, t0, t1, rows, failures):
-    """First tenth -> last tenth of [t0, t1] for every node: RSS, descriptors, threads."""
+    """First tenth -> last tenth of [t0, t1] for every node: RSS (max of each tenth), descriptors and
+    threads (min of each tenth)."""
     span = t1 - t0
     for name in watch.pids:
         w = watch.window(name, t0, t1)
@@ -97,13 +100,14 @@ def growth_rows(run, watch, t0, t1, rows, failures):
         if not first or not last:
             failures.append("%s %s: no samples of the run" % (run, name))
             continue
-        for i, (what, unit, bound) in enumerate((("rss_growth_mb", "MB", RSS_GROWTH_BOUND_MB),
-                                                 ("fd_growth", "descriptors", FD_GROWTH_BOUND),
-                                                 ("thread_growth", "threads", THREAD_GROWTH_BOUND)), start=1):
-            a, b = max(s[i] for s in first), max(s[i] for s in last)
+        for i, (what, unit, bound, pick) in enumerate((("rss_growth_mb", "MB", RSS_GROWTH_BOUND_MB, max),
+                                                       ("fd_growth", "descriptors", FD_GROWTH_BOUND, min),
+                                                       ("thread_growth", "threads", THREAD_GROWTH_BOUND, min)),
+                                                      start=1):
+            a, b = pick(s[i] for s in first), pick(s[i] for s in last)
             g = b - a
-            rows.append(row("soak_%s_%s_%s" % (run, name, what), g,
-                            "%s, max of the last tenth - max of the first (%.4g -> %.4g)" % (unit, a, b), bound))
+            rows.append(row("soak_%s_%s_%s" % (run, name, what), g, "%s, %s of the last tenth - %s of the first "
+                            "(%.4g -> %.4g)" % (unit, pick.__name__, pick.__name__, a, b), bound))
             if g > bound:
                 failures.append("%s %s: %s %.4g > bound %g" % (run, name, what, g, bound))
 
