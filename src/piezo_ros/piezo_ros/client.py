@@ -119,6 +119,7 @@ class SpunNode:
     def close(self):
         import rclpy
         self.executor.shutdown()
+        self.thread.join(5.0)          # the spinning thread is done before the node and the context go
         self.node.destroy_node()
         if self.owns_rclpy:
             rclpy.try_shutdown()
