@@ -24,6 +24,7 @@ sequence number.  Everything else is refused and counted (``auth_rejected``,
 """
 import collections
 import secrets
+import select
 import socket
 import struct
 import time
@@ -324,8 +325,8 @@ class TargetEmulator:
                     due -= n
                 next_t = self.t_start + (self.done + self.chunk) / self.fs
                 time.sleep(max(0.0, min(next_t - time.monotonic(), 0.002)))
-            else:
-                time.sleep(idle_sleep_s)
+            else:                                    # idle: sleep until a datagram comes (or 10 ms)
+                select.select([self.sock], [], [], 0.01)
 
     def close(self):
         self.sock.close()
