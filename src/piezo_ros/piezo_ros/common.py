@@ -264,17 +264,15 @@ class EarlyMessages:
         return [k for k, t in self._since.items() if now - t > seconds]
 
 
-_ACK_PUBLISHERS = {}
-
-
 def block_acker(node, topic):
     """A :class:`piezo_ros.flow.Acker` publishing ``node``'s BlockAcks for the blocks of ``topic``
     on TOPIC_BLOCK_ACK (one publisher per node, whatever the topics)."""
     from piezo_msgs.msg import BlockAck
     from .flow import Acker
-    pub = _ACK_PUBLISHERS.get(id(node))
+    pub = getattr(node, "_piezo_block_ack_pub", None)
     if pub is None:
-        pub = _ACK_PUBLISHERS[id(node)] = node.create_publisher(BlockAck, TOPIC_BLOCK_ACK, ACK_QOS)
+        pub = node.create_publisher(BlockAck, TOPIC_BLOCK_ACK, ACK_QOS)
+        node._piezo_block_ack_pub = pub        # kept on the node: it lives and dies with it
     name = node.get_name()
 
     def publish(experiment_id, seq):
