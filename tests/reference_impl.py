@@ -61,7 +61,10 @@ class RefStage:
         self.k = 0
         self.h = 0.0
         self.vp = v0
-        w0 = params.bouc_wen.d * v0
+        self.rate = 0.0                      # |dV/dt| low-passed (rate-dependent stages)
+        hy = params.hysteresis
+        self.plays = None if hy is None else [v0] * len(hy.thresholds_v)
+        w0 = params.bouc_wen.d * v0 if hy is None else sum(hy.weights_um_per_v) * v0 + hy.quadratic_um_per_v2 * v0 ** 2
         self.c = params.creep_gain * w0
         xs = np.linalg.solve(np.eye(self.n) - Ad, Bd[:, 0] * (w0 + self.c))
         self.x = xs.tolist()
@@ -89,9 +92,21 @@ class RefStage:
         v = min(max(v, p.amp_range_v[0]), p.amp_range_v[1])
         bw = p.bouc_wen
         dV = v - self.vp
-        self.h = self.h + bw.alpha * dV - bw.beta * abs(dV) * self.h - bw.gamma * dV * abs(self.h)
+        rho = 1.0
+        if p.rate_dependence is not None:
+            a = math.exp(-p.dt_s / p.rate_dependence.tau_s)
+            self.rate = a * self.rate + (1 - a) * abs(dV) / p.dt_s
+            rho = 1.0 + p.rate_dependence.gain_s_per_v * self.rate
         self.vp = v
-        w = bw.d * v - self.h
+        if self.plays is None:
+            b, g = bw.beta * rho, bw.gamma * rho
+            self.h = self.h + bw.alpha * dV - b * abs(dV) * self.h - g * dV * abs(self.h)
+            w = bw.d * v - self.h
+        else:
+            hy = p.hysteresis
+            for i, r in enumerate(hy.thresholds_v):
+                self.plays[i] = min(max(self.plays[i], v - rho * r), v + hy.down_ratio * rho * r)
+            w = sum(wt * z for wt, z in zip(hy.weights_um_per_v, self.plays)) + hy.quadratic_um_per_v2 * v * v
         self.c = self.a_creep * self.c + (1 - self.a_creep) * p.creep_gain * w
         w += self.c
         self.x = [sum(self.Ad[i][j] * self.x[j] for j in range(self.n)) + self.Bd[i] * w for i in range(self.n)]

@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from piezo_core.metrics import compute_metrics, e_max_abs, e_pv, e_rms, steady_state_window, tracking_error
+from piezo_core.metrics import (compute_metrics, e_max_abs, e_pv, e_rms, scan_metrics, steady_state_window,
+                                step_metrics, tracking_error)
 
 
 def test_sine_error_closed_forms():
@@ -70,3 +71,65 @@ def test_accumulator_gaps_order_and_bad_values():
         acc.add(20, [np.nan])
     with pytest.raises(ValueError, match="no error samples"):
         MetricsAccumulator(5).result()
+
+
+def _second_order_step(t, zeta, wn):
+    wd = wn * math.sqrt(1 - zeta * zeta)
+    return 1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta * zeta) * np.sin(wd * t))
+
+
+@pytest.mark.parametrize("zeta, f_n", [(0.3, 100.0), (0.6, 40.0), (0.05, 300.0)])
+def test_step_metrics_against_the_second_order_closed_form(zeta, f_n):
+    import scipy.optimize
+    fs, wn, height, y0 = 20000.0, 2 * math.pi * f_n, 2.0, 1.0
+    k0 = 200
+    t = np.arange(int(fs * 12 / (zeta * f_n))) / fs
+    y = y0 + height * np.where(t >= k0 / fs, _second_order_step(np.maximum(t - k0 / fs, 0), zeta, wn), 0.0)
+    m = step_metrics(y, fs, k0, y0, y0 + height, abs_band_um=0.1)
+    g = lambda tau, c: _second_order_step(np.array([tau]), zeta, wn)[0] - c  # noqa: E731
+    wd = wn * math.sqrt(1 - zeta ** 2)
+    t10 = scipy.optimize.brentq(g, 0, math.pi / wd, args=(0.1,))
+    t90 = scipy.optimize.brentq(g, 0, math.pi / wd, args=(0.9,))
+    dt = 1 / fs
+    assert m.rise_time_s == pytest.approx(t90 - t10, abs=0.02 * dt + 1e-4 * (t90 - t10))
+    os_exact = math.exp(-math.pi * zeta / math.sqrt(1 - zeta ** 2))
+    miss = wn * wn * (1 + os_exact) * (dt / 2) ** 2 / 2       # a sample misses the peak by at most this
+    assert 100 * (os_exact - miss) - 1e-9 <= m.overshoot_pct <= 100 * os_exact + 1e-9
+
+    def settle(band):      # the last exit from the band: the extremum envelope, then the crossing
+        ext = [j * math.pi / wd for j in range(1, 10000)
+               if abs(_second_order_step(np.array([j * math.pi / wd]), zeta, wn)[0] - 1) > band]
+        j_last = ext[-1]
+        sign = 1.0 if _second_order_step(np.array([j_last]), zeta, wn)[0] > 1 else -1.0
+        return scipy.optimize.brentq(lambda tau: sign * g(tau, 1.0) - band, j_last, j_last + math.pi / wd)
+    assert m.settling_time_1pct_s == pytest.approx(settle(0.01), abs=0.25 * dt)     # interpolated: within 1/4 sample
+    assert m.settling_time_abs_s == pytest.approx(settle(0.1 / height), abs=0.25 * dt)
+    # a downward step is the mirror image
+    down = step_metrics(2 * y0 - y, fs, k0, y0, y0 - height)
+    assert down.rise_time_s == pytest.approx(m.rise_time_s, rel=1e-9)
+    assert down.overshoot_pct == pytest.approx(m.overshoot_pct, rel=1e-9)
+
+
+def test_step_metrics_unsettled_and_bad_input():
+    y = np.concatenate([np.zeros(10), np.linspace(0, 1, 50), np.full(40, 1.5)])
+    m = step_metrics(y, 1000.0, 10, 0.0, 1.0)
+    assert m.settling_time_1pct_s is None and m.overshoot_pct == pytest.approx(50.0)
+    with pytest.raises(ValueError, match="no height"):
+        step_metrics(y, 1000.0, 10, 1.0, 1.0)
+    with pytest.raises(ValueError, match="outside the record"):
+        step_metrics(y, 1000.0, 500, 0.0, 1.0)
+
+
+def test_scan_metrics_percent_and_linear_part():
+    t = np.arange(4000) / 20000.0
+    r = 2.0 * np.sin(2 * math.pi * 50 * t)
+    e = 0.01 * np.cos(2 * math.pi * 50 * t)
+    m = scan_metrics(e, r, mask=np.abs(r) < 1.0)
+    assert m["range_um"] == pytest.approx(4.0, rel=1e-6)
+    assert m["e_rms_pct"] == pytest.approx(100 * 0.01 / math.sqrt(2) / 4.0, rel=1e-3)
+    lin = m["linear"]
+    assert lin["fraction"] == pytest.approx(1 / 3, abs=4 / 400)       # 4 crossings per 400-sample period
+    # |r| < A/2 is where |cos| > sqrt(3)/2: the error's rms there is above the whole record's
+    assert lin["e_rms_um"] > m["e_rms_um"]
+    with pytest.raises(ValueError, match="does not move"):
+        scan_metrics(e, np.ones_like(e))

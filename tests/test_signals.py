@@ -4,8 +4,8 @@ import pytest
 import scipy.signal
 from numpy.testing import assert_allclose
 
-from piezo_core.signals import (BandLimitedNoise, Chirp, Multisine, Recorded, Sine, Step, Triangle, make_signal,
-                                smoothstep5)
+from piezo_core.signals import (BandLimitedNoise, Chirp, Multisine, Raster, Recorded, Sine, Step, Triangle,
+                                make_signal, smoothstep5)
 
 FS = 20000.0
 
@@ -14,6 +14,7 @@ FS = 20000.0
     Sine(40.0, 2.0, 6.0, duration_s=0.5, ramp_s=0.1, fade_s=0.05),
     Multisine([10, 20, 30, 40, 50], 0.5, 6.0, duration_s=0.5, ramp_s=0.1, fade_s=0.1),
     Chirp(1.0, 100.0, 1.0, 2.0, duration_s=0.5),
+    Raster(25.0, 2.0, 6.0, turnaround_fraction=0.2, duration_s=0.5, ramp_s=0.1, fade_s=0.05),
 ])
 def test_derivatives_match_finite_differences(sig):
     pos, vel, acc = sig.evaluate()
@@ -69,3 +70,44 @@ def test_make_signal_roundtrip_and_malformed_specs():
         Sine(15000.0, 1.0)
     with pytest.raises(ValueError, match="lead-in"):
         Sine(10.0, 1.0, duration_s=0.1, ramp_s=0.1)
+
+
+@pytest.mark.parametrize("f_hz, frac", [(25.0, 0.2), (50.0, 0.3), (10.0, 0.05)])
+def test_raster_lines_turnarounds_and_linear_part(f_hz, frac):
+    r = Raster(f_hz, 2.0, 5.0, turnaround_fraction=frac, duration_s=4 / f_hz)
+    pos, vel, acc = r.evaluate()
+    T, L, v = 1 / f_hz, frac / (2 * f_hz), r.line_velocity
+    assert v == pytest.approx(4.0 / (T / 2 - 5 * L / 16), rel=1e-15)
+    # the range is exactly offset +- amplitude, reached at the turnarounds' centres (quarter periods)
+    apex = r.evaluate(0, 1, shift_samples=FS * T / 4)
+    assert apex[0][0] == pytest.approx(7.0, abs=1e-12) and abs(apex[1][0]) < 1e-9 * v
+    assert pos.max() <= 7.0 + 1e-12 and pos.min() >= 3.0 - 1e-12
+    assert pos.max() > 7.0 - 1e-6 and pos.min() < 3.0 + 1e-6
+    # derivatives exact: a fine central difference of the analytic position
+    h = 1e-3                                                            # samples
+    for k0 in (0, int(FS * T / 4) - 7, int(FS * (T / 2 + L / 2)) - 3, int(FS * 0.77 * T)):
+        p_plus = r.evaluate(k0, 50, shift_samples=h)[0]
+        p_minus = r.evaluate(k0, 50, shift_samples=-h)[0]
+        p, vv, aa = r.evaluate(k0, 50)
+        assert_allclose((p_plus - p_minus) / (2 * h / FS), vv, rtol=0, atol=1e-6 * v)
+        assert_allclose((p_plus - 2 * p + p_minus) / (h / FS) ** 2, aa, rtol=0, atol=2e-3 * (4 * v / L))
+    # continuity and the bound on acceleration (1.875 is the peak of the quintic step's slope)
+    assert np.max(np.abs(np.diff(pos))) <= v / FS * (1 + 1e-9)
+    assert np.max(np.abs(acc)) <= 1.875 * 2 * v / L * (1 + 1e-9)
+    # the linear part: constant velocity, the stated share of the time
+    m = r.linear_mask()
+    assert np.all(np.abs(np.abs(vel[m]) - v) == 0)
+    assert m.mean() == pytest.approx(1 - frac, abs=2 / (FS * T))
+    # close to the plain triangle (the turnarounds cut the corners by v L 11/32 at most)
+    tri = Triangle(f_hz, 2.0, 5.0, duration_s=4 / f_hz).evaluate()[0]
+    assert np.max(np.abs(pos - tri)) <= v * L * 11 / 32 + 4.0 * 5 * L / 16 / (T / 2) + 1e-9
+    assert make_signal(r.describe()).describe() == r.describe()
+
+
+def test_raster_refuses_bad_parameters():
+    with pytest.raises(ValueError, match="turnaround_fraction"):
+        Raster(25.0, 2.0, turnaround_fraction=0.0)
+    with pytest.raises(ValueError, match="frequency_hz"):
+        Raster(5000.0, 2.0)
+    with pytest.raises(ValueError, match="lead-in"):
+        Raster(25.0, 2.0, duration_s=0.1, ramp_s=0.1)

@@ -42,6 +42,63 @@ def test_stage_matches_reference_implementation_without_quantisation():
     assert_allclose(y, yr, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("profile", ["play_hysteresis", "rate_dependent", "second_mode", "payload", "realistic"])
+def test_profiles_beyond_the_model_match_the_reference_implementation(profile):
+    p = load_stage_profile(profile).with_changes(dac_bits=0, adc_bits=0)
+    t = np.arange(6000) / 20000
+    u = 4 + 3 * np.sin(2 * np.pi * 60 * t) * np.minimum(1, t / 0.05) + 1.5 * np.sin(2 * np.pi * 7 * t)
+    y = SimulatedStage(p).process(u)
+    ref = RefStage(p)
+    yr = []
+    for uk in u:
+        ref.advance(uk)
+        yr.append(ref.measure())
+    assert_allclose(y, yr, rtol=0, atol=1e-11)
+
+
+def _loop_width(params, f_hz, cycles=12):
+    """Largest gap between the descending and ascending branches of the quasi-static output
+    (dynamics pushed to 8 kHz) over a 0-10 V sine, in um."""
+    p = params.with_changes(noise_std_um=0.0, creep_gain=0.0, delay_samples=0, dac_bits=0, adc_bits=0,
+                            amp_slew_v_per_s=1e9, modes=[{"f_n_hz": 8000.0, "zeta": 0.7}], payload=None)
+    n = int(20000 / f_hz)
+    t = np.arange(cycles * n) / 20000
+    u = 5 - 5 * np.cos(2 * np.pi * f_hz * t)
+    x = SimulatedStage(p).process(u, return_true=True)[1][-n:]
+    u = u[-n:]
+    up = np.arange(n) < n // 2
+    grid = np.linspace(1, 9, 81)
+    xu = np.interp(grid, u[up], x[up])
+    xd = np.interp(grid, u[~up][::-1], x[~up][::-1])
+    return float(np.max(xd - xu))
+
+
+def test_rate_dependent_loop_widens_with_frequency_and_play_loop_is_asymmetric():
+    rd = load_stage_profile("rate_dependent")
+    ratios = [_loop_width(rd, f) / _loop_width(rd.with_changes(rate_dependence=None), f) for f in (1, 40, 100, 150)]
+    assert ratios[0] == pytest.approx(1.0, abs=0.02)
+    assert ratios[1] < ratios[2] < ratios[3] and ratios[3] > 1.6
+    play = load_stage_profile("play_hysteresis")
+    assert _loop_width(play, 1) > 2 * _loop_width(PAPER, 1)
+    symmetric = play.with_changes(hysteresis=dict(play.to_dict()["hysteresis"], down_ratio=1.0))
+    # asymmetric thresholds: the turning points differ from the symmetric operator's
+    assert abs(_loop_width(play, 1) - _loop_width(symmetric, 1)) > 0.01
+
+
+def test_payload_lowers_the_first_mode_by_the_mass_ratio():
+    p = load_stage_profile("payload")
+    num, den = p.linear_tf()
+    poles = np.roots(den)
+    f = np.sort(np.abs(poles)) / (2 * math.pi)
+    m, dm = p.payload.moving_mass_kg, p.payload.payload_kg
+    assert f[0] == pytest.approx(PAPER.modes[0].f_n_hz * math.sqrt(m / (m + dm)), rel=1e-9)
+    # same stiffness: the static gain is unchanged; same damping coefficient c = 2 zeta w m
+    assert num[-1] / den[-1] == pytest.approx(1.0, rel=1e-12)
+    w0, w1 = 2 * math.pi * PAPER.modes[0].f_n_hz, 2 * math.pi * f[0]
+    zeta1 = -np.real(poles[np.argmin(np.abs(poles))]) / w1
+    assert 2 * zeta1 * w1 * (m + dm) == pytest.approx(2 * PAPER.modes[0].zeta * w0 * m, rel=1e-9)
+
+
 def test_static_gain_includes_creep():
     p = PAPER.with_changes(noise_std_um=0.0, adc_bits=0, dac_bits=0)
     st = SimulatedStage(p)
@@ -101,3 +158,17 @@ def test_malformed_profiles_raise():
         load_stage_profile("/nonexistent/stage.yaml")
     with pytest.raises(ValueError, match="non-finite"):
         SimulatedStage(PAPER).process([1.0, float("inf")])
+    with pytest.raises(ValueError, match="hysteresis kind"):
+        PAPER.with_changes(hysteresis={"kind": "preisach"})
+    with pytest.raises(ValueError, match="ascending"):
+        PAPER.with_changes(hysteresis={"kind": "prandtl_ishlinskii", "thresholds_v": [1.0, 0.5],
+                                       "weights_um_per_v": [1.0, 0.1]})
+    with pytest.raises(ValueError, match="as many weights"):
+        PAPER.with_changes(hysteresis={"kind": "prandtl_ishlinskii", "thresholds_v": [0.0, 0.5],
+                                       "weights_um_per_v": [1.0]})
+    with pytest.raises(ValueError, match="rate gain"):
+        PAPER.with_changes(rate_dependence={"gain_s_per_v": -1.0})
+    with pytest.raises(ValueError, match="moving_mass"):
+        PAPER.with_changes(payload={"moving_mass_kg": 0.0, "payload_kg": 0.01})
+    with pytest.raises(ValueError, match="payload"):
+        PAPER.with_changes(payload={"mass": 1.0})

@@ -1,7 +1,9 @@
-"""Tracking metrics of the paper (Sect. 4.1).
+"""Tracking metrics of the paper (Sect. 4.1), scan metrics and step-response metrics.
 
 ``error(k) = x(k) - x_d(k)`` (measured minus desired), ``e_pv = max(error) - min(error)``,
-``e_rms = sqrt(mean(error^2))``; also ``max |error|``.  All in um.
+``e_rms = sqrt(mean(error^2))``; also ``max |error|``.  All in um.  :func:`scan_metrics` adds them
+as % of the scan range (peak-to-peak of the reference) and over a mask (a raster's linear part);
+:func:`step_metrics` gives rise time (10-90 %), overshoot and settling times.
 """
 import math
 from dataclasses import dataclass, asdict
@@ -11,7 +13,7 @@ import numpy as np
 from .validation import PiezoValueError, require_finite_array
 
 __all__ = ["tracking_error", "e_pv", "e_rms", "e_max_abs", "TrackingMetrics", "compute_metrics",
-           "steady_state_window", "MetricsAccumulator"]
+           "steady_state_window", "MetricsAccumulator", "StepMetrics", "step_metrics", "scan_metrics"]
 
 
 def tracking_error(x_um, x_d_um):
@@ -148,3 +150,96 @@ def compute_metrics(error_um, n_samples=None, settle_samples=0):
     acc = MetricsAccumulator(w.start)
     acc.add(w.start, e[w])
     return acc.result()
+
+
+def scan_metrics(error_um, reference_um, mask=None):
+    """e_pv, e_rms (um and % of the scan range ``ptp(reference)``) of ``error_um``, and the same over
+    the samples where ``mask`` is true (a raster's linear part) under ``"linear"``, with the
+    fraction of samples it keeps."""
+    e = require_finite_array("error [um]", error_um)
+    r = require_finite_array("reference [um]", reference_um)
+    if e.shape != r.shape:
+        raise PiezoValueError("error (%d) and reference (%d) differ in length" % (e.size, r.size))
+    rng = float(np.ptp(r))
+    if not rng > 0:
+        raise PiezoValueError("the reference does not move: no scan range for percentages")
+
+    def part(x):
+        m = compute_metrics(x)
+        return {"e_pv_um": m.e_pv_um, "e_rms_um": m.e_rms_um, "e_max_abs_um": m.e_max_abs_um,
+                "e_pv_pct": 100.0 * m.e_pv_um / rng, "e_rms_pct": 100.0 * m.e_rms_um / rng}
+    out = dict(part(e), range_um=rng, n_samples=int(e.size))
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != e.shape:
+            raise PiezoValueError("mask (%d) and error (%d) differ in length" % (mask.size, e.size))
+        if not mask.any():
+            raise PiezoValueError("the mask keeps no sample")
+        out["linear"] = dict(part(e[mask]), fraction=float(mask.mean()))
+    return out
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """Step response from y0 to y1: rise time 10-90 % (s), overshoot (% of the step), settling times
+    (s after the step, None if the record ends outside the band) into +-1 % of the step and into
+    +-``abs_band_um``; steady-state error over the last tenth (um)."""
+
+    rise_time_s: float
+    overshoot_pct: float
+    settling_time_1pct_s: float
+    settling_time_abs_s: float
+    abs_band_um: float
+    steady_state_error_um: float
+
+    def as_dict(self):
+        return asdict(self)
+
+
+def _crossing(t, y, level, start):
+    """First time from index ``start`` on where y reaches ``level`` (linear interpolation)."""
+    idx = np.nonzero(y[start:] >= level)[0]
+    if idx.size == 0:
+        return math.nan
+    i = start + int(idx[0])
+    if i == 0 or y[i] == level:
+        return float(t[i])
+    return float(t[i - 1] + (level - y[i - 1]) / (y[i] - y[i - 1]) * (t[i] - t[i - 1]))
+
+
+def _settling(t, dev, band, t_step):
+    """Time after ``t_step`` from which ``|dev|`` stays within ``band`` (interpolated at the last exit)."""
+    out = np.nonzero(np.abs(dev) > band)[0]
+    if out.size == 0:
+        return 0.0
+    i = int(out[-1])
+    if i == dev.size - 1:
+        return None
+    a, b = abs(dev[i]), abs(dev[i + 1])
+    frac = (a - band) / (a - b) if a != b else 0.0
+    return float(t[i] + frac * (t[i + 1] - t[i]) - t_step)
+
+
+def step_metrics(y_um, sample_rate_hz, step_index, y0_um, y1_um, abs_band_um=0.1):
+    """:class:`StepMetrics` of the measured ``y_um`` for a step from ``y0_um`` to ``y1_um`` applied at
+    sample ``step_index`` (sample i is at time i / sample_rate_hz).  A downward step is measured on
+    the mirrored record.  Crossings are interpolated linearly between samples."""
+    y = require_finite_array("position y [um]", y_um)
+    fs = float(sample_rate_hz)
+    k0 = int(step_index)
+    if not 0 <= k0 < y.size - 2:
+        raise PiezoValueError("step index %d outside the record of %d samples" % (k0, y.size))
+    height = float(y1_um) - float(y0_um)
+    if not height != 0 or not math.isfinite(height):
+        raise PiezoValueError("step from %r to %r um has no height" % (y0_um, y1_um))
+    sgn = 1.0 if height > 0 else -1.0
+    t = np.arange(y.size) / fs
+    z = sgn * (y - float(y0_um)) / abs(height)          # normalised: 0 -> 1
+    t10 = _crossing(t, z, 0.1, k0)
+    t90 = _crossing(t, z, 0.9, k0)
+    dev = y[k0:] - float(y1_um)
+    tail = dev[-max(1, dev.size // 10):]
+    return StepMetrics(rise_time_s=t90 - t10, overshoot_pct=max(0.0, 100.0 * (float(z[k0:].max()) - 1.0)),
+                       settling_time_1pct_s=_settling(t[k0:], dev, 0.01 * abs(height), t[k0]),
+                       settling_time_abs_s=_settling(t[k0:], dev, float(abs_band_um), t[k0]),
+                       abs_band_um=float(abs_band_um), steady_state_error_um=float(np.mean(tail)))

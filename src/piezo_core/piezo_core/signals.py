@@ -13,8 +13,8 @@ import scipy.signal
 from .validation import (PiezoValueError, require_finite, require_finite_array, require_in_range,
                          require_int_in_range, require_nonnegative, require_positive)
 
-__all__ = ["smoothstep5", "Signal", "Sine", "Multisine", "Triangle", "Step", "Chirp", "BandLimitedNoise", "Recorded",
-           "make_signal", "SIGNAL_KINDS"]
+__all__ = ["smoothstep5", "Signal", "Sine", "Multisine", "Triangle", "Raster", "Step", "Chirp", "BandLimitedNoise",
+           "Recorded", "make_signal", "SIGNAL_KINDS"]
 
 
 class Signal:
@@ -86,6 +86,31 @@ def smoothstep5(t, t0, t1):
     return s, ds, dds
 
 
+def _lead_in(t, offset, osc, dosc, ddosc, ramp_s, fade_s):
+    """``offset`` ramped in from 0 over ``ramp_s``, then the oscillation ``osc`` (with its derivatives)
+    faded in over ``fade_s``: quintic smooth steps, so the product stays C2 with exact derivatives."""
+    if ramp_s == 0.0 and fade_s == 0.0:
+        return offset + osc, dosc, ddosc
+    r, dr, ddr = smoothstep5(t, 0.0, ramp_s)
+    e, de, dde = smoothstep5(t, ramp_s, ramp_s + fade_s)
+    pos = offset * r + e * osc
+    vel = offset * dr + de * osc + e * dosc
+    acc = offset * ddr + dde * osc + 2 * de * dosc + e * ddosc
+    return pos, vel, acc
+
+
+def _lead_in_samples(sig):
+    return int(math.ceil((sig.ramp_s + sig.fade_s) * sig.sample_rate_hz - 1e-9))
+
+
+def _check_lead_in(sig, ramp_s, fade_s):
+    sig.ramp_s = require_nonnegative("ramp_s [s]", ramp_s)
+    sig.fade_s = require_nonnegative("fade_s [s]", fade_s)
+    if sig.ramp_s + sig.fade_s >= sig.duration_s:
+        raise PiezoValueError("lead-in (%g s + %g s) must be shorter than the signal (%g s)"
+                              % (sig.ramp_s, sig.fade_s, sig.duration_s))
+
+
 class Multisine(Signal):
     """``offset + sum_i a_i sin(2 pi f_i t + phi_i)``, exact derivatives.
 
@@ -100,11 +125,7 @@ class Multisine(Signal):
     def __init__(self, frequencies_hz, amplitudes, offset=0.0, phases_rad=None, sample_rate_hz=20000.0,
                  duration_s=1.0, ramp_s=0.0, fade_s=0.0):
         super().__init__(sample_rate_hz, duration_s)
-        self.ramp_s = require_nonnegative("ramp_s [s]", ramp_s)
-        self.fade_s = require_nonnegative("fade_s [s]", fade_s)
-        if self.ramp_s + self.fade_s >= self.duration_s:
-            raise PiezoValueError("lead-in (%g s + %g s) must be shorter than the signal (%g s)"
-                                  % (self.ramp_s, self.fade_s, self.duration_s))
+        _check_lead_in(self, ramp_s, fade_s)
         f = require_finite_array("frequencies_hz [Hz]", np.atleast_1d(frequencies_hz))
         a = require_finite_array("amplitudes", np.atleast_1d(amplitudes))
         if a.size == 1 and f.size > 1:
@@ -130,19 +151,12 @@ class Multisine(Signal):
         osc = s @ self.amplitudes
         dosc = c @ (self.amplitudes * w)
         ddosc = -(s @ (self.amplitudes * w * w))
-        if self.ramp_s == 0.0 and self.fade_s == 0.0:
-            return self.offset + osc, dosc, ddosc
-        r, dr, ddr = smoothstep5(t, 0.0, self.ramp_s)
-        e, de, dde = smoothstep5(t, self.ramp_s, self.ramp_s + self.fade_s)
-        pos = self.offset * r + e * osc
-        vel = self.offset * dr + de * osc + e * dosc
-        acc = self.offset * ddr + dde * osc + 2 * de * dosc + e * ddosc
-        return pos, vel, acc
+        return _lead_in(t, self.offset, osc, dosc, ddosc, self.ramp_s, self.fade_s)
 
     @property
     def lead_in_samples(self):
         """Samples of the lead-in (ramp + fade)."""
-        return int(math.ceil((self.ramp_s + self.fade_s) * self.sample_rate_hz - 1e-9))
+        return _lead_in_samples(self)
 
     @property
     def peak(self):
@@ -202,6 +216,88 @@ class Triangle(Signal):
     def describe(self):
         return {"kind": self.kind, "frequency_hz": self.frequency_hz, "amplitude": self.amplitude,
                 "offset": self.offset, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
+
+
+class Raster(Signal):
+    """Raster scan lines: a triangle ``offset +- amplitude`` at ``frequency_hz`` (one line up and one
+    down per period) whose turnarounds are smoothed, with exact derivatives.
+
+    How: the velocity is +v on the way up and -v on the way down; each turnaround reverses it
+    over ``L = turnaround_fraction / (2 frequency_hz)`` seconds along a quintic smooth step,
+    ``v (1 - 2 S(x))``, ``x`` going 0 -> 1 (velocity C2, acceleration continuous and bounded by
+    ``1.875 * 2 v / L``).  The position is the closed-form integral; ``v = 2 amplitude /
+    (T/2 - 5 L/16)`` keeps the peak-to-peak at ``2 amplitude``.  A fraction ``1 -
+    turnaround_fraction`` of the time is at constant velocity: the "linear part" the scan uses
+    (:meth:`linear_mask`).  Phase as :class:`Triangle`: rising through ``offset`` at t = 0, the top
+    turnaround centred at a quarter period.  With the lead-in of :class:`Multisine`.
+    """
+
+    kind = "raster"
+    has_derivatives = True
+
+    def __init__(self, frequency_hz, amplitude, offset=0.0, turnaround_fraction=0.2, sample_rate_hz=20000.0,
+                 duration_s=1.0, ramp_s=0.0, fade_s=0.0):
+        super().__init__(sample_rate_hz, duration_s)
+        _check_lead_in(self, ramp_s, fade_s)
+        self.frequency_hz = require_in_range("frequency_hz [Hz]", frequency_hz, 1e-6, self.sample_rate_hz / 20)
+        self.amplitude = require_finite("amplitude", amplitude)
+        self.offset = require_finite("offset", offset)
+        self.turnaround_fraction = require_in_range("turnaround_fraction", turnaround_fraction, 0.01, 0.99)
+        T = 1.0 / self.frequency_hz
+        self._L = self.turnaround_fraction * T / 2.0
+        self._v = 2.0 * self.amplitude / (T / 2.0 - 5.0 * self._L / 16.0)
+
+    @property
+    def line_velocity(self):
+        """Velocity on the linear part, um/s (positive going up)."""
+        return self._v
+
+    def _turn(self, tau):
+        """Turnaround centred at tau = 0 from +v to -v: position relative to its apex, velocity,
+        acceleration."""
+        L, v = self._L, self._v
+        x = np.clip((tau + L / 2.0) / L, 0.0, 1.0)
+        S = x ** 3 * (10 - 15 * x + 6 * x * x)
+        dS = 30 * x * x * (1 - x) ** 2 / L
+        integral = x ** 4 * (2.5 - 3 * x + x * x)
+        return v * (tau + L / 2.0) - 2 * v * L * integral - v * L * 11.0 / 32.0, v * (1 - 2 * S), -2 * v * dS
+
+    def _evaluate(self, t):
+        T = 1.0 / self.frequency_hz
+        L, v, A = self._L, self._v, self.amplitude
+        s = ((t * self.frequency_hz + 0.25) % 1.0) * T          # time since the bottom turnaround's centre
+        edge = A - v * L * 11.0 / 32.0                          # |position - offset| where a line starts
+        bottom = np.where(s < T / 2, s, s - T)                  # tau of the bottom turnaround
+        pb, vb, ab = self._turn(bottom)
+        pt, vt, at = self._turn(s - T / 2)
+        seg = [s < L / 2, s < T / 2 - L / 2, s < T / 2 + L / 2, s < T - L / 2]   # bottom, up, top, down, bottom
+        pos = np.select(seg, [-A - pb, -edge + v * (s - L / 2), A + pt, edge - v * (s - T / 2 - L / 2)], -A - pb)
+        vel = np.select(seg, [-vb, v, vt, -v], -vb)
+        acc = np.select(seg, [-ab, 0.0, at, 0.0], -ab)
+        return _lead_in(t, self.offset, pos, vel, acc, self.ramp_s, self.fade_s)
+
+    @property
+    def lead_in_samples(self):
+        return _lead_in_samples(self)
+
+    def linear_mask(self, first=0, n=None):
+        """True where sample ``first + i`` lies on a line's constant-velocity part (after the lead-in)."""
+        n = self.n_samples - int(first) if n is None else int(n)
+        t = self.times(first, n)
+        T = 1.0 / self.frequency_hz
+        s = ((t * self.frequency_hz + 0.25) % 1.0) * T
+        half = s % (T / 2)
+        return (half >= self._L / 2) & (half < T / 2 - self._L / 2) & (t >= self.ramp_s + self.fade_s)
+
+    @property
+    def scan_range(self):
+        return 2.0 * abs(self.amplitude)
+
+    def describe(self):
+        return {"kind": self.kind, "frequency_hz": self.frequency_hz, "amplitude": self.amplitude,
+                "offset": self.offset, "turnaround_fraction": self.turnaround_fraction,
+                "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s, "ramp_s": self.ramp_s,
+                "fade_s": self.fade_s}
 
 
 class Step(Signal):
@@ -311,7 +407,7 @@ class BandLimitedNoise(Recorded):
                 "duration_s": self.duration_s}
 
 
-SIGNAL_KINDS = {c.kind: c for c in (Sine, Multisine, Triangle, Step, Chirp, BandLimitedNoise)}
+SIGNAL_KINDS = {c.kind: c for c in (Sine, Multisine, Triangle, Raster, Step, Chirp, BandLimitedNoise)}
 
 
 def make_signal(spec):

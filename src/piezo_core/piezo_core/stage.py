@@ -4,9 +4,12 @@ Signal path of one sample (the order a real stage imposes)::
 
     u (V, controller) -> DAC (16 bit, range, quantisation) -> loop delay (n samples)
       -> HV amplifier (voltage range, slew limit) -> V
-      -> Bouc-Wen hysteresis (Eq. 1/3): w = d V - h
+      -> hysteresis: Bouc-Wen (Eq. 1/3), w = d V - h, or an asymmetric Prandtl-Ishlinskii operator
+         (a weighted sum of play operators plus a quadratic term); optionally rate dependent
+         (loop width grows with the filtered |dV/dt|)
       -> creep (slow first-order drift, gain kappa, time constant tau): w + c
-      -> linear dynamics: first mode of Eq. 5 times unmodelled higher modes (ZOH-exact)
+      -> linear dynamics: first mode of Eq. 5 times unmodelled higher modes (ZOH-exact); a payload
+         lowers the first mode (mass ratio)
       -> x (true position, um)
       -> strain gauge: x + white Gaussian noise (seeded, counter based) -> ADC (24 bit) -> y (um)
 
@@ -36,7 +39,8 @@ __all__ = [
     "ModeParams", "StageParams", "SimulatedStage", "load_stage_profile", "stage_profile_path",
     "StageArrays", "stage_step", "stage_measure", "fill_noise", "gauss_pair", "stage_position", "stage_run",
     "quantize", "amplifier", "gauss_noise", "stage_state_load", "stage_state_store", "block_noise",
-    "MAX_DELAY_SAMPLES", "PROFILE_DIR", "SENSOR_FAULT_KINDS",
+    "MAX_DELAY_SAMPLES", "PROFILE_DIR", "SENSOR_FAULT_KINDS", "HYSTERESIS_KINDS", "stage_hysteresis",
+    "PlayHysteresis", "RateDependence", "Payload", "stage_profile_names",
 ]
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
@@ -53,13 +57,18 @@ P_NOISE_STD, P_SEED = 14, 15
 P_ADC_MIN, P_ADC_MAX, P_ADC_LSB = 16, 17, 18
 P_NX = 19
 P_FAULT_KIND, P_FAULT_AT, P_FAULT_VALUE, P_FAULT_HELD = 20, 21, 22, 23   # injected sensor fault
-P_LEN = 24
+P_HYST_KIND, P_RATE_GAIN, P_RATE_A, P_PLAY_N, P_PLAY_DOWN, P_PLAY_QUAD = 24, 25, 26, 27, 28, 29
+P_LEN = 30          # then the play operators' thresholds (P_PLAY_N of them) and their weights
+HYSTERESIS_KINDS = {"bouc_wen": 0, "prandtl_ishlinskii": 1}
+MAX_PLAYS = 64
 # sensor faults a simulated stage can be given (``sensor_fault`` of a profile), kind -> code
 SENSOR_FAULT_KINDS = {"nan": 1, "stuck": 2, "offrange": 3, "dropout": 4}
 # ---- state vector layout --------------------------------------------------------------
 S_K, S_H, S_VP, S_CREEP, S_HEAD = 0, 1, 2, 3, 4
 S_DELAY0 = 5
 S_X0 = S_DELAY0 + MAX_DELAY_SAMPLES
+# after the linear state (nx values): the hysteresis state ``hs``, the filtered |dV/dt| (V/s) of a
+# rate-dependent stage, then the play operators' outputs (V) of a Prandtl-Ishlinskii stage
 
 # What the compiled loops take of a stage, as one argument: parameters ``p``, discrete linear
 # dynamics ``A``, ``B``, ``C``, state ``s`` (updated in place) and scratch ``xt`` of the linear
@@ -79,6 +88,87 @@ class ModeParams:
         object.__setattr__(self, "f_n_hz", require_positive("mode f_n [Hz]", self.f_n_hz))
         object.__setattr__(self, "zeta", require_in_range("mode zeta", self.zeta, 1e-6, 10.0))
         object.__setattr__(self, "gain", require_finite("mode gain", self.gain))
+
+
+@dataclass(frozen=True)
+class PlayHysteresis:
+    """An asymmetric Prandtl-Ishlinskii operator: ``w = sum_i weight_i z_i(V) + quadratic V^2``.
+
+    Play operator i follows the voltage with a backlash: ``z_i = max(V - r_i, min(V + down_ratio r_i,
+    z_i))``, threshold ``r_i`` (V) going up and ``down_ratio r_i`` going down (asymmetric loops
+    for ``down_ratio`` != 1); the quadratic term bends the loop (steeper at the top).  Not of
+    Bouc-Wen form: an identified Bouc-Wen model can only approximate it.
+    """
+
+    thresholds_v: tuple
+    weights_um_per_v: tuple
+    down_ratio: float = 1.0
+    quadratic_um_per_v2: float = 0.0
+
+    def __post_init__(self):
+        f = object.__setattr__
+        r = tuple(require_nonnegative("play threshold [V]", x) for x in self.thresholds_v)
+        w = tuple(require_finite("play weight [um/V]", x) for x in self.weights_um_per_v)
+        if not 1 <= len(r) <= MAX_PLAYS or len(r) != len(w):
+            raise PiezoValueError("prandtl_ishlinskii needs 1..%d thresholds and as many weights, got %d and %d"
+                                  % (MAX_PLAYS, len(r), len(w)))
+        if list(r) != sorted(r):
+            raise PiezoValueError("play thresholds must be ascending, got %r" % (r,))
+        f(self, "thresholds_v", r)
+        f(self, "weights_um_per_v", w)
+        f(self, "down_ratio", require_in_range("play down_ratio", self.down_ratio, 0.1, 10.0))
+        f(self, "quadratic_um_per_v2", require_in_range("play quadratic_um_per_v2", self.quadratic_um_per_v2,
+                                                        -1.0, 1.0))
+
+    def output(self, v, z):
+        """w for voltage ``v`` and play outputs ``z`` (reference formula, not the compiled one)."""
+        return float(np.dot(self.weights_um_per_v, z)) + self.quadratic_um_per_v2 * v * v
+
+
+@dataclass(frozen=True)
+class RateDependence:
+    """Hysteresis that widens with speed: the play thresholds, or Bouc-Wen's alpha (with d raised by
+    as much, so the mean slope d - alpha stays), are scaled by ``rho = 1 + gain_s_per_v |dV/dt|_f``,
+    where ``|dV/dt|_f`` is |dV/dt| through a first-order low-pass of time constant ``tau_s`` (long
+    against a scan period, so rho follows the scan speed, not the phase within a line)."""
+
+    gain_s_per_v: float
+    tau_s: float = 0.02
+
+    def __post_init__(self):
+        object.__setattr__(self, "gain_s_per_v", require_in_range("rate gain_s_per_v [s/V]", self.gain_s_per_v,
+                                                                  0.0, 1.0))
+        object.__setattr__(self, "tau_s", require_positive("rate tau_s [s]", self.tau_s))
+
+
+@dataclass(frozen=True)
+class Payload:
+    """A payload on the moving platform: the first mode's frequency becomes ``f_n sqrt(m / (m + payload))``
+    and its damping ratio ``zeta sqrt(m / (m + payload))`` (same stiffness and damping coefficient)."""
+
+    moving_mass_kg: float
+    payload_kg: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "moving_mass_kg", require_positive("payload moving_mass_kg [kg]",
+                                                                    self.moving_mass_kg))
+        object.__setattr__(self, "payload_kg", require_in_range("payload payload_kg [kg]", self.payload_kg,
+                                                                0.0, 1000.0))
+
+    @property
+    def factor(self):
+        return math.sqrt(self.moving_mass_kg / (self.moving_mass_kg + self.payload_kg))
+
+
+def _as(cls, value, what):
+    if value is None or isinstance(value, cls):
+        return value
+    if not isinstance(value, dict):
+        raise PiezoValueError("stage %s must be a mapping, got %r" % (what, value))
+    try:
+        return cls(**value)
+    except TypeError as e:
+        raise PiezoValueError("stage %s: %s" % (what, e)) from None
 
 
 @dataclass(frozen=True)
@@ -105,6 +195,13 @@ class StageParams:
     adc_bits: int = 24
     adc_range_um: tuple = (-25.0, 25.0)
     sensor_fault: dict = None
+    hysteresis: PlayHysteresis = None       # None: the Bouc-Wen of ``bouc_wen``
+    rate_dependence: RateDependence = None  # None: rate-independent hysteresis
+    payload: Payload = None                 # None: the modes as given
+    description: str = ""
+
+    # ``hysteresis`` (kind prandtl_ishlinskii) replaces the Bouc-Wen operator; ``bouc_wen.d`` then
+    # only sets the initial state's scale and is otherwise unused.
 
     # ``sensor_fault`` injects a sensor failure from time ``at_s`` on, to exercise the safety chain:
     #   nan       the reading is NaN (a converter error the driver reports as NaN)
@@ -136,6 +233,19 @@ class StageParams:
                                       % (nm, getattr(self, nm)))
             f(self, nm, (lo, hi))
         f(self, "amp_slew_v_per_s", require_positive("stage amp_slew_v_per_s [V/s]", self.amp_slew_v_per_s))
+        if isinstance(self.hysteresis, dict):
+            hy = dict(self.hysteresis)
+            kind = hy.pop("kind", None)
+            if kind != "prandtl_ishlinskii":
+                raise PiezoValueError("stage hysteresis kind must be prandtl_ishlinskii (omit the key for "
+                                      "Bouc-Wen), got %r" % (kind,))
+            f(self, "hysteresis", _as(PlayHysteresis, hy, "hysteresis"))
+        elif self.hysteresis is not None and not isinstance(self.hysteresis, PlayHysteresis):
+            raise PiezoValueError("stage hysteresis must be a mapping or PlayHysteresis")
+        f(self, "rate_dependence", _as(RateDependence, self.rate_dependence, "rate_dependence"))
+        f(self, "payload", _as(Payload, self.payload, "payload"))
+        if not isinstance(self.description, str):
+            raise PiezoValueError("stage description must be text")
         if self.sensor_fault is not None:
             sf = self.sensor_fault
             if not isinstance(sf, dict) or set(sf) - {"kind", "at_s", "value_um"} or "kind" not in sf:
@@ -153,11 +263,31 @@ class StageParams:
     def dt_s(self):
         return 1.0 / self.sample_rate_hz
 
+    @property
+    def hysteresis_kind(self):
+        return "bouc_wen" if self.hysteresis is None else "prandtl_ishlinskii"
+
+    @property
+    def effective_modes(self):
+        """The modes the stage has with its payload (the first one lowered), else ``modes``."""
+        if self.payload is None or self.payload.payload_kg == 0.0:
+            return self.modes
+        g = self.payload.factor
+        m0 = self.modes[0]
+        return (ModeParams(m0.f_n_hz * g, m0.zeta * g, m0.gain),) + tuple(self.modes[1:])
+
     def to_dict(self):
         d = asdict(self)
         d["modes"] = [asdict(m) for m in self.modes]
-        if d["sensor_fault"] is None:
-            del d["sensor_fault"]
+        for nm in ("sensor_fault", "hysteresis", "rate_dependence", "payload"):
+            if d[nm] is None:
+                del d[nm]
+        if "hysteresis" in d:
+            d["hysteresis"] = dict(kind="prandtl_ishlinskii", **d["hysteresis"])
+            for nm in ("thresholds_v", "weights_um_per_v"):
+                d["hysteresis"][nm] = list(d["hysteresis"][nm])
+        if not d["description"]:
+            del d["description"]
         for nm in ("dac_range_v", "amp_range_v", "adc_range_um"):
             d[nm] = list(d[nm])
         return d
@@ -182,12 +312,13 @@ class StageParams:
 
     # ---- derived quantities -----------------------------------------------------------
     def continuous_state_space(self):
-        """(A, B, C) of the series connection of the modes, states (q_i, q_i' / w_i)."""
-        n = 2 * len(self.modes)
+        """(A, B, C) of the series connection of the (effective) modes, states (q_i, q_i' / w_i)."""
+        modes = self.effective_modes
+        n = 2 * len(modes)
         A = np.zeros((n, n))
         B = np.zeros(n)
         C = np.zeros(n)
-        for i, m in enumerate(self.modes):
+        for i, m in enumerate(modes):
             w = 2.0 * math.pi * m.f_n_hz
             j = 2 * i
             A[j, j + 1] = w
@@ -211,17 +342,25 @@ class StageParams:
         return E[:n, :n].copy(), E[:n, n].copy(), C
 
     def linear_tf(self):
-        """Continuous transfer function (num, den) of the linear dynamics, descending powers."""
+        """Continuous transfer function (num, den) of the linear dynamics (effective modes),
+        descending powers."""
         num = np.array([1.0])
         den = np.array([1.0])
-        for m in self.modes:
+        for m in self.effective_modes:
             w = 2.0 * math.pi * m.f_n_hz
             num = np.polymul(num, [m.gain * w * w])
             den = np.polymul(den, [1.0, 2.0 * m.zeta * w, w * w])
         return num, den
 
+    @property
+    def n_hysteresis_state(self):
+        """Length of the hysteresis state ``hs`` (filtered rate, then one value per play operator)."""
+        return 1 + (0 if self.hysteresis is None else len(self.hysteresis.thresholds_v))
+
     def param_vector(self):
-        p = np.zeros(P_LEN)
+        hy = self.hysteresis
+        n_play = 0 if hy is None else len(hy.thresholds_v)
+        p = np.zeros(P_LEN + 2 * n_play)
         bw = self.bouc_wen
         p[P_ALPHA], p[P_BETA], p[P_GAMMA], p[P_D] = bw.alpha, bw.beta, bw.gamma, bw.d
         p[P_DT] = self.dt_s
@@ -241,7 +380,23 @@ class StageParams:
             p[P_FAULT_KIND] = SENSOR_FAULT_KINDS[self.sensor_fault["kind"]]
             p[P_FAULT_AT] = round(self.sensor_fault["at_s"] * self.sample_rate_hz)
             p[P_FAULT_VALUE] = self.sensor_fault["value_um"]
+        if self.rate_dependence is not None:
+            p[P_RATE_GAIN] = self.rate_dependence.gain_s_per_v
+            p[P_RATE_A] = math.exp(-self.dt_s / self.rate_dependence.tau_s)
+        if hy is not None:
+            p[P_HYST_KIND] = HYSTERESIS_KINDS["prandtl_ishlinskii"]
+            p[P_PLAY_N] = n_play
+            p[P_PLAY_DOWN] = hy.down_ratio
+            p[P_PLAY_QUAD] = hy.quadratic_um_per_v2
+            p[P_LEN:P_LEN + n_play] = hy.thresholds_v
+            p[P_LEN + n_play:] = hy.weights_um_per_v
         return p
+
+    def rest_output_um(self, v0):
+        """Hysteresis output w at rest at voltage ``v0`` (h = 0, every play at v0)."""
+        if self.hysteresis is None:
+            return self.bouc_wen.d * v0
+        return self.hysteresis.output(v0, np.full(len(self.hysteresis.thresholds_v), v0))
 
     def initial_state(self, v0_v=None):
         """State at rest with the amplifier at ``v0_v`` (default: bottom of the DAC range)."""
@@ -249,12 +404,13 @@ class StageParams:
         v0 = min(max(v0, self.amp_range_v[0]), self.amp_range_v[1])
         Ad, Bd, C = self.discrete_state_space()
         nx = Ad.shape[0]
-        s = np.zeros(S_X0 + nx)
+        s = np.zeros(S_X0 + nx + self.n_hysteresis_state)
         s[S_VP] = v0
         s[S_DELAY0:S_DELAY0 + MAX_DELAY_SAMPLES] = v0
-        w0 = self.bouc_wen.d * v0
+        s[S_X0 + nx + 1:] = v0                      # the plays rest at v0
+        w0 = self.rest_output_um(v0)
         s[S_CREEP] = self.creep_gain * w0
-        s[S_X0:] = np.linalg.solve(np.eye(nx) - Ad, Bd * (w0 + s[S_CREEP]))
+        s[S_X0:S_X0 + nx] = np.linalg.solve(np.eye(nx) - Ad, Bd * (w0 + s[S_CREEP]))
         return s
 
 
@@ -267,6 +423,11 @@ def stage_profile_path(name):
     if os.path.sep in name or name.endswith((".yaml", ".yml")):
         return name
     return os.path.join(PROFILE_DIR, name + ".yaml")
+
+
+def stage_profile_names():
+    """Names of the profiles shipped with piezo_core."""
+    return sorted(n[:-5] for n in os.listdir(PROFILE_DIR) if n.endswith(".yaml") and n != "paper_model.yaml")
 
 
 def load_stage_profile(name_or_path="paper_stage", **overrides):
@@ -405,12 +566,50 @@ def fill_noise(seed, k0, out, n):
 
 
 @hot
-def stage_step(p, A, B, x, xt, ring, h, vp, c, head, u):
+def stage_hysteresis(p, hs, h, v, vp):
+    """Hysteresis operator: amplifier voltage ``v`` (previous ``vp``) to its output w (um).
+
+    Bouc-Wen (state h) or the play operators of a Prandtl-Ishlinskii stage (state ``hs[1:]``,
+    updated in place; h is then the hysteretic part, sum(weights) v - sum(weights z)); either
+    widened by ``1 + gain |dV/dt|_f`` on a rate-dependent stage (``hs[0]`` = |dV/dt|_f, V/s).
+    Returns ``(h, w)``.
+    """
+    dv = v - vp
+    rho = 1.0
+    if p[P_RATE_GAIN] > 0.0:
+        a = p[P_RATE_A]
+        hs[0] = a * hs[0] + (1.0 - a) * abs(dv) / p[P_DT]
+        rho = 1.0 + p[P_RATE_GAIN] * hs[0]
+    if p[P_HYST_KIND] == 0.0:
+        h = bouc_wen_h_next(h, dv, p[P_ALPHA], p[P_BETA] * rho, p[P_GAMMA] * rho)
+        return h, p[P_D] * v - h
+    n = int(p[P_PLAY_N])
+    down = p[P_PLAY_DOWN]
+    acc = 0.0
+    wsum = 0.0
+    for i in range(n):
+        r = p[P_LEN + i] * rho
+        z = hs[1 + i]
+        lo = v - r
+        hi = v + down * r
+        if z < lo:
+            z = lo
+        elif z > hi:
+            z = hi
+        hs[1 + i] = z
+        wt = p[P_LEN + n + i]
+        acc += wt * z
+        wsum += wt
+    return wsum * v - acc, acc + p[P_PLAY_QUAD] * v * v
+
+
+@hot
+def stage_step(p, A, B, x, xt, ring, hs, h, vp, c, head, u):
     """Advance the stage by one sample with command ``u`` (V).
 
-    Vector state (linear state ``x``, delay line ``ring``) is updated in place -- pass
-    function-local copies in hot loops; scalar state (h, v_prev, creep, ring head) comes
-    in and goes out as values.  Returns ``(h, vp, c, head)``.
+    Vector state (linear state ``x``, delay line ``ring``, hysteresis state ``hs``) is updated
+    in place -- pass function-local copies in hot loops; scalar state (h, v_prev, creep, ring
+    head) comes in and goes out as values.  Returns ``(h, vp, c, head)``.
     """
     uq = quantize(u, p[P_DAC_MIN], p[P_DAC_MAX], p[P_DAC_LSB])
     nd = ring.shape[0]
@@ -423,8 +622,7 @@ def stage_step(p, A, B, x, xt, ring, h, vp, c, head, u):
     else:
         ud = uq
     v = amplifier(ud, vp, p[P_AMP_SLEW] * p[P_DT], p[P_AMP_MIN], p[P_AMP_MAX])
-    h = bouc_wen_h_next(h, v - vp, p[P_ALPHA], p[P_BETA], p[P_GAMMA])
-    w = p[P_D] * v - h
+    h, w = stage_hysteresis(p, hs, h, v, vp)
     a = p[P_CREEP_A]
     c = a * c + (1.0 - a) * p[P_CREEP_GAIN] * w
     w += c
@@ -448,12 +646,13 @@ def stage_step(p, A, B, x, xt, ring, h, vp, c, head, u):
 
 @hot
 def stage_state_load(st):
-    """Views of the vector state (x, delay ring) and the scalar state (k, h, v_prev, creep, head)
-    of :class:`StageArrays` ``st``."""
+    """Views of the vector state (x, delay ring, hysteresis state) and the scalar state (k, h,
+    v_prev, creep, head) of :class:`StageArrays` ``st``."""
     s = st.s
     nd = int(st.p[P_DELAY])
-    return (s[S_X0:S_X0 + st.A.shape[0]], s[S_DELAY0:S_DELAY0 + nd], int(s[S_K]), s[S_H], s[S_VP], s[S_CREEP],
-            int(s[S_HEAD]))
+    nx = st.A.shape[0]
+    return (s[S_X0:S_X0 + nx], s[S_DELAY0:S_DELAY0 + nd], s[S_X0 + nx:], int(s[S_K]), s[S_H], s[S_VP],
+            s[S_CREEP], int(s[S_HEAD]))
 
 
 @hot
@@ -483,11 +682,11 @@ def stage_run(st, noise, u, y_out, x_out):
     ``noise`` is scratch of u's length; the vector state is updated in place in ``st.s``.
     """
     p, A, B, C, s, xt = st.p, st.A, st.B, st.C, st.s, st.xt
-    x, ring, k, h, vp, c, head = stage_state_load(st)
+    x, ring, hs, k, h, vp, c, head = stage_state_load(st)
     n = u.shape[0]
     block_noise(p, k + 1, noise, n)
     for i in range(n):
-        h, vp, c, head = stage_step(p, A, B, x, xt, ring, h, vp, c, head, u[i])
+        h, vp, c, head = stage_step(p, A, B, x, xt, ring, hs, h, vp, c, head, u[i])
         k += 1
         xpos = stage_position(C, x)
         x_out[i] = xpos
@@ -541,7 +740,7 @@ class SimulatedStage(StatefulBlock):
         return float(stage_measure(self.p, self.true_position(), n, self.sample_index))
 
     def true_position(self):
-        return float(stage_position(self.C, self.s[S_X0:]))
+        return float(stage_position(self.C, self.s[S_X0:S_X0 + self.A.shape[0]]))
 
     def step(self, u):
         return float(self.process(np.array([require_finite("command u [V]", u)]))[0])

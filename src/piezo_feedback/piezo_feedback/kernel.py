@@ -58,7 +58,7 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
     sos, z = notch.sos, notch.zi
     sp, A, B, C, xt = stage.p, stage.A, stage.B, stage.C, stage.xt
     gp, gs = guard.params, guard.state
-    x, ring, k, h, vp, c, head = stage_state_load(stage)
+    x, ring, hs, k, h, vp, c, head = stage_state_load(stage)
     kp, ki, dt, kb, u_min, u_max, du, aw = pi_params_load(pi.params)
     integral, u_prev = pi_state_load(pi.state)
     fault, count, ylast = guard_state_load(gs)
@@ -90,7 +90,7 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
         y_out[i] = y
         x_out[i] = xpos
         flags_out[i] = f
-        h, vp, c, head = stage_step(sp, A, B, x, xt, ring, h, vp, c, head, u)
+        h, vp, c, head = stage_step(sp, A, B, x, xt, ring, hs, h, vp, c, head, u)
         k += 1
         xpos = stage_position(C, x)
     pi_state_store(pi.state, integral, u_prev)
