@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from piezo_core import flags as F
+from piezo_core.learned import CorrectionStore
 from piezo_core.metrics import MetricsAccumulator
 from piezo_core.stage import SimulatedStage, StageParams
 from piezo_core.validation import PiezoValueError, require_finite
@@ -113,6 +114,9 @@ class ExperimentRequest:
         Start of the metrics window, s.
     experiment_id, bag_path : str
         ``""``: an id is made up; no bag.
+    correction_id : str
+        A learned correction (``piezo_core.learned``) offered to the runner before
+        (:meth:`LoopRunner.offer_correction`), added to the feed-forward; ``""``: none.
     """
 
     controller: str
@@ -121,6 +125,7 @@ class ExperimentRequest:
     settle_s: float = 0.0
     experiment_id: str = ""
     bag_path: str = ""
+    correction_id: str = ""
 
 
 @dataclass(frozen=True)
@@ -161,6 +166,7 @@ class Experiment:
     signal: object
     config: object          # ControllerConfig
     model: dict
+    correction: object = None   # piezo_core.learned.LearnedCorrection added to u_ff, or None
 
     @property
     def experiment_id(self):
@@ -273,7 +279,7 @@ class InProcessFeedForward:
     """Reference and u_ff computed here, block by block (``piezo_feedforward.experiment``)."""
 
     def __init__(self, experiment):
-        self._ff = ExperimentFeedForward(experiment.spec, experiment.model)
+        self._ff = ExperimentFeedForward(experiment.spec, experiment.model, experiment.correction)
 
     def block(self, first, n, deadline=None):
         r, uff = self._ff.block(first, n)
@@ -390,6 +396,8 @@ class TelemetrySink:
         self._sum_sq = 0.0         # of the error delivered so far (progress)
         self.saturated = 0         # samples of the experiment whose command was clipped at the range
         self._pending = []
+        c = experiment.correction
+        self._clipped = c.clipped if c is not None and c.n_clipped else None   # flagged LEARNED_CLIPPED
 
     @property
     def samples_in_experiment(self):
@@ -424,6 +432,8 @@ class TelemetrySink:
             self._sum_sq += float(np.dot(e, e))
         if self.position is not None:
             self.position[a:a + m] = rec.position_um[:m]
+        if self._clipped is not None and m:
+            rec.flags[:m] |= np.where(self._clipped[a:a + m], np.uint32(F.LEARNED_CLIPPED), np.uint32(0))
         if n:
             self.flags_seen |= int(np.bitwise_or.reduce(rec.flags))
             self.saturated += int(np.count_nonzero(rec.flags[:m] & F.SATURATED))
@@ -703,6 +713,7 @@ class LoopRunner:
         self._pending = None                 # a model handed over by another thread
         self._pending_lock = threading.Lock()
         self._counter = itertools.count(1)
+        self.corrections = CorrectionStore()   # learned corrections experiments may name
 
     @property
     def sample_rate_hz(self):
@@ -736,6 +747,10 @@ class LoopRunner:
         with self._pending_lock:
             if self._pending is not None:
                 self.model, self._pending = self._pending, None
+
+    def offer_correction(self, correction):
+        """Make a learned correction available to experiments (by its id); returns the id."""
+        return self.corrections.put(correction)
 
     def set_guard(self, guard):
         """New guard settings (from the next experiment on)."""
@@ -777,7 +792,7 @@ class LoopRunner:
         spec = {"experiment_id": request.experiment_id or "exp-%d-%d" % (int(time.time()), next(self._counter)),
                 "controller": request.controller, "reference_json": request.reference_json, "samples": samples,
                 "sample_period_s": 1.0 / fs, "block_size": int(options.block_size), "bag_path": request.bag_path,
-                "model_version": int(self.model["model_version"])}
+                "model_version": int(self.model["model_version"]), "correction_id": str(request.correction_id or "")}
         config = controller_config(self.model, request.controller)
         longest = float(options.max_experiment_s)
         duration = _requested_duration(request.reference_json, samples.size, fs)
@@ -813,7 +828,11 @@ class LoopRunner:
         if spec["settle_samples"] >= sig.n_samples:
             raise PiezoValueError("settle_s %.3g s leaves no samples of a %.3g s experiment"
                                   % (settle, sig.n_samples / fs))
-        return Experiment(spec, sig, config, self.model)
+        correction = self.corrections.resolve(spec)
+        if correction is not None and not config.feedforward:
+            raise PiezoValueError("controller %r has no feed-forward to add a learned correction to"
+                                  % request.controller)
+        return Experiment(spec, sig, config, self.model, correction)
 
     def reachable_um(self):
         """Positions the model's command range can move the stage to, um, widened by TRAVEL_MARGIN of

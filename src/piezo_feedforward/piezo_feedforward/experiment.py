@@ -51,14 +51,32 @@ def reference_blocks(signal, block_size):
 
 
 class ExperimentFeedForward:
-    """Reference and u_ff of one experiment, block by block, in order."""
+    """Reference and u_ff of one experiment, block by block, in order.
 
-    def __init__(self, spec, model):
+    ``correction`` (``piezo_core.learned.LearnedCorrection``) is the learned correction the spec
+    names by ``correction_id`` (added to u_ff sample by sample); a spec that names one needs it.
+    """
+
+    def __init__(self, spec, model, correction=None):
         self.spec = spec
         self.signal = signal_from_spec(spec)
         self.kind = controller_kind(spec["controller"])
         self.ff = FeedForward(model) if self.kind.feedforward else None
         self.model_version = int(model["model_version"])
+        cid = spec.get("correction_id") or ""
+        if cid and (correction is None or correction.correction_id != cid):
+            raise PiezoValueError("experiment %s names learned correction %r, which is not here"
+                                  % (spec.get("experiment_id", "?"), cid))
+        if correction is not None and not cid:
+            raise PiezoValueError("a learned correction was given, but the experiment names none")
+        if correction is not None:
+            why = correction.matches(spec["reference_json"], spec["controller"], self.model_version,
+                                     self.signal.n_samples)
+            if why:
+                raise PiezoValueError(why)
+            if self.ff is None:
+                raise PiezoValueError("controller %r has no feed-forward to correct" % spec["controller"])
+        self.correction = correction
 
     def block(self, first, n, received_position=None):
         """(reference_um, u_ff_v) of samples first .. first+n-1.
@@ -73,7 +91,10 @@ class ExperimentFeedForward:
             return np.zeros(n), r                  # the "reference" is the voltage itself
         if self.ff is None:
             return r, np.zeros(n)
-        return self.ff.compute(self.signal, first, n)
+        r, uff = self.ff.compute(self.signal, first, n)
+        if self.correction is not None:
+            uff = uff + self.correction.samples[first:first + n]
+        return r, uff
 
 
 def warm_up(model, controller="composite"):

@@ -1,0 +1,515 @@
+"""Iterative learning control (ILC) for references that repeat: a feed-forward correction learned
+trial to trial, ROS-free, for any stage behind a :class:`TrialRunner`.
+
+Trial k runs the closed loop (e.g. ``composite``: H^-1 G^-1 feed-forward, notch + PI feedback)
+with a learned correction u_k (V) added to the feed-forward; its error e_k = r - y teaches the next::
+
+    u_{k+1} = Q (u_k + L e_k)
+
+* **L**, the learning filter, inverts the identified *process sensitivity* -- how a change of the
+  feed-forward moves the position with the feedback running -- ``P_S = P / (1 + P C)``:
+  ``P = k_h G_zoh(z) z^-d`` (the model's mean static slope k_h of its hysteresis, um/V, times the
+  zero-order-hold G and the loop delay d), ``C`` the controller's PI and notches as implemented.
+  The inverse is regularised, ``L = gain conj(P_S) / (|P_S|^2 + beta^2)`` with ``beta =
+  regularization max|P_S|``: P_S vanishes at DC (the PI's integrator already removes a constant
+  error), and L stays bounded there.  The whole trial is known, so L looks ahead: its phase
+  cancels the loop delay (the preview the delay needs) and the lag of the loop.
+* **Q** is a zero-phase low-pass, ``|Q| = 1 / (1 + (f / f_c)^(2 n))`` -- a Butterworth of order
+  n run forward and backward.  Its cut-off f_c is the learning bandwidth.
+
+Both act in the frequency domain on the trial zero-padded by ``pad_samples`` (one real FFT of
+length M >= N + pad; the padding keeps the look-ahead of the trial's end out of its start).
+
+**Monotonic convergence** needs ``|Q (1 - L P_S)| < 1`` at every frequency for the *true* P_S.
+On the identified model alone that holds by construction, so it is also evaluated on the stage's
+measured frequency response that identification stores in the model (``model["frf"]``: the
+response from the hysteresis output to the position, delay included): ``P_meas = k_h H_meas``.
+The learning bandwidth is the highest f_c (at most half the measured band) for which ``|Q (1 - L
+P_S,meas)|`` stays below 1 at every coherent measured point and below ``1 - margin`` wherever the
+model says learning acts (``|Q L P_S| >= 0.5``; below that, near DC where the regularisation
+holds L back and above f_c, the factor is close to 1 by design).  The report gives both curves.
+
+At run time a trial whose error (rms over the metrics window) exceeds ``divergence_factor`` times
+the best so far stops the learning; the best correction is kept.  The learned command u_ff + u
+never leaves the voltage range or the slew limit: it is clipped before it is stored (so nothing
+winds up), and the clipped samples are marked (flag ``LEARNED_CLIPPED`` in telemetry).
+"""
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.fft
+
+from piezo_core.learned import LearnedCorrection, canonical_reference
+from piezo_core.metrics import scan_metrics
+from piezo_core.model_file import validate_model
+from piezo_core.signals import make_signal
+from piezo_core.validation import PiezoValueError, require_in_range, require_int_in_range, require_positive
+
+from .controller_config import controller_config
+from .loop_analysis import zoh_tf
+from .notch import notch_sos
+
+__all__ = ["IlcSettings", "LearningFilter", "ConvergenceReport", "TrialRequest", "TrialRecord", "TrialRunner",
+           "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics", "plant_response",
+           "controller_parts", "process_sensitivity", "model_slope_um_per_v", "measured_plant_response",
+           "clip_learned_command"]
+
+
+@dataclass(frozen=True)
+class IlcSettings:
+    """How learning runs.  Defaults: the documented campaign choices."""
+
+    trials: int = 10                  # learning trials after the first (plain) one
+    gain: float = 1.0                 # learning gain in L (1: the full model inverse)
+    regularization: float = 0.02      # beta = this * max |P_S|
+    q_order: int = 4                  # Butterworth order of Q (run forward and backward)
+    q_cutoff_hz: float = None         # None: the highest that keeps the convergence margin
+    margin: float = 0.2               # demanded: max |Q (1 - L P_S,meas)| <= 1 - margin
+    q_cutoff_max_hz: float = 2000.0   # never learn above this
+    divergence_factor: float = 1.5    # a trial with e_rms above this times the best stops learning
+    pad_samples: int = 4096
+    u_margin_v: float = 0.0           # the learned command stays this far inside the voltage range
+    require_monotonic: bool = True    # refuse to learn when the measured-response check fails
+
+    def __post_init__(self):
+        require_int_in_range("ILC trials", self.trials, 1, 1000)
+        require_in_range("ILC gain", self.gain, -2.0, 2.0)
+        require_in_range("ILC regularization", self.regularization, 1e-6, 1.0)
+        require_int_in_range("ILC q_order", self.q_order, 1, 16)
+        if self.q_cutoff_hz is not None:
+            require_positive("ILC q_cutoff_hz [Hz]", self.q_cutoff_hz)
+        require_in_range("ILC margin", self.margin, 0.0, 0.99)
+        require_positive("ILC q_cutoff_max_hz [Hz]", self.q_cutoff_max_hz)
+        require_in_range("ILC divergence_factor", self.divergence_factor, 1.0, 100.0)
+        require_int_in_range("ILC pad_samples", self.pad_samples, 0, 1 << 22)
+        require_in_range("ILC u_margin_v [V]", self.u_margin_v, 0.0, 100.0)
+
+
+# ---- frequency responses of the identified loop ---------------------------------------------------
+def model_slope_um_per_v(model):
+    """Mean static slope of the model's hysteresis, um/V: the travel its command range reaches
+    (Bouc-Wen swept over [u_min, u_max], times G's DC gain) over that range."""
+    from .runner import model_travel_um
+    lo, hi = model_travel_um(model, margin=0.0)
+    lim = model["limits"]
+    return (hi - lo) / (lim["u_max_v"] - lim["u_min_v"])
+
+
+def _unit_circle(f_hz, fs):
+    return np.exp(2j * math.pi * np.asarray(f_hz, dtype=float) / fs)
+
+
+def plant_response(model, f_hz):
+    """P(e^{jwT}) = k_h G_zoh z^-d of the identified model (um/V) at ``f_hz``."""
+    fs = model["sample_rate_hz"]
+    z = _unit_circle(f_hz, fs)
+    bz, az = zoh_tf(model["linear"]["num"], model["linear"]["den"], fs)
+    return model_slope_um_per_v(model) * np.polyval(bz, z) / np.polyval(az, z) * z ** (-model["loop_delay_samples"])
+
+
+def measured_plant_response(model):
+    """(f_hz, P_meas, coherence) from the model's measured frequency response, or None without one."""
+    frf = model.get("frf")
+    if not frf:
+        return None
+    f = np.asarray(frf["f_hz"], dtype=float)
+    H = np.asarray(frf["re"], dtype=float) + 1j * np.asarray(frf["im"], dtype=float)
+    coh = np.asarray(frf["coherence"], dtype=float)
+    if not (f.shape == H.shape == coh.shape) or f.size == 0 or not np.all(np.isfinite(H)):
+        raise PiezoValueError("model frf needs f_hz, re, im and coherence of one length, finite")
+    return f, model_slope_um_per_v(model) * H, coh
+
+
+def controller_parts(config, f_hz, fs):
+    """(numerator kp (z-1) + ki T, notch product N) of the controller at ``f_hz``: C = num N / (z - 1)."""
+    z = _unit_circle(f_hz, fs)
+    T = 1.0 / fs
+    num = config.pi.kp * (z - 1.0) + config.pi.ki * T
+    N = np.ones_like(z)
+    for b0, b1, b2, _, a1, a2 in notch_sos(config.notches, fs):
+        N *= (b0 + b1 / z + b2 / z ** 2) / (1.0 + a1 / z + a2 / z ** 2)
+    return z, num, N
+
+
+def process_sensitivity(model, controller, f_hz, plant=None):
+    """P_S = P / (1 + P C) at ``f_hz`` (um/V): from a feed-forward change to the position with the
+    feedback of ``controller`` running.  ``plant`` replaces the model's P (e.g. a measured one).
+    Written as P (z - 1) / ((z - 1) + P N (kp (z - 1) + ki T)): exact at DC, where it is 0."""
+    m = validate_model(model)
+    cfg = controller_config(m, controller)
+    if not cfg.feedback:
+        return plant_response(m, f_hz) if plant is None else np.asarray(plant)
+    z, num, N = controller_parts(cfg, f_hz, m["sample_rate_hz"])
+    P = plant_response(m, f_hz) if plant is None else np.asarray(plant)
+    return P * (z - 1.0) / ((z - 1.0) + P * N * num)
+
+
+def _q_magnitude(f, fc, order):
+    return 1.0 / (1.0 + (np.asarray(f, dtype=float) / fc) ** (2 * order))
+
+
+def _learning_gain(PS, gain, beta):
+    return gain * np.conj(PS) / (np.abs(PS) ** 2 + beta * beta)
+
+
+@dataclass
+class ConvergenceReport:
+    """The monotonic-convergence check and the learning bandwidth it set."""
+
+    q_cutoff_hz: float
+    beta: float
+    worst_model: float                 # max_f |Q (1 - L P_S)| on the identified model
+    worst_measured: float              # the same on the measured response (nan without one)
+    worst_measured_hz: float
+    monotonic: bool                    # < 1 at every coherent measured point, <= 1 - margin where L acts
+    margin: float                      # 1 - the worst where L acts (|Q L P_S| >= 0.5)
+    basis: str                         # "measured" or "model"
+    f_hz: np.ndarray = None            # curves for the report
+    model_curve: np.ndarray = None
+    measured_f_hz: np.ndarray = None
+    measured_curve: np.ndarray = None
+
+    def as_dict(self):
+        keys = ("q_cutoff_hz", "beta", "worst_model", "worst_measured", "worst_measured_hz", "monotonic", "margin",
+                "basis")
+        return {k: getattr(self, k) for k in keys}
+
+
+class LearningFilter:
+    """L and Q of one trial length, and the check that sets Q's cut-off.
+
+    Parameters
+    ----------
+    model : dict
+        The identified model (with ``frf`` for the measured-response check).
+    controller : str
+        The controller the trials run (its feedback shapes P_S).
+    n_samples : int
+        Trial length.
+    settings : IlcSettings
+    """
+
+    MIN_COHERENCE = 0.6
+
+    def __init__(self, model, controller, n_samples, settings=IlcSettings()):
+        self.model = validate_model(model)
+        self.controller = controller
+        self.settings = settings
+        self.n = require_int_in_range("trial samples", n_samples, 16, 1 << 26)
+        fs = self.model["sample_rate_hz"]
+        self.fs = fs
+        self.m = scipy.fft.next_fast_len(self.n + settings.pad_samples, real=True)
+        self.f_hz = scipy.fft.rfftfreq(self.m, 1.0 / fs)
+        PS = process_sensitivity(self.model, controller, self.f_hz)
+        self.beta = settings.regularization * float(np.max(np.abs(PS)))
+        self.L = _learning_gain(PS, settings.gain, self.beta)
+        self._PS = PS
+        self.report = self._check()
+        self.Q = _q_magnitude(self.f_hz, self.report.q_cutoff_hz, settings.q_order)
+
+    def _measured(self):
+        meas = measured_plant_response(self.model)
+        if meas is None:
+            return None
+        f, P, coh = meas
+        keep = (coh >= self.MIN_COHERENCE) & (f > 0)
+        if not keep.any():
+            return None
+        f, P = f[keep], P[keep]
+        PSi = process_sensitivity(self.model, self.controller, f)
+        return f, process_sensitivity(self.model, self.controller, f, plant=P), PSi
+
+    def _evaluate(self, fc, meas):
+        """(model curve, measured curve, active mask of the measured points) for cut-off ``fc``."""
+        s = self.settings
+        model_curve = _q_magnitude(self.f_hz, fc, s.q_order) * np.abs(1.0 - self.L * self._PS)
+        if meas is None:
+            return model_curve, None, None
+        f, PSm, PSi = meas
+        q = _q_magnitude(f, fc, s.q_order)
+        Li = _learning_gain(PSi, s.gain, self.beta)
+        curve = q * np.abs(1.0 - Li * PSm)
+        active = q * np.abs(Li * PSi) >= 0.5         # where the model says learning acts
+        return model_curve, curve, active
+
+    def _acceptable(self, curve, active):
+        """Strictly below 1 everywhere, and within the margin where learning acts."""
+        s = self.settings
+        return bool(np.all(curve < 1.0)) and (not active.any() or float(np.max(curve[active])) <= 1.0 - s.margin)
+
+    def _check(self):
+        s = self.settings
+        meas = self._measured()
+        if s.q_cutoff_hz is not None:
+            fc = float(s.q_cutoff_hz)
+        else:
+            f_top = s.q_cutoff_max_hz
+            if meas is not None:
+                f_top = min(f_top, float(meas[0].max()) / 2.0)
+            else:
+                f_top = min(f_top, 2.0 * float(self.model["linear"].get("f_n_hz") or 100.0))
+            fc = None
+            for cand in np.logspace(math.log10(5.0), math.log10(max(f_top, 5.0)), 80)[::-1]:
+                if meas is None:
+                    fc = float(cand)           # on the model alone every cut-off converges
+                    break
+                _, curve, active = self._evaluate(cand, meas)
+                if self._acceptable(curve, active):
+                    fc = float(cand)
+                    break
+            if fc is None:
+                fc = 5.0                       # nothing keeps the margin: the report says not monotonic
+        model_curve, curve, active = self._evaluate(fc, meas)
+        worst_model = float(np.max(model_curve[1:]))
+        if curve is not None:
+            i = int(np.argmax(curve))
+            worst_m, worst_hz, basis = float(curve[i]), float(meas[0][i]), "measured"
+            margin = 1.0 - float(np.max(curve[active])) if active.any() else 1.0 - worst_m
+            ok = self._acceptable(curve, active)
+        else:
+            worst_m, worst_hz, basis = math.nan, math.nan, "model"
+            margin, ok = 1.0 - worst_model, worst_model < 1.0
+        return ConvergenceReport(q_cutoff_hz=fc, beta=self.beta, worst_model=worst_model, worst_measured=worst_m,
+                                 worst_measured_hz=worst_hz, monotonic=bool(ok), margin=margin, basis=basis,
+                                 f_hz=self.f_hz, model_curve=model_curve,
+                                 measured_f_hz=None if meas is None else meas[0], measured_curve=curve)
+
+    def apply(self, u, e):
+        """Q (u + L e) for a trial: ``u`` the correction it ran with (V), ``e`` its error r - y (um)."""
+        u = np.asarray(u, dtype=float)
+        e = np.asarray(e, dtype=float)
+        if u.shape != (self.n,) or e.shape != (self.n,):
+            raise PiezoValueError("ILC update needs %d samples of u and e, got %s and %s"
+                                  % (self.n, u.shape, e.shape))
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(e))):
+            raise PiezoValueError("ILC update: u or e holds non-finite values")
+        U = scipy.fft.rfft(u, self.m)
+        E = scipy.fft.rfft(e, self.m)
+        return scipy.fft.irfft(self.Q * (U + self.L * E), self.m)[:self.n]
+
+
+def clip_learned_command(u_ff_v, correction_v, u_min_v, u_max_v, slew_v_per_sample):
+    """(correction, clipped mask) so that u_ff + correction stays in [u_min, u_max] and moves at most
+    ``slew_v_per_sample`` per sample (forward pass); the returned correction is the one applied."""
+    total = np.asarray(u_ff_v, dtype=float) + np.asarray(correction_v, dtype=float)
+    out = np.clip(total, u_min_v, u_max_v)
+    clipped = out != total
+    if math.isfinite(slew_v_per_sample):
+        for i in range(1, out.size):
+            lo, hi = out[i - 1] - slew_v_per_sample, out[i - 1] + slew_v_per_sample
+            if out[i] > hi:
+                out[i] = hi
+                clipped[i] = True
+            elif out[i] < lo:
+                out[i] = lo
+                clipped[i] = True
+    return out - np.asarray(u_ff_v, dtype=float), clipped
+
+
+# ---- trials -----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrialRequest:
+    reference_json: str
+    controller: str
+    correction: LearnedCorrection = None
+    settle_s: float = 0.0
+    experiment_id: str = ""
+    bag_path: str = ""
+
+
+@dataclass
+class TrialRecord:
+    """What one trial measured, sample by sample (u_ff_v includes the correction applied)."""
+
+    reference_um: np.ndarray
+    position_um: np.ndarray
+    u_ff_v: np.ndarray
+    u_v: np.ndarray
+    flags: np.ndarray
+    experiment_id: str = ""
+    message: str = ""
+
+
+class TrialRunner:
+    """Interface: run one closed-loop trial of a reference, with an optional learned correction
+    added to the feed-forward, the stage starting at rest; return its :class:`TrialRecord`.
+
+    Implementations: :class:`LoopTrialRunner` (in process, any :class:`piezo_feedback.runner.Plant`)
+    and ``piezo_ros.client.ActionTrialRunner`` (through the loop node of a running graph).  Any
+    other stage works through a class with these two members.
+    """
+
+    model = None                 # the identified model the loop runs (dict)
+
+    def run_trial(self, request):
+        """Raise RuntimeError when the trial does not succeed (the message says why)."""
+        raise NotImplementedError
+
+
+class LoopTrialRunner(TrialRunner):
+    """Trials on a :class:`piezo_feedback.runner.LoopRunner` (the loop node's runner, without ROS)."""
+
+    def __init__(self, loop_runner, options=None):
+        from .runner import RunOptions
+        self.runner = loop_runner
+        self.options = options or RunOptions()
+
+    @property
+    def model(self):
+        return self.runner.model
+
+    def run_trial(self, request):
+        from .runner import ExperimentIO, ExperimentRequest
+        blocks = []
+
+        class Collect(ExperimentIO):
+            def block(self, record, seq, final):
+                blocks.append(record)
+
+        cid = ""
+        if request.correction is not None:
+            self.runner.offer_correction(request.correction)
+            cid = request.correction.correction_id
+        res = self.runner.run(ExperimentRequest(request.controller, request.reference_json, settle_s=request.settle_s,
+                                                experiment_id=request.experiment_id, bag_path=request.bag_path,
+                                                correction_id=cid), io=Collect(), options=self.options)
+        if not res.success:
+            raise RuntimeError("trial %s %s: %s" % (res.experiment_id, res.status, res.message))
+        n = res.n_samples
+        cat = {k: np.concatenate([getattr(b, k) for b in blocks])[:n]
+               for k in ("reference_um", "position_um", "u_ff_v", "u_v", "flags")}
+        return TrialRecord(experiment_id=res.experiment_id, message=res.message, **cat)
+
+
+@dataclass
+class TrialMetrics:
+    trial: int
+    e_pv_um: float
+    e_rms_um: float
+    e_rms_pct: float
+    e_pv_pct: float
+    linear: dict                       # over a raster's linear part (None for other references)
+    n_clipped: int
+    experiment_id: str = ""
+
+    def as_dict(self):
+        return dict(self.__dict__)
+
+
+@dataclass
+class IlcResult:
+    trials: list                       # TrialMetrics, trial 0 without correction
+    best: LearnedCorrection            # the correction of the best trial (None: trial 0 was best)
+    best_trial: int
+    stopped: str                       # why learning stopped early ("" if it ran every trial)
+    report: ConvergenceReport
+    corrections: list = field(default_factory=list)   # the correction each trial ran with (None first)
+
+
+class IterativeLearning:
+    """Learn a correction for one reference under one controller.
+
+    Parameters
+    ----------
+    model : dict
+    controller : str
+        e.g. ``composite``.
+    reference_json : str
+        A signal spec (the reference of every trial).
+    settle_s : float
+        Start of the metrics window of each trial (learning uses the whole trial).
+    settings : IlcSettings
+    """
+
+    def __init__(self, model, controller, reference_json, settle_s=0.0, settings=IlcSettings()):
+        self.model = validate_model(model)
+        self.controller = controller
+        self.reference_json = canonical_reference(reference_json)
+        d = json.loads(self.reference_json)
+        d.setdefault("sample_rate_hz", self.model["sample_rate_hz"])
+        self.signal = make_signal(d)
+        self.settle_s = float(settle_s)
+        self.settle = int(round(self.settle_s * self.model["sample_rate_hz"]))
+        if not 0 <= self.settle < self.signal.n_samples:
+            raise PiezoValueError("settle_s %g s leaves no samples of the reference" % settle_s)
+        self.settings = settings
+        self.filter = LearningFilter(self.model, controller, self.signal.n_samples, settings)
+        cfg = controller_config(self.model, controller)
+        lim = self.model["limits"]
+        self._limits = (lim["u_min_v"] + settings.u_margin_v, lim["u_max_v"] - settings.u_margin_v,
+                        cfg.pi.slew_rate_v_per_s / self.model["sample_rate_hz"])
+        self._mask = self.signal.linear_mask()[self.settle:] if hasattr(self.signal, "linear_mask") else None
+
+    @property
+    def report(self):
+        return self.filter.report
+
+    def metrics(self, trial, record, n_clipped):
+        w = slice(self.settle, None)
+        e = (record.position_um - record.reference_um)[w]
+        m = scan_metrics(e, record.reference_um[w], self._mask)
+        return TrialMetrics(trial, m["e_pv_um"], m["e_rms_um"], m["e_rms_pct"], m["e_pv_pct"], m.get("linear"),
+                            n_clipped, record.experiment_id)
+
+    def next_correction(self, correction_v, record, trial):
+        """The correction learned from a trial that ran with ``correction_v`` (clipped, as applied)."""
+        raw = self.filter.apply(correction_v, record.reference_um - record.position_um)
+        u_model = record.u_ff_v - correction_v                   # the model's feed-forward alone
+        lo, hi, du = self._limits
+        corr, clipped = clip_learned_command(u_model, raw, lo, hi, du)
+        return LearnedCorrection(self.reference_json, self.controller, self.model["model_version"],
+                                 self.model["sample_rate_hz"], corr, clipped, trial=trial,
+                                 info={"q_cutoff_hz": self.report.q_cutoff_hz, "gain": self.settings.gain,
+                                       "regularization": self.settings.regularization,
+                                       "margin": self.report.margin, "basis": self.report.basis})
+
+    def run(self, runner, trials=None, progress=None, bag_path=None, id_prefix="ilc"):
+        """Trial 0 without correction, then up to ``trials`` learning trials; returns :class:`IlcResult`.
+
+        ``progress(trial_metrics)`` after each trial; ``bag_path(trial)`` gives each trial's bag ("" none).
+        Raises PiezoValueError before any trial if the convergence check fails and the settings
+        require it.
+        """
+        s = self.settings
+        if s.require_monotonic and not self.report.monotonic:
+            raise PiezoValueError(
+                "ILC refused: |Q (1 - L P_S)| reaches %.3g at %.4g Hz on the %s response (>= 1: learning would not "
+                "converge monotonically); the model does not describe this loop well enough"
+                % (self.report.worst_measured if self.report.basis == "measured" else self.report.worst_model,
+                   self.report.worst_measured_hz, self.report.basis))
+        trials = s.trials if trials is None else int(trials)
+        n = self.signal.n_samples
+        corr = None
+        history, used = [], []
+        best = (math.inf, None, 0)
+        stopped = ""
+        for k in range(trials + 1):
+            req = TrialRequest(self.reference_json, self.controller, corr, self.settle_s,
+                               experiment_id="%s-trial%02d" % (id_prefix, k) if id_prefix else "",
+                               bag_path=bag_path(k) if bag_path else "")
+            rec = runner.run_trial(req)
+            if rec.position_um.size != n:
+                raise RuntimeError("trial %d returned %d samples, expected %d" % (k, rec.position_um.size, n))
+            met = self.metrics(k, rec, corr.n_clipped if corr is not None else 0)
+            history.append(met)
+            used.append(corr)
+            if progress:
+                progress(met)
+            if met.e_rms_um < best[0]:
+                best = (met.e_rms_um, corr, k)
+            elif met.e_rms_um > s.divergence_factor * best[0]:
+                stopped = ("trial %d: e_rms %.4g um is more than %g x the best (%.4g um, trial %d): learning stopped, "
+                           "the best correction kept" % (k, met.e_rms_um, s.divergence_factor, best[0], best[2]))
+                break
+            if k == trials:
+                break
+            base = np.zeros(n) if corr is None else np.asarray(corr.samples)
+            corr = self.next_correction(base, rec, k + 1)
+        b = best[1]
+        if b is not None:
+            b = LearnedCorrection(b.reference_json, b.controller, b.model_version, b.sample_rate_hz, b.samples,
+                                  b.clipped, trial=best[2], e_rms_um=best[0], info=b.info)
+        return IlcResult(trials=history, best=b, best_trial=best[2], stopped=stopped, report=self.report,
+                         corrections=used)

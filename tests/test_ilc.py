@@ -1,0 +1,220 @@
+"""Iterative learning control: the update against a slow reference, convergence check, clipping,
+divergence detection, the correction file, and learning on stages the model does not describe."""
+import json
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from piezo_core import flags as F
+from piezo_core.learned import CorrectionStore, LearnedCorrection, load_correction
+from piezo_core.model_file import default_model_dict
+from piezo_core.stage import load_stage_profile
+from piezo_feedback.ilc import (IlcSettings, IterativeLearning, LearningFilter, LoopTrialRunner,
+                                clip_learned_command, model_slope_um_per_v)
+from piezo_feedback.notch import notch_sos
+from piezo_feedback.runner import ExperimentIO, ExperimentRequest, LoopRunner, SimulatedPlant
+
+FS = 20000.0
+SINE = json.dumps({"kind": "sine", "frequency_hz": 40, "amplitude": 2, "offset": 6, "duration_s": 0.5,
+                   "ramp_s": 0.1, "fade_s": 0.05})
+
+
+def _model():
+    m = default_model_dict()
+    m["model_version"] = 1
+    return m
+
+
+def _slow_process_sensitivity(model, f):
+    """P / (1 + P C) from scipy's freqz of each part (not the module's formula)."""
+    fs = model["sample_rate_hz"]
+    w = 2 * math.pi * f / fs
+    bz, az, _ = scipy.signal.cont2discrete((model["linear"]["num"], model["linear"]["den"]), 1 / fs, method="zoh")
+    _, G = scipy.signal.freqz(np.squeeze(bz), az, worN=w)
+    P = model_slope_um_per_v(model) * G * np.exp(-1j * w * model["loop_delay_samples"])
+    kp, ki = model["pi"]["kp"], model["pi"]["ki"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        _, C = scipy.signal.freqz([kp, ki / fs - kp], [1.0, -1.0], worN=w)
+        _, N = scipy.signal.sosfreqz(notch_sos(model["notches"], fs), worN=w)
+        PS = P / (1 + P * C * N)
+    PS[f == 0] = 0.0
+    return PS
+
+
+def test_learning_update_matches_a_slow_reference_implementation():
+    model = _model()
+    n, pad = 700, 300
+    s = IlcSettings(pad_samples=pad, q_cutoff_hz=300.0, gain=0.8, regularization=0.05)
+    filt = LearningFilter(model, "composite", n, s)
+    M = filt.m
+    assert M >= n + pad
+    rng = np.random.default_rng(7)
+    u = rng.normal(0, 0.1, n)
+    e = rng.normal(0, 0.02, n)
+    f = np.arange(M // 2 + 1) * FS / M
+    PS = _slow_process_sensitivity(model, f)
+    beta = 0.05 * np.max(np.abs(PS))
+    L = 0.8 * np.conj(PS) / (np.abs(PS) ** 2 + beta ** 2)
+    Q = 1 / (1 + (f / 300.0) ** 8)
+    # explicit DFT sums of the zero-padded records, then the explicit inverse real DFT
+    k = np.arange(M // 2 + 1)[:, None]
+    idx = np.arange(n)[None, :]
+    kernel = np.exp(-2j * math.pi * k * idx / M)
+    Y = Q * (kernel @ u + L * (kernel @ e))
+    out = np.empty(n)
+    for j in range(n):
+        acc = Y[0].real + (Y[M // 2].real * (-1) ** j if M % 2 == 0 else 0.0)
+        top = M // 2 if M % 2 == 0 else M // 2 + 1
+        ph = np.exp(2j * math.pi * np.arange(1, top) * j / M)
+        acc += 2 * np.sum((Y[1:top] * ph).real)
+        out[j] = acc / M
+    got = filt.apply(u, e)
+    assert np.max(np.abs(got - out)) <= 1e-12 * max(1.0, np.max(np.abs(out)))
+
+
+def test_convergence_check_on_a_measured_response_and_wrong_models():
+    model = _model()
+    # a "measured" response: the model's own G with its delay and the ZOH half sample, as
+    # identification stores it (here computed, to know the answer)
+    f = np.linspace(1, 900, 400)
+    num, den = model["linear"]["num"], model["linear"]["den"]
+    H = np.polyval(num, 2j * np.pi * f) / np.polyval(den, 2j * np.pi * f) * np.exp(-2j * np.pi * f * 2.5 / FS)
+    model["frf"] = {"f_hz": f.tolist(), "re": H.real.tolist(), "im": H.imag.tolist(), "coherence": [1.0] * f.size}
+    good = LearningFilter(model, "composite", 4000).report
+    assert good.basis == "measured" and good.monotonic and good.margin >= 0.2
+    assert 50 < good.q_cutoff_hz <= 450
+    # a model whose delay is wrong by 10 samples: learning at the same bandwidth would diverge
+    wrong = dict(model, loop_delay_samples=12)
+    r = LearningFilter(wrong, "composite", 4000, IlcSettings(q_cutoff_hz=good.q_cutoff_hz)).report
+    assert not r.monotonic and r.worst_measured > 1.0
+    # the automatic choice backs off to a bandwidth where the wrong delay does not matter
+    auto = LearningFilter(wrong, "composite", 4000).report
+    assert auto.q_cutoff_hz < good.q_cutoff_hz / 2 or not auto.monotonic
+    # the wrong sign of the gain is never monotonic
+    flipped = LearningFilter(model, "composite", 4000, IlcSettings(gain=-1.0)).report
+    assert not flipped.monotonic
+    with pytest.raises(ValueError, match="ILC refused"):
+        IterativeLearning(model, "composite", SINE, settings=IlcSettings(gain=-1.0)).run(None)
+
+
+def test_clip_learned_command_range_and_slew():
+    rng = np.random.default_rng(3)
+    uff = 5 + 4 * np.sin(np.linspace(0, 20, 3000))
+    corr = rng.normal(0, 2.0, 3000)
+    out, mask = clip_learned_command(uff, corr, 0.5, 9.5, 0.3)
+    total = uff + out
+    assert np.all(total >= 0.5 - 1e-12) and np.all(total <= 9.5 + 1e-12)
+    assert np.all(np.abs(np.diff(total)) <= 0.3 + 1e-12)
+    untouched = ~mask
+    assert np.allclose(out[untouched], corr[untouched], rtol=0, atol=1e-12) and mask.any()
+    # the slow way: sample by sample
+    prev = None
+    for i in range(3000):
+        want = min(max(uff[i] + corr[i], 0.5), 9.5)
+        if prev is not None:
+            want = min(max(want, prev - 0.3), prev + 0.3)
+        assert total[i] == pytest.approx(want, abs=1e-12)
+        prev = total[i]
+
+
+def test_correction_file_roundtrip_refusals_and_store(tmp_path):
+    c = LearnedCorrection(SINE, "composite", 3, FS, np.linspace(0, 1, 100), np.arange(100) % 7 == 0, trial=4,
+                          e_rms_um=0.012, info={"q_cutoff_hz": 200.0})
+    p = c.save(str(tmp_path / "c.npz"))
+    back = load_correction(p)
+    assert back.correction_id == c.correction_id and np.array_equal(back.samples, c.samples)
+    assert back.n_clipped == c.n_clipped and back.trial == 4 and back.info == {"q_cutoff_hz": 200.0}
+    # the same reference written differently is the same reference
+    assert c.matches(json.dumps(json.loads(SINE), indent=2), "composite", 3, 100) is None
+    assert "another reference" in c.matches(SINE.replace("40", "41"), "composite", 3, 100)
+    assert "model v3" in c.matches(SINE, "composite", 4, 100)
+    assert "controller" in c.matches(SINE, "pi_notch", 3, 100)
+    assert "samples" in c.matches(SINE, "composite", 3, 99)
+    with pytest.raises(ValueError, match="finite"):
+        LearnedCorrection(SINE, "composite", 3, FS, [0.0, math.nan])
+    with pytest.raises(ValueError, match="not by samples"):
+        LearnedCorrection('{"kind": "samples"}', "composite", 3, FS, [0.0])
+    # a file altered after writing is refused
+    with np.load(p) as z:
+        d = {k: z[k] for k in z.files}
+    d["samples"] = d["samples"] + 1e-9
+    np.savez(str(tmp_path / "bad.npz"), **d)
+    with pytest.raises(ValueError, match="does not match its id"):
+        load_correction(str(tmp_path / "bad.npz"))
+    with pytest.raises(ValueError, match="does not exist"):
+        load_correction(str(tmp_path / "none.npz"))
+    store = CorrectionStore(capacity=2)
+    ids = [store.put(LearnedCorrection(SINE, "composite", 3, FS, np.full(10, float(i)))) for i in range(3)]
+    assert ids[0] not in store and ids[1] in store and ids[2] in store and len(store) == 2
+
+
+def test_experiments_apply_the_correction_and_flag_clipped_samples():
+    model = _model()
+    runner = LoopRunner(SimulatedPlant("paper_stage"), model)
+    n = 10000
+    corr = LearnedCorrection(SINE, "composite", 1, FS, 0.01 * np.sin(np.arange(n) / 50), np.arange(n) % 1000 == 3)
+    blocks = []
+
+    class IO(ExperimentIO):
+        def block(self, record, seq, final):
+            blocks.append(record)
+    with pytest.raises(ValueError, match="unknown learned correction"):
+        runner.prepare(ExperimentRequest("composite", SINE, correction_id=corr.correction_id))
+    runner.offer_correction(corr)
+    odd = LearnedCorrection(SINE, "pi_notch", 1, FS, np.zeros(n))
+    runner.offer_correction(odd)
+    with pytest.raises(ValueError, match="no feed-forward"):
+        runner.prepare(ExperimentRequest("pi_notch", SINE, correction_id=odd.correction_id))
+    with pytest.raises(ValueError, match="under controller"):
+        runner.prepare(ExperimentRequest("composite_tuned" if "pi_tuned" in model else "feedforward", SINE,
+                                         correction_id=corr.correction_id))
+    plain = []
+
+    class IO2(ExperimentIO):
+        def block(self, record, seq, final):
+            plain.append(record)
+    assert runner.run(ExperimentRequest("composite", SINE), io=IO2()).success
+    res = runner.run(ExperimentRequest("composite", SINE, correction_id=corr.correction_id), io=IO())
+    assert res.success, res.message
+    uff = np.concatenate([b.u_ff_v for b in blocks])
+    uff0 = np.concatenate([b.u_ff_v for b in plain])
+    assert np.array_equal(uff, uff0 + corr.samples)
+    fl = np.concatenate([b.flags for b in blocks])
+    assert np.array_equal((fl & F.LEARNED_CLIPPED) != 0, corr.clipped)
+
+
+def test_learning_divergence_is_stopped_and_the_best_correction_kept():
+    model = _model()
+    runner = LoopTrialRunner(LoopRunner(SimulatedPlant("play_hysteresis"), model))
+    ilc = IterativeLearning(model, "composite", SINE, settle_s=0.25,
+                            settings=IlcSettings(gain=-1.0, require_monotonic=False, trials=8, q_cutoff_hz=150.0))
+    res = ilc.run(runner)
+    assert "learning stopped" in res.stopped
+    errs = [t.e_rms_um for t in res.trials]
+    assert len(errs) < 9 and errs[-1] > 1.5 * min(errs)
+    assert res.best_trial == int(np.argmin(errs))
+    if res.best_trial == 0:
+        assert res.best is None
+    else:
+        assert res.best.trial == res.best_trial and res.best.e_rms_um == min(errs)
+
+
+@pytest.mark.parametrize("stage, reference", [
+    ("play_hysteresis", SINE),
+    ("rate_dependent", json.dumps({"kind": "raster", "frequency_hz": 50, "amplitude": 2, "offset": 6,
+                                   "duration_s": 0.5, "ramp_s": 0.1, "fade_s": 0.05})),
+])
+def test_learning_reaches_the_noise_floor_on_stages_the_model_does_not_describe(stage, reference):
+    model = _model()
+    noise = load_stage_profile(stage).noise_std_um
+    runner = LoopTrialRunner(LoopRunner(SimulatedPlant(stage), model))
+    res = IterativeLearning(model, "composite", reference, settle_s=0.25, settings=IlcSettings(trials=6)).run(runner)
+    assert not res.stopped
+    errs = [t.e_rms_um for t in res.trials]
+    assert errs[-1] <= 2 * noise and errs[-1] < errs[0] / 1.2
+    assert all(b <= a * 1.05 for a, b in zip(errs[2:], errs[3:])), errs     # non-increasing within noise
+    assert res.best is not None and res.best.e_rms_um == min(errs)
+    if "raster" in reference:
+        assert res.trials[-1].linear["fraction"] == pytest.approx(0.8, abs=0.01)
