@@ -176,3 +176,32 @@ def test_malformed_settings_refuse_a_too_short_noise_record():
         IdentificationSettings(noise_duration_s=2.0)
     with pytest.raises(ValueError, match="voltage range"):
         IdentificationSettings(sine_amplitude_v=8.0)
+
+
+QUICK = dict(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
+
+
+@pytest.mark.parametrize("profile, order, warned", [
+    ("paper_stage", 2, False), ("second_mode", 4, False), ("payload", 2, None), ("play_hysteresis", 2, True),
+    ("rate_dependent", 2, False), ("realistic", 4, True)])
+def test_identification_on_every_profile_finds_order_notches_and_warns(profile, order, warned):
+    """The order and the notches come from the measurement; the warnings say when Bouc-Wen does not
+    describe the stage.  The profile's truth is only read here, to check the answer."""
+    from piezo_core.stage import load_stage_profile
+    from piezo_ident.identify import IdentificationSettings, SimulatedRunner, identify
+    truth = load_stage_profile(profile).effective_modes
+    model, rep = identify(SimulatedRunner(profile), IdentificationSettings(**QUICK))
+    assert rep["order"]["order"] == order == len(model["linear"]["den"]) - 1
+    lightly_damped = [m for m in truth if m.f_n_hz < 450]            # the modes inside the excitation band
+    assert len(rep["modes"]) == len(lightly_damped)
+    for (f, z), m in zip(rep["modes"], lightly_damped):
+        assert f == pytest.approx(m.f_n_hz, rel=0.01)
+    assert len(model["notches"]) == len(lightly_damped)
+    for n, (f, _) in zip(model["notches"], rep["modes"]):
+        assert n["f_n_hz"] == pytest.approx(f) and n["f_d_hz"] == pytest.approx(f * 135.0 / 95.758)
+    assert model["frf"]["f_hz"] and len(model["frf"]["re"]) == len(model["frf"]["f_hz"])
+    if warned is not None:
+        assert bool(rep["warnings"]) == warned, rep["warnings"]
+    if warned:
+        assert any("search bound" in w for w in rep["warnings"])
+        assert any("held-out" in w for w in rep["warnings"]) and rep["holdout"]["rel_rms_error"] > 0.1

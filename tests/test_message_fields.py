@@ -12,7 +12,8 @@ pytestmark = pytest.mark.ros
 # fields that legitimately hold their default in this experiment, and why
 ALLOWED = {
     "ExperimentSpec": {"samples": "a sine carries no samples", "bag_path": "no bag was asked for",
-                       "model_version": "the paper's stated model is version 0"},
+                       "model_version": "the paper's stated model is version 0",
+                       "correction_id": "no learned correction", "correction_v": "", "correction_clipped": ""},
     "ReferenceBlock": set(),
     "FeedForwardBlock": {"model_version": "the paper's stated model is version 0"},
     "TelemetryBlock": set(),
@@ -21,7 +22,9 @@ ALLOWED = {
                    "pi_tuned.ki": "", "pi_tuned.anti_windup": "", "pi_tuned.kb": "", "pi_tuned.u_fb_min_v": "",
                    "pi_tuned.u_fb_max_v": "", "pi_tuned_target_phase_margin_deg": "", "pi.kb": "conditional: no kb",
                    "pi_without_notch.kb": "", "model_version": "version 0", "u_min_v": "the range starts at 0 V",
-                   "header.stamp.nanosec": "may be 0"},
+                   "header.stamp.nanosec": "may be 0",
+                   "frf_f_hz": "the paper's stated model has no measured response", "frf_re": "", "frf_im": "",
+                   "frf_coherence": ""},
     "Result": {"position_um": "only for samples references", "lost_blocks": "none lost",
                "metrics.lost_blocks": "none lost", "metrics.header.stamp.nanosec": "may be 0"},
     "Feedback": set(),

@@ -19,10 +19,12 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ExperimentSpec.msg"
   "msg/LoopSample.msg"
   "msg/BlockAck.msg"
+  "msg/LearnedCorrection.msg"
   "srv/SetServo.srv"
   "srv/ResetLoop.srv"
   "action/RunExperiment.action"
   "action/Identify.action"
+  "action/LearnReference.action"
   DEPENDENCIES std_msgs builtin_interfaces
 )
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from .validation import PiezoValueError
 
-__all__ = ["LearnedCorrection", "load_correction", "canonical_reference", "CorrectionStore",
+__all__ = ["LearnedCorrection", "load_correction", "canonical_reference", "CorrectionStore", "correction_from_spec",
            "CORRECTION_SCHEMA_VERSION"]
 
 CORRECTION_SCHEMA_VERSION = 1
@@ -153,6 +153,25 @@ def load_correction(path):
     if header.get("correction_id") != c.correction_id:
         raise PiezoValueError("correction file %s: content does not match its id %r (altered or corrupt)"
                               % (path, header.get("correction_id")))
+    return c
+
+
+def correction_from_spec(spec):
+    """The correction an experiment spec carries (``correction_id``, ``correction_v``,
+    ``correction_clipped``, as announced to the feed-forward node), or None; PiezoValueError if its
+    samples do not hash to its id."""
+    cid = spec.get("correction_id") or ""
+    if not cid:
+        return None
+    v = spec.get("correction_v")
+    if v is None or len(v) == 0:
+        raise PiezoValueError("experiment %s names correction %s without its samples" % (spec.get("experiment_id"),
+                                                                                         cid))
+    c = LearnedCorrection(spec["reference_json"], spec["controller"], spec["model_version"],
+                          1.0 / float(spec["sample_period_s"]), v, spec.get("correction_clipped"))
+    if c.correction_id != cid:
+        raise PiezoValueError("experiment %s: the correction's samples hash to %s, not %s"
+                              % (spec.get("experiment_id"), c.correction_id, cid))
     return c
 
 

@@ -16,6 +16,8 @@ Schema (version 1), units in the key names::
     pi_tuned: {kp: ..., ki: ...}                 # optional: auto-tuned to a phase margin
     anti_windup: {mode: conditional, kb: 0.0}
     limits: {u_min_v: 0.0, u_max_v: 10.0, slew_rate_v_per_s: 10000.0}
+    frf: {f_hz: [...], re: [...], im: [...], coherence: [...]}   # optional: the measured response
+                                     # (hysteresis output -> position, delay included), for ILC
 
 :func:`load_model` validates everything and names the bad key; the same content maps onto
 ``piezo_msgs/PiezoModel`` (see ``piezo_ros.conversions``).
@@ -145,6 +147,18 @@ def validate_model(doc, where="model"):
         if not lim["u_min_v"] < lim["u_max_v"]:
             raise PiezoValueError("limits need u_min_v < u_max_v")
         lim["slew_rate_v_per_s"] = _num("limits.slew_rate_v_per_s", lim["slew_rate_v_per_s"], 1e-9, allow_inf=True)
+        frf = m.get("frf")
+        if frf is None or frf == {}:
+            m.pop("frf", None)
+        else:
+            if not isinstance(frf, dict):
+                raise PiezoValueError("frf must be a mapping {f_hz, re, im, coherence}")
+            for k in ("f_hz", "re", "im", "coherence"):
+                if k not in frf:
+                    raise PiezoValueError("missing key 'frf.%s'" % k)
+                frf[k] = _list("frf.%s" % k, frf[k])
+            if len({len(frf[k]) for k in ("f_hz", "re", "im", "coherence")}) != 1:
+                raise PiezoValueError("frf.f_hz, re, im and coherence must have one length")
     except PiezoValueError as exc:
         raise PiezoValueError("%s: %s" % (where, exc)) from None
     except (TypeError, KeyError) as exc:

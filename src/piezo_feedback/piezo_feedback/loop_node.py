@@ -17,18 +17,19 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezo_msgs.action import RunExperiment
-from piezo_msgs.msg import BlockAck, ExperimentSpec, FeedForwardBlock, LoopSample, PiezoModel, TelemetryBlock
+from piezo_msgs.msg import (BlockAck, ExperimentSpec, FeedForwardBlock, LearnedCorrection, LoopSample, PiezoModel,
+                            TelemetryBlock)
 from piezo_msgs.srv import ResetLoop, SetServo
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock
 
-from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, LATCHED_QOS, SAMPLE_QOS, SERVICE_RESET,
-                              SERVICE_SERVO, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES,
-                              TOPIC_BLOCK_ACK, TOPIC_TELEMETRY, ParameterSet, as_numpy, model_from_params,
-                              block_acker, stage_from_params)
-from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_model
+from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, CORRECTION_QOS, LATCHED_QOS, SAMPLE_QOS,
+                              SERVICE_RESET, SERVICE_SERVO, SPEC_QOS, TOPIC_CORRECTION, TOPIC_EXPERIMENT,
+                              TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES, TOPIC_BLOCK_ACK, TOPIC_TELEMETRY,
+                              ParameterSet, as_numpy, model_from_params, block_acker, stage_from_params)
+from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_correction, msg_to_model
 from piezo_ros.flow import ConsumerWindow
 from piezo_ros.lifecycle import guard_change_state
 from piezo_ros.node_main import Worker
@@ -70,6 +71,9 @@ class LoopNode(LifecycleNode):
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
         self.consumers = ConsumerWindow(self.params["flow_window_blocks"], self.params["consumer_timeout_s"])
         self.create_subscription(BlockAck, TOPIC_BLOCK_ACK, self._on_ack, ACK_QOS, callback_group=io)
+        self._corrections = []                       # corrections that came before configure
+        self.create_subscription(LearnedCorrection, TOPIC_CORRECTION, self._on_correction, CORRECTION_QOS,
+                                 callback_group=io)
         self.feedforward = None
         if self.params["feedforward_source"] == "topic":
             sub = self.create_subscription(FeedForwardBlock, TOPIC_FEEDFORWARD, self._on_ff, BLOCK_QOS,
@@ -109,6 +113,9 @@ class LoopNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         if self._model_msg is not None:
             self._on_model(self._model_msg)
+        for c in self._corrections:
+            self.runner.offer_correction(c)
+        self._corrections = []
         if self.params["publish_model"]:
             self.pub_model.publish(model_to_msg(self.runner.model, self.get_clock().now().to_msg()))
         self.get_logger().info("loop configured: %s on stage %s, model v%d, feed-forward %s%s"
@@ -211,6 +218,17 @@ class LoopNode(LifecycleNode):
         except ValueError as exc:
             self.get_logger().error("rejected model message: %s" % exc)
 
+    def _on_correction(self, msg):
+        try:
+            c = msg_to_correction(msg)
+        except ValueError as exc:
+            self.get_logger().error("rejected learned correction: %s" % exc)
+            return
+        if self.runner is None:
+            self._corrections = (self._corrections + [c])[-8:]
+        else:
+            self.runner.offer_correction(c)
+
     def _on_ff(self, msg):
         self.feedforward.put(msg.experiment_id, msg.first_sample, as_numpy(msg.reference_um).copy(),
                              as_numpy(msg.u_ff_v).copy(), msg.model_version)
@@ -249,7 +267,7 @@ class LoopNode(LifecycleNode):
                              feedforward_timeout_s=self.params["feedforward_timeout_s"],
                              max_experiment_s=self.params["max_experiment_s"])
         req = ExperimentRequest(g.controller, g.reference_json, as_numpy(g.samples), g.settle_s, g.experiment_id,
-                                g.bag_path)
+                                g.bag_path, g.correction_id, bool(g.return_samples))
         res = self.runner.run(req, GoalIO(self, goal_handle), self.feedforward, options)
         if res.status == "fault":
             self.get_logger().error("FAULT: %s; servo off, output at %g V; /piezo/reset clears it"

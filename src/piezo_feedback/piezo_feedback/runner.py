@@ -56,6 +56,7 @@ PROGRESS_EVERY_BLOCKS = 20          # progress is reported every this many block
 SATURATION_WARN = 0.01              # a successful answer says so when more samples than this saturated
 TRAVEL_MARGIN = 0.05                # the reachable travel is widened by this share of its span
 RANGE_CHECK_BLOCK = 100000          # a reference's range is evaluated block by block (bounded memory)
+RETURN_SAMPLES_MAX_S = 60.0         # the longest experiment whose samples a result may carry
 
 
 def _requested_duration(reference_json, n_samples, fs):
@@ -117,6 +118,9 @@ class ExperimentRequest:
     correction_id : str
         A learned correction (``piezo_core.learned``) offered to the runner before
         (:meth:`LoopRunner.offer_correction`), added to the feed-forward; ``""``: none.
+    return_samples : bool
+        Keep the measured position for the result whatever the reference (learning trials); at
+        most ``RETURN_SAMPLES_MAX_S`` long.
     """
 
     controller: str
@@ -126,6 +130,7 @@ class ExperimentRequest:
     experiment_id: str = ""
     bag_path: str = ""
     correction_id: str = ""
+    return_samples: bool = False
 
 
 @dataclass(frozen=True)
@@ -389,7 +394,8 @@ class TelemetrySink:
         total = experiment.total
         self.metrics = MetricsAccumulator(experiment.spec["settle_samples"])
         self.nonfinite_at = None   # the first sample whose error is not finite (no metrics from there on)
-        self.position = np.empty(total) if experiment.reference_kind == "samples" else None
+        keep = experiment.reference_kind == "samples" or experiment.spec.get("return_samples")
+        self.position = np.empty(total) if keep else None
         self.flags_seen = 0
         self.done = 0              # samples delivered (a ramp may run past the end)
         self.seq = 0
@@ -828,10 +834,17 @@ class LoopRunner:
         if spec["settle_samples"] >= sig.n_samples:
             raise PiezoValueError("settle_s %.3g s leaves no samples of a %.3g s experiment"
                                   % (settle, sig.n_samples / fs))
+        if request.return_samples:
+            if sig.n_samples > RETURN_SAMPLES_MAX_S * fs:
+                raise PiezoValueError("return_samples: the reference lasts %.4g s, longer than the %.4g s a result may "
+                                      "carry" % (sig.n_samples / fs, RETURN_SAMPLES_MAX_S))
+            spec["return_samples"] = True
         correction = self.corrections.resolve(spec)
-        if correction is not None and not config.feedforward:
-            raise PiezoValueError("controller %r has no feed-forward to add a learned correction to"
-                                  % request.controller)
+        if correction is not None:
+            if not config.feedforward:
+                raise PiezoValueError("controller %r has no feed-forward to add a learned correction to"
+                                      % request.controller)
+            spec["correction_v"], spec["correction_clipped"] = correction.samples, correction.clipped
         return Experiment(spec, sig, config, self.model, correction)
 
     def reachable_um(self):

@@ -11,6 +11,7 @@ import json
 import numpy as np
 
 from piezo_core.controller_table import controller_kind
+from piezo_core.learned import correction_from_spec
 from piezo_core.signals import Recorded, make_signal
 from piezo_core.validation import PiezoValueError
 
@@ -64,6 +65,8 @@ class ExperimentFeedForward:
         self.ff = FeedForward(model) if self.kind.feedforward else None
         self.model_version = int(model["model_version"])
         cid = spec.get("correction_id") or ""
+        if cid and correction is None and spec.get("correction_v") is not None:
+            correction = correction_from_spec(spec)          # announced with its samples
         if cid and (correction is None or correction.correction_id != cid):
             raise PiezoValueError("experiment %s names learned correction %r, which is not here"
                                   % (spec.get("experiment_id", "?"), cid))

@@ -4,7 +4,18 @@
 2. Band-limited white noise of displacement through the identified H^-1 (hysteresis
    compensated stage) -> record (w, y) -> H1 frequency response -> the known loop delay taken
    out -> Levy fit with Sanathanan-Koerner iterations, weighted by coherence (Sect. 3.2.1).
-3. Notch from the identified resonance, the paper's PI, and a PI auto-tuned to a phase margin.
+   **Model order from the measurement**: the resonances are the peaks of the measured magnitude
+   of at least ``peak_prominence_db`` (6 dB) among the coherent points; each one is a mode, so the
+   order is 2 x their number, and the fit band reaches 1.6 x the highest one (at least the
+   paper's 200 Hz, at most 0.9 x the excitation band).  A higher order is kept only if it at
+   least halves the weighted fit error of the order below it (the criterion), else the lower one.
+3. One notch per lightly damped mode of the fit (zeta < ``notch_max_zeta``, at most
+   ``max_notches``, the lowest first; the vendor boxes have two), each designed like the paper's
+   (zeta_d, and f_d at the paper's ratio f_d / f_n = 135 / 95.76), the paper's PI, and a PI
+   auto-tuned to a phase margin on the resulting model.
+4. Checks that end up as warnings in the report: a Bouc-Wen parameter on its search bound, and
+   the model's prediction error on a held-out record (a voltage multisine it was not fitted to)
+   above ``holdout_max_error`` (10 %) of the record's rms motion.
 
 Experiments come from a :class:`ExperimentRunner`: in-process on the simulated stage
 (:class:`SimulatedRunner`), or through the ROS graph (the identification node).
@@ -14,19 +25,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+import scipy.signal
+
+from piezo_core.bouc_wen import BoucWen
 from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from piezo_core.signals import BandLimitedNoise, Multisine, Sine
 from piezo_core.sos import zoh_sos
 from piezo_core.validation import PiezoValueError, require_in_range, require_positive
 from piezo_feedforward.hysteresis import DirectInverseCompensator
 
-from .bouc_wen_fit import fit_bouc_wen
+from .bouc_wen_fit import DEFAULT_BOUNDS, fit_bouc_wen
 from .design import design_notch, tune_pi
 from .frf import estimate_frf
 from .levy import levy_fit, second_order_parameters
 
 __all__ = ["IdentificationSettings", "identify", "ExperimentRunner", "SimulatedRunner",
-           "hysteresis_excitation", "frf_excitation", "save_report", "load_report"]
+           "hysteresis_excitation", "frf_excitation", "holdout_excitation", "save_report", "load_report",
+           "find_resonances", "model_modes", "predict_position", "PAPER_NOTCH_RATIO"]
+
+PAPER_NOTCH_RATIO = 135.0 / 95.758          # the paper's f_d / f_n (Sect. 3.3.1)
 
 
 @dataclass
@@ -55,7 +72,13 @@ class IdentificationSettings:
     sk_iterations: int = 10
     loop_delay_samples: int = 2             # known from the hardware (DAC + amplifier + ADC)
     zeta_d: float = 0.39                    # paper's chosen notch targets
-    f_d_hz: float = 135.0
+    f_d_ratio: float = PAPER_NOTCH_RATIO    # f_d = this x the mode's f_n (paper: 135 Hz for 95.76 Hz)
+    peak_prominence_db: float = 6.0         # a resonance: a peak this far above its surroundings
+    max_modes: int = 3                      # model order at most 2 x this
+    notch_max_zeta: float = 0.1             # a mode below this damping gets a notch
+    max_notches: int = 2
+    holdout_duration_s: float = 1.0         # held-out check record
+    holdout_max_error: float = 0.10         # warn above this share of the record's rms motion
     pi: tuple = (0.73, 280.0)               # paper, with notch
     pi_without_notch: tuple = (0.73, 20.0)  # paper, without notch
     target_phase_margin_deg: float = 45.0
@@ -135,6 +158,25 @@ def _fit_hysteresis(runner, s, say, dynamics=None, progress_span=(0.05, 0.3)):
     return fit, v, y
 
 
+def find_resonances(frf, f_min_hz, f_max_hz, min_coherence=0.8, prominence_db=6.0):
+    """Frequencies (Hz, ascending) of the peaks of ``|H|`` of at least ``prominence_db`` among the points
+    of ``[f_min_hz, f_max_hz]`` with coherence >= ``min_coherence``."""
+    m = (frf.f_hz >= f_min_hz) & (frf.f_hz <= f_max_hz) & (frf.coherence >= min_coherence)
+    if m.sum() < 3:
+        return []
+    mag = 20 * np.log10(np.maximum(np.abs(frf.H[m]), 1e-300))
+    peaks, _ = scipy.signal.find_peaks(mag, prominence=prominence_db)
+    return [float(frf.f_hz[m][i]) for i in peaks]
+
+
+def model_modes(den):
+    """[(f_n_hz, zeta)] of the complex pole pairs of ``den``, ascending in frequency."""
+    poles = np.roots(den)
+    out = sorted({(round(abs(p) / (2 * math.pi), 9), round(float(-p.real / abs(p)), 12))
+                  for p in poles if p.imag > 1e-9 * abs(p)})
+    return [(float(f), float(z)) for f, z in out]
+
+
 def _fit_dynamics(runner, s, bw):
     fs = s.sample_rate_hz
     lead, noise = frf_excitation(s)
@@ -144,13 +186,73 @@ def _fit_dynamics(runner, s, bw):
     y_all = runner.run_voltage(v_all)
     frf = estimate_frf(w_noise, y_all[w_lead.size:], fs, nperseg=s.nperseg)
     delay_s = (s.loop_delay_samples + 0.5) / fs      # pure delay + ZOH half sample
-    data = frf.band(*s.fit_band_hz).remove_delay(delay_s)
+    f_lo, f_hi = s.fit_band_hz
+    top = 0.9 * s.noise_band_hz
+    peaks = find_resonances(frf, f_lo, top, s.fit_min_coherence, s.peak_prominence_db)[:s.max_modes]
+    if peaks:
+        f_hi = min(top, max(f_hi, 1.6 * peaks[-1]))
+    data = frf.band(f_lo, f_hi).remove_delay(delay_s)
     good = data.coherence >= s.fit_min_coherence
     if good.sum() < 5:
         raise PiezoValueError("only %d frequency points with coherence >= %g in %s Hz: the excitation is too weak"
-                              % (good.sum(), s.fit_min_coherence, s.fit_band_hz))
-    lf = levy_fit(data.f_hz[good], data.H[good], 0, 2, weights=data.coherence[good], sk_iterations=s.sk_iterations)
-    return frf, data, lf
+                              % (good.sum(), s.fit_min_coherence, (f_lo, f_hi)))
+    fits = []
+    for n_modes in range(1, max(len(peaks), 1) + 1):
+        lf = levy_fit(data.f_hz[good], data.H[good], 0, 2 * n_modes, weights=data.coherence[good],
+                      sk_iterations=s.sk_iterations)
+        if fits and not lf.rel_error <= 0.5 * fits[-1].rel_error:
+            break                            # the criterion: a higher order must halve the fit error
+        fits.append(lf)
+    order = {"resonances_hz": peaks, "fit_band_hz": [f_lo, f_hi], "order": 2 * len(fits),
+             "rel_error_by_order": {2 * (i + 1): float(f.rel_error) for i, f in enumerate(fits)},
+             "criterion": "2 x the resonances found (peaks >= %g dB among coherent points); a higher order kept "
+                          "only if it halves the weighted fit error" % s.peak_prominence_db}
+    return frf, data, fits[-1], order
+
+
+def holdout_excitation(s):
+    """The held-out check record: a voltage multisine (2, 7, 23, 41, 67 Hz) over 1.5-8.5 V, from rest
+    at 0 V -- frequencies and shape the fits never saw."""
+    return Multisine([2.0, 7.0, 23.0, 41.0, 67.0], [1.6, 0.8, 0.5, 0.35, 0.25], 5.0, sample_rate_hz=s.sample_rate_hz,
+                     duration_s=s.holdout_duration_s + 0.3, ramp_s=0.2, fade_s=0.1)
+
+
+def predict_position(model, v):
+    """The model's position for the voltage record ``v`` (from rest at v[0]): Bouc-Wen, then G
+    (zero-order hold, steady state at the start) and the loop delay -- as the stage would measure."""
+    bw = model["bouc_wen"]
+    from piezo_core.bouc_wen import BoucWenParams
+    w = BoucWen(BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"]), v0_v=float(v[0])).process(v)
+    fs = model["sample_rate_hz"]
+    sos, extra = zoh_sos(model["linear"]["num"], model["linear"]["den"], fs)
+    zi = scipy.signal.sosfilt_zi(sos) * w[0]
+    x = scipy.signal.sosfilt(sos, w, zi=zi)[0]
+    d = int(model["loop_delay_samples"]) + extra
+    return np.r_[np.full(d, x[0]), x[:x.size - d]] if d else x
+
+
+def _bound_warnings(bw):
+    lo, hi = DEFAULT_BOUNDS
+    z = np.array([bw.alpha, bw.beta, bw.gamma / bw.beta if bw.beta > 0 else 0.0, bw.d])
+    names = ("alpha", "beta", "gamma/beta", "d")
+    out = []
+    for i, nm in enumerate(names):
+        tol = 1e-3 * (hi[i] - lo[i])
+        for b, which in ((lo[i], "lower"), (hi[i], "upper")):
+            if abs(z[i] - b) <= tol:
+                out.append("Bouc-Wen %s = %.4g sits on its %s search bound %.4g: the hysteresis is probably not of "
+                           "Bouc-Wen form (or the bounds are too narrow)" % (nm, z[i], which, b))
+    return out
+
+
+def _decimated_frf(frf, s, n=240):
+    """The measured response (with its delay) on ~n log-spaced points of the coherent band, for the
+    model file (the learning filter's convergence check uses it)."""
+    m = (frf.f_hz >= 1.0) & (frf.f_hz <= 0.9 * s.noise_band_hz)
+    f, H, c = frf.f_hz[m], frf.H[m], frf.coherence[m]
+    idx = np.unique(np.round(np.geomspace(1, f.size, n)).astype(int) - 1)
+    return {"f_hz": f[idx].tolist(), "re": H[idx].real.tolist(), "im": H[idx].imag.tolist(),
+            "coherence": c[idx].tolist()}
 
 
 def _compensation_check(runner, s, bw):
@@ -190,17 +292,19 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     say("bouc_wen_excitation", 0.0, math.nan)
     fit0, _, _ = _fit_hysteresis(runner, s, say, None, (0.02, 0.2))
     say("frf_excitation", 0.25, fit0.fitness)
-    _, _, lf0 = _fit_dynamics(runner, s, fit0.params)
+    _, _, lf0, _ = _fit_dynamics(runner, s, fit0.params)
     say("bouc_wen_excitation", 0.4, fit0.fitness)
     fit, v, y = _fit_hysteresis(runner, s, say, lf0, (0.42, 0.6))
     bw = fit.params
     comp, comp_records = _compensation_check(runner, s, bw)
     say("frf_excitation", 0.65, fit.fitness)
-    frf, data, lf = _fit_dynamics(runner, s, bw)
+    frf, data, lf, order = _fit_dynamics(runner, s, bw)
     f_n, zeta = second_order_parameters(lf.den)
     say("design", 0.85, fit.fitness)
-    notch = design_notch(f_n, zeta, s.zeta_d, s.f_d_hz)
-    tuned = tune_pi(lf.num, lf.den, [notch], fs, s.loop_delay_samples, s.target_phase_margin_deg)
+    modes = model_modes(lf.den)
+    notches = [design_notch(fm, zm, s.zeta_d, s.f_d_ratio * fm)
+               for fm, zm in modes if zm < s.notch_max_zeta][:s.max_notches]
+    tuned = tune_pi(lf.num, lf.den, notches, fs, s.loop_delay_samples, s.target_phase_margin_deg)
     model = {
         "schema_version": SCHEMA_VERSION,
         "model_version": int(model_version),
@@ -210,19 +314,45 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
         "bouc_wen": dict(bw.as_dict(), fitness=fit.fitness),
         "linear": {"num": lf.num.tolist(), "den": lf.den.tolist(), "f_n_hz": f_n, "zeta": zeta},
         "inverse": {"method": "exact", "epsilon_s": 1e-4, "preview_samples": s.loop_delay_samples + 0.5},
-        "notches": [notch.as_dict()],
+        "notches": [n.as_dict() for n in notches],
         "pi": {"kp": s.pi[0], "ki": s.pi[1]},
         "pi_without_notch": {"kp": s.pi_without_notch[0], "ki": s.pi_without_notch[1]},
         "pi_tuned": {"kp": tuned.kp, "ki": tuned.ki, "target_phase_margin_deg": s.target_phase_margin_deg},
         "anti_windup": {"mode": "conditional", "kb": 0.0},
         "limits": dict(s.limits),
+        "frf": _decimated_frf(frf, s),
     }
     model = validate_model(model, "identified model")
+    say("holdout", 0.95, fit.fitness)
+    v_h = holdout_excitation(s).evaluate()[0]
+    y_h = runner.run_voltage(v_h)
+    skip = int(round(0.3 * fs))
+    err = (y_h - predict_position(model, v_h))[skip:]
+    motion = y_h[skip:] - np.mean(y_h[skip:])
+    holdout = {"rel_rms_error": float(np.sqrt(np.mean(err ** 2)) / np.sqrt(np.mean(motion ** 2))),
+               "e_rms_um": float(np.sqrt(np.mean(err ** 2))), "threshold": s.holdout_max_error}
+    warnings = _bound_warnings(bw)
+    if holdout["rel_rms_error"] > s.holdout_max_error:
+        warnings.append("the model predicts a held-out record with %.1f %% rms error (threshold %.0f %%): it does "
+                        "not describe this stage well" % (100 * holdout["rel_rms_error"], 100 * s.holdout_max_error))
+    pi_check = _loop_check(lf, notches, s.pi, fs, s.loop_delay_samples)
+    if not pi_check["stable"]:
+        warnings.append("the paper's PI (kp %g, ki %g) with the designed notches is unstable on this model: use "
+                        "composite_tuned" % s.pi)
     report = {"bouc_wen_fit": fit, "bouc_wen_fit_static": fit0, "hysteresis_record": (v, y),
               "hysteresis_compensation": comp, "compensation_records": comp_records, "frf": frf,
-              "frf_fit_data": data, "levy": lf, "tuned_pi": tuned, "settings": s}
+              "frf_fit_data": data, "levy": lf, "tuned_pi": tuned, "settings": s, "order": order,
+              "modes": modes, "holdout": holdout, "holdout_record": (v_h, y_h), "warnings": warnings,
+              "paper_pi_check": pi_check}
     say("done", 1.0, fit.fitness)
     return model, report
+
+
+def _loop_check(lf, notches, pi, fs, delay):
+    from piezo_feedback.loop_analysis import LoopDesign, analyse_loop
+    a = analyse_loop(LoopDesign(lf.num, lf.den, tuple(notches), pi[0], pi[1], fs, delay), discrete=True,
+                     refine=False)
+    return {"stable": a.stable, "phase_margin_deg": a.phase_margin_deg, "gain_margin_db": a.gain_margin_db}
 
 
 def save_report(report, path):

@@ -11,3 +11,6 @@ uint64 settle_samples         # leading samples excluded from the metrics
 uint32 block_size             # samples per block
 uint32 model_version          # PiezoModel.model_version the experiment runs with
 string bag_path               # where the recorder writes this experiment ("" = do not record)
+string correction_id          # learned correction added to u_ff ("" = none); its samples below
+float64[] correction_v        # V per sample (the LearnedCorrection's samples)
+bool[] correction_clipped     # its clipped mask

@@ -21,3 +21,9 @@ int32 loop_delay_samples      # loop delay assumed by the discrete design, sampl
 float64 u_min_v               # amplifier command range, V
 float64 u_max_v
 float64 slew_rate_v_per_s     # command slew-rate limit, V/s
+# The measured frequency response identification fitted G to (hysteresis output -> position, the
+# loop delay included), decimated; empty when unknown.  Iterative learning checks convergence on it.
+float64[] frf_f_hz
+float64[] frf_re
+float64[] frf_im
+float64[] frf_coherence

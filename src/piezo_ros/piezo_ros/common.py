@@ -12,7 +12,7 @@ __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MOD
            "TOPIC_METRICS", "TOPIC_SAMPLES", "TOPIC_BLOCK_ACK", "ACK_QOS", "block_acker",
            "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
            "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
-           "ACTION_IDENTIFY", "SERVICE_SERVO", "SERVICE_RESET",
+           "ACTION_IDENTIFY", "ACTION_LEARN", "TOPIC_CORRECTION", "CORRECTION_QOS", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",
            "STAGE_PARAMS", "stage_from_params", "MODEL_PARAMS", "model_from_params", "Outbox",
            "EarlyMessages"]
@@ -30,6 +30,8 @@ TOPIC_LOCKSTEP_MEASUREMENT = "/piezo/lockstep/measurement"   # plant -> feedback
 TOPIC_LOCKSTEP_COMMAND = "/piezo/lockstep/command"           # feedback -> plant, one sample each
 ACTION_EXPERIMENT = "/piezo/run_experiment"
 ACTION_IDENTIFY = "/piezo/identify"
+ACTION_LEARN = "/piezo/learn_reference"
+TOPIC_CORRECTION = "/piezo/learned_correction"   # LearnedCorrection, latched: experiments name them by id
 SERVICE_SERVO = "/piezo/set_servo"
 SERVICE_RESET = "/piezo/reset"
 
@@ -48,6 +50,9 @@ ACK_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPoli
 # Experiment announcements: latched too, a few kept.
 SPEC_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=16,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Learned corrections: latched, the last few reach a loop node that starts later.
+CORRECTION_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=8,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def to_array_d(x):

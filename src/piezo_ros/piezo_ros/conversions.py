@@ -1,13 +1,15 @@
-"""Model dict (piezo_core.model_file) <-> piezo_msgs/PiezoModel, telemetry blocks, experiment specs
-and results."""
+"""Model dict (piezo_core.model_file) <-> piezo_msgs/PiezoModel, telemetry blocks, experiment specs,
+learned corrections and results."""
+import json
 import struct
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from piezo_msgs.action import RunExperiment
-from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LinearModel, LoopSample, NotchParams, PIParams,
-                            PiezoModel, TelemetryBlock, TrackingMetrics)
+from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LearnedCorrection as LearnedCorrectionMsg, LinearModel,
+                            LoopSample, NotchParams, PIParams, PiezoModel, TelemetryBlock, TrackingMetrics)
 
+from piezo_core.learned import LearnedCorrection
 from piezo_core.model_file import SCHEMA_VERSION, validate_model
 
 from .common import as_numpy, to_array_d, to_array_u32
@@ -57,6 +59,9 @@ def model_to_msg(model, stamp=None):
     msg.u_min_v = lim["u_min_v"]
     msg.u_max_v = lim["u_max_v"]
     msg.slew_rate_v_per_s = lim["slew_rate_v_per_s"]
+    if "frf" in m:
+        msg.frf_f_hz, msg.frf_re, msg.frf_im, msg.frf_coherence = (to_array_d(m["frf"][k])
+                                                                    for k in ("f_hz", "re", "im", "coherence"))
     return msg
 
 
@@ -83,6 +88,8 @@ def msg_to_model(msg):
     }
     if np.isfinite(msg.bouc_wen_fitness):
         m["bouc_wen"]["fitness"] = msg.bouc_wen_fitness
+    if len(msg.frf_f_hz):
+        m["frf"] = {k: as_numpy(getattr(msg, "frf_" + k)).tolist() for k in ("f_hz", "re", "im", "coherence")}
     if msg.has_pi_tuned:
         m["pi_tuned"] = {"kp": msg.pi_tuned.kp, "ki": msg.pi_tuned.ki}
         if np.isfinite(msg.pi_tuned_target_phase_margin_deg):
@@ -124,6 +131,10 @@ def spec_msg(spec, stamp=None):
     msg.settle_samples = int(spec.get("settle_samples", 0))
     msg.block_size = int(spec["block_size"])
     msg.model_version = int(spec.get("model_version", 0))
+    msg.correction_id = str(spec.get("correction_id", "") or "")
+    if msg.correction_id:
+        msg.correction_v = to_array_d(spec["correction_v"])
+        msg.correction_clipped = [bool(x) for x in spec["correction_clipped"]]
     return msg
 
 
@@ -132,7 +143,36 @@ def spec_from_msg(msg):
             "samples": as_numpy(msg.samples).copy(), "total_samples": int(msg.total_samples),
             "sample_period_s": msg.sample_period_s, "settle_samples": int(msg.settle_samples),
             "block_size": int(msg.block_size), "model_version": int(msg.model_version), "bag_path": msg.bag_path,
-            "t0_ns": stamp_ns(msg.header.stamp)}
+            "t0_ns": stamp_ns(msg.header.stamp), "correction_id": msg.correction_id,
+            "correction_v": as_numpy(msg.correction_v).copy(),
+            "correction_clipped": np.array(msg.correction_clipped, dtype=bool)}
+
+
+def correction_to_msg(c, stamp=None):
+    """LearnedCorrection message of a ``piezo_core.learned.LearnedCorrection``."""
+    msg = LearnedCorrectionMsg(correction_id=c.correction_id, reference_json=c.reference_json,
+                               controller=c.controller, model_version=c.model_version,
+                               sample_rate_hz=c.sample_rate_hz, trial=c.trial, e_rms_um=c.e_rms_um,
+                               info_json=json.dumps(c.info))
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.samples = to_array_d(c.samples)
+    msg.clipped = [bool(x) for x in c.clipped]
+    return msg
+
+
+def msg_to_correction(msg):
+    """The LearnedCorrection of a message; ValueError if it is malformed or its id does not match."""
+    try:
+        info = json.loads(msg.info_json) if msg.info_json else {}
+    except ValueError as exc:
+        raise ValueError("LearnedCorrection info_json is not JSON: %s" % exc) from None
+    c = LearnedCorrection(msg.reference_json, msg.controller, msg.model_version, msg.sample_rate_hz,
+                          as_numpy(msg.samples).copy(), np.array(msg.clipped, dtype=bool), msg.trial, msg.e_rms_um,
+                          info if isinstance(info, dict) else {})
+    if c.correction_id != msg.correction_id:
+        raise ValueError("LearnedCorrection %r: its content hashes to %s" % (msg.correction_id, c.correction_id))
+    return c
 
 
 def experiment_result_msg(res, stamp=None):
