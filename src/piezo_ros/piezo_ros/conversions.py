@@ -60,8 +60,8 @@ def model_to_msg(model, stamp=None):
     msg.u_max_v = lim["u_max_v"]
     msg.slew_rate_v_per_s = lim["slew_rate_v_per_s"]
     if "frf" in m:
-        msg.frf_f_hz, msg.frf_re, msg.frf_im, msg.frf_coherence = (to_array_d(m["frf"][k])
-                                                                    for k in ("f_hz", "re", "im", "coherence"))
+        for k in ("f_hz", "re", "im", "coherence"):
+            setattr(msg, "frf_" + k, to_array_d(m["frf"][k]))
     return msg
 
 
