@@ -16,7 +16,8 @@ pytestmark = pytest.mark.ros
 PARAM = {  # one real parameter per executable, set on the command line
     "loop_node": "block_size:=500", "reference_node": "blocks_per_tick:=20", "feedforward_node": "model_file:=''",
     "monitor_node": "diagnostics_period_s:=0.5", "recorder_node": "close_after_s:=1.0",
-    "ident_node": "loop_delay_samples:=2", "target_emulator": "allow_v1:=true", "piezo_replay": None,
+    "ident_node": "loop_delay_samples:=2", "learning_node": "trials:=4", "target_emulator": "allow_v1:=true",
+    "piezo_replay": None,
     "feedback_node": "block_size:=200", "plant_node": "stage_seed:=3", "launch_graph": None,
 }
 

@@ -24,5 +24,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "ident_node = piezo_ident.ident_node:main",
+        "learning_node = piezo_ident.learning_node:main",
     ]},
 )

@@ -36,6 +36,14 @@ ident_node:
     loop_delay_samples: 2
     target_phase_margin_deg: 45.0
     bag_dir: ""                    # record the identification experiments (replay: reidentify)
+learning_node:
+  ros__parameters:
+    correction_dir: learned        # learned corrections (.npz), by id
+    trials: 10                     # learning trials after trial 0
+    controller: composite
+    margin: 0.2                    # convergence margin the learning bandwidth keeps
+    divergence_factor: 1.5         # a trial this much worse than the best stops learning
+    trial_timeout_s: 600.0
 target_emulator:
   ros__parameters:
     stage_profile: paper_stage

@@ -25,6 +25,7 @@ NODES = {
     "monitor_node": ("piezo_bringup", "monitor_node"),
     "recorder_node": ("piezo_bringup", "recorder_node"),
     "ident_node": ("piezo_ident", "ident_node"),
+    "learning_node": ("piezo_ident", "learning_node"),
     "target_emulator": ("piezo_plant_sim", "target_emulator"),
     "feedback_node": ("piezo_feedback", "feedback_node"),
     "plant_node": ("piezo_plant_sim", "plant_node"),
@@ -33,10 +34,10 @@ TELEMETRY_LISTENERS = ("monitor_node", "recorder_node")
 MANAGED = ("loop_node",)        # lifecycle nodes: started unconfigured, brought up to active by the launcher
 GRAPHS = {
     # the combined executor computes reference and feed-forward in process
-    "sim": {"loop_node": {}, "monitor_node": {}, "recorder_node": {}, "ident_node": {}},
+    "sim": {"loop_node": {}, "monitor_node": {}, "recorder_node": {}, "ident_node": {}, "learning_node": {}},
     # reference and feed-forward nodes in processes of their own, blocks over DDS
     "multi": {"loop_node": {"feedforward_source": "topic"}, "reference_node": {}, "feedforward_node": {},
-              "monitor_node": {}, "recorder_node": {}, "ident_node": {}},
+              "monitor_node": {}, "recorder_node": {}, "ident_node": {}, "learning_node": {}},
     # the loop closed by a real-time target over the UDP bridge (here: the emulator process)
     "bridge": {"target_emulator": {}, "loop_node": {"plant": "bridge"}, "monitor_node": {}, "recorder_node": {}},
 }

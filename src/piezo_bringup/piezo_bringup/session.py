@@ -209,13 +209,14 @@ class Session:
 
     # ---- experiments ------------------------------------------------------------------------------
     def run(self, reference, controller="composite", settle_s=0.0, bag=None, experiment_id=None, timeout_s=600.0,
-            quiet=False):
+            quiet=False, correction_id=""):
         """Run one experiment; returns :class:`ExperimentData` (raises SessionError if it fails).
 
         ``reference``: a ``piezo_core.signals.Signal`` (the samples it describes), a JSON signal
         spec as a dict, or an array of samples (um; V for ``open_loop``).  ``bag``: a folder to
         record the experiment into (the recorder of the graph writes it; the call returns once it
-        is closed).  ``quiet``: no progress lines for this call.
+        is closed).  ``quiet``: no progress lines for this call.  ``correction_id``: a learned
+        correction (see :meth:`learn`) added to the feed-forward.
         """
         say = (lambda text: None) if quiet else self._say
         from piezo_msgs.action import RunExperiment
@@ -224,7 +225,8 @@ class Session:
         exp_id = experiment_id or "session-%d-%d" % (os.getpid(), self._next())
         bag_path = os.path.abspath(bag) if bag else ""
         goal = RunExperiment.Goal(experiment_id=exp_id, controller=controller, reference_json=ref_json,
-                                  samples=to_array_d(samples), settle_s=float(settle_s), bag_path=bag_path)
+                                  samples=to_array_d(samples), settle_s=float(settle_s), bag_path=bag_path,
+                                  correction_id=correction_id)
         self._collector.expect(exp_id)
         res = self._call(RunExperiment, "/piezo/run_experiment", goal, timeout_s,
                          self._experiment_progress(exp_id, say))
@@ -269,6 +271,37 @@ class Session:
         self._say("identified model v%d -> %s" % (model["model_version"], res.model_path))
         self._wait_model(model["model_version"])
         return model
+
+    def learn(self, reference, controller="composite", trials=0, settle_s=0.0, bag_prefix=None, correction_path="",
+              gain=0.0, q_cutoff_hz=0.0, timeout_s=1800.0, quiet=False):
+        """Iterative learning for ``reference`` (a Signal or a spec dict) through the learning node
+        (LearnReference action): trial 0 with ``controller`` alone, then ``trials`` learning trials
+        (0: the node's default), each a recorded experiment when ``bag_prefix`` is given
+        (``<bag_prefix>_trial<k>``).  Returns the action's result (per-trial e_rms, the best
+        correction's id and file, the learning bandwidth and convergence margin); the best
+        correction is published, so later experiments can name it (:meth:`run` ``correction_id``)."""
+        from piezo_msgs.action import LearnReference
+        say = (lambda text: None) if quiet else self._say
+        ref_json, samples = _reference(reference)
+        if samples.size:
+            raise ValueError("learning needs a reference given by its spec (a Signal or a dict), not samples")
+        goal = LearnReference.Goal(reference_json=ref_json, controller=controller, trials=int(trials),
+                                   settle_s=float(settle_s), bag_prefix=os.path.abspath(bag_prefix) if bag_prefix else "",
+                                   correction_path=os.path.abspath(correction_path) if correction_path else "",
+                                   gain=float(gain), q_cutoff_hz=float(q_cutoff_hz))
+
+        def fb(msg):
+            f = msg.feedback
+            say("learning trial %2d: e_rms %.4f um (%.3f %% of the range), best trial %d%s"
+                % (f.trial, f.e_rms_um, f.e_rms_pct, f.best_trial, ", %d samples clipped" % f.n_clipped
+                   if f.n_clipped else ""))
+        res = self._call(LearnReference, "/piezo/learn_reference", goal, timeout_s, fb)
+        if not res.success:
+            raise SessionError("learning failed: %s" % res.message)
+        if bag_prefix:
+            for k in res.trial:
+                self._wait_bag("%s_trial%02d" % (os.path.abspath(bag_prefix), k))
+        return res
 
     # ---- models -----------------------------------------------------------------------------------
     @staticmethod

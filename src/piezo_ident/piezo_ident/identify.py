@@ -313,7 +313,7 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
         "loop_delay_samples": int(s.loop_delay_samples),
         "bouc_wen": dict(bw.as_dict(), fitness=fit.fitness),
         "linear": {"num": lf.num.tolist(), "den": lf.den.tolist(), "f_n_hz": f_n, "zeta": zeta},
-        "inverse": {"method": "exact", "epsilon_s": 1e-4, "preview_samples": s.loop_delay_samples + 0.5},
+        "inverse": _inverse_settings(lf, s),
         "notches": [n.as_dict() for n in notches],
         "pi": {"kp": s.pi[0], "ki": s.pi[1]},
         "pi_without_notch": {"kp": s.pi_without_notch[0], "ki": s.pi_without_notch[1]},
@@ -346,6 +346,17 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
               "paper_pi_check": pi_check}
     say("done", 1.0, fit.fitness)
     return model, report
+
+
+def _inverse_settings(lf, s):
+    """G^-1 of the fit: the exact-derivative form for a second-order model (references carry two
+    derivatives); for a higher order the epsilon form with eps = one sample, its low-pass lag
+    (relative degree x eps) added to the preview so that it is cancelled too."""
+    preview = s.loop_delay_samples + 0.5
+    rel_degree = len(lf.den) - len(lf.num)
+    if len(lf.num) == 1 and len(lf.den) <= 3:
+        return {"method": "exact", "epsilon_s": 1e-4, "preview_samples": preview}
+    return {"method": "epsilon", "epsilon_s": 1.0 / s.sample_rate_hz, "preview_samples": preview + rel_degree}
 
 
 def _loop_check(lf, notches, pi, fs, delay):

@@ -1,0 +1,172 @@
+"""Learning node: iterative learning control through the graph (LearnReference action).
+
+Each trial is a RunExperiment of the loop node with ``return_samples`` (and a bag of its own when
+asked); the learned correction of the next trial is published first on
+``/piezo/learned_correction`` (latched) and named by the goal's ``correction_id``, so the loop
+node -- and, through the experiment's announcement, the feed-forward node -- add it to u_ff.
+:class:`piezo_feedback.ilc.IterativeLearning` learns; this node maps the action to it, reports each
+trial as feedback, writes the best correction to a ``.npz`` file and publishes it (latched) for
+later experiments of the same reference.  The model is the one on ``/piezo/model`` (with its
+measured frequency response, the convergence check's basis).
+"""
+import os
+import threading
+import time
+
+import numpy as np
+from piezo_msgs.action import LearnReference, RunExperiment
+from piezo_msgs.msg import LearnedCorrection, PiezoModel
+from rclpy.action import ActionServer, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+
+from piezo_feedback.ilc import IlcSettings, IterativeLearning, TrialRecord, TrialRunner
+from piezo_feedforward.experiment import ExperimentFeedForward
+from piezo_ros.client import ActionCaller
+from piezo_ros.common import (ACTION_EXPERIMENT, ACTION_LEARN, CORRECTION_QOS, LATCHED_QOS, TOPIC_CORRECTION,
+                              TOPIC_MODEL, Param, ParameterSet, as_numpy)
+from piezo_ros.conversions import correction_to_msg, msg_to_model
+from piezo_ros.node_main import Worker
+
+__all__ = ["LearningNode", "GraphTrialRunner", "main"]
+
+
+class GraphTrialRunner(TrialRunner):
+    """Trials as RunExperiment goals of the loop node (``return_samples``); the correction is published
+    on ``/piezo/learned_correction`` before the goal that names it."""
+
+    UNKNOWN_RETRY_S = 5.0      # a goal may reach the loop before the correction's message does
+
+    def __init__(self, caller, publish_correction, model, timeout_s=600.0):
+        self.caller, self.publish, self.model, self.timeout = caller, publish_correction, model, timeout_s
+
+    def run_trial(self, request):
+        c = request.correction
+        if c is not None:
+            self.publish(c)
+        goal = RunExperiment.Goal(experiment_id=request.experiment_id, controller=request.controller,
+                                  reference_json=request.reference_json, settle_s=float(request.settle_s),
+                                  bag_path=request.bag_path, correction_id=c.correction_id if c else "",
+                                  return_samples=True)
+        end = time.monotonic() + self.UNKNOWN_RETRY_S
+        while True:
+            res = self.caller.call(goal, self.timeout)
+            if res.success or "unknown learned correction" not in res.message or time.monotonic() > end:
+                break
+            time.sleep(0.05)
+        if not res.success:
+            raise RuntimeError("trial %s failed: %s" % (request.experiment_id, res.message))
+        y = as_numpy(res.position_um).copy()
+        spec = {"experiment_id": request.experiment_id, "controller": request.controller,
+                "reference_json": request.reference_json, "samples": np.zeros(0),
+                "sample_period_s": 1.0 / self.model["sample_rate_hz"], "correction_id": c.correction_id if c else ""}
+        ff = ExperimentFeedForward(spec, self.model, c)       # what the loop added: the same samples
+        r, uff = ff.block(0, ff.signal.n_samples)
+        if y.size != r.size:
+            raise RuntimeError("trial %s returned %d samples for %d" % (request.experiment_id, y.size, r.size))
+        return TrialRecord(reference_um=r, position_um=y, u_ff_v=uff, u_v=None, flags=None,
+                           experiment_id=request.experiment_id, message=res.message)
+
+
+class LearningNode(Node):
+    def __init__(self, **kw):
+        super().__init__("learning_node", **kw)
+        self.params = ParameterSet(self, {
+            "correction_dir": Param("learned", "where learned corrections are written (.npz)",
+                                    validator=lambda v: None if v else "must not be empty"),
+            "trials": Param(10, "learning trials after the first, by default", (1, 1000)),
+            "controller": Param("composite", "controller the trials run by default",
+                                validator=lambda v: None if v else "must not be empty"),
+            "margin": Param(0.2, "convergence margin demanded of the learning bandwidth", (0.0, 0.99)),
+            "divergence_factor": Param(1.5, "a trial this much worse than the best stops learning", (1.0, 100.0)),
+            "trial_timeout_s": Param(600.0, "longest wait for one trial, s", (1.0, 1e6)),
+        })
+        self.cb = ReentrantCallbackGroup()
+        self.model = None
+        self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=self.cb)
+        self.pub = self.create_publisher(LearnedCorrection, TOPIC_CORRECTION, CORRECTION_QOS)
+        self.busy = threading.Lock()
+        self.worker = Worker(self, "learning")
+        ActionServer(self, LearnReference, ACTION_LEARN, execute_callback=self._execute, callback_group=self.cb,
+                     goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() or self.worker.stopping.is_set()
+                     else GoalResponse.ACCEPT)
+
+    def _on_model(self, msg):
+        try:
+            m = msg_to_model(msg)
+        except ValueError as exc:
+            self.get_logger().error("rejected model message: %s" % exc)
+            return
+        if self.model is None or m["model_version"] >= self.model["model_version"]:
+            self.model = m
+
+    def _publish(self, correction):
+        self.pub.publish(correction_to_msg(correction, self.get_clock().now().to_msg()))
+
+    async def _execute(self, goal_handle):
+        status, result = await self.worker.run(self._execute_blocking, goal_handle)
+        (goal_handle.succeed if status == "succeeded" else goal_handle.abort)()
+        return result
+
+    def _execute_blocking(self, goal_handle):
+        g = goal_handle.request
+        with self.busy:
+            try:
+                if self.model is None:
+                    raise ValueError("no model on %s yet" % TOPIC_MODEL)
+                model = self.model
+                s = IlcSettings(trials=int(g.trials) or self.params["trials"], gain=float(g.gain) or 1.0,
+                                q_cutoff_hz=float(g.q_cutoff_hz) or None, margin=self.params["margin"],
+                                divergence_factor=self.params["divergence_factor"])
+                controller = g.controller or self.params["controller"]
+                ilc = IterativeLearning(model, controller, g.reference_json, float(g.settle_s), s)
+                rep = ilc.report
+                self.get_logger().info("learning %s under %s: bandwidth %.4g Hz, convergence margin %.3f (%s response)"
+                                       % (ilc.signal.kind, controller, rep.q_cutoff_hz, rep.margin, rep.basis))
+                best = [0]
+
+                def progress(t):
+                    self.worker.check()
+                    if t.e_rms_um <= min(x.e_rms_um for x in done + [t]):
+                        best[0] = t.trial
+                    done.append(t)
+                    fb = LearnReference.Feedback(trial=t.trial, e_rms_um=t.e_rms_um, e_pv_um=t.e_pv_um,
+                                                 e_rms_pct=t.e_rms_pct, best_trial=best[0], n_clipped=t.n_clipped)
+                    self.executor.create_task(goal_handle.publish_feedback, fb)
+                done = []
+                prefix = g.bag_prefix
+                caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "learning_node_client")
+                try:
+                    res = ilc.run(GraphTrialRunner(caller, self._publish, model, self.params["trial_timeout_s"]),
+                                  progress=progress, bag_path=(lambda k: "%s_trial%02d" % (prefix, k)) if prefix
+                                  else None, id_prefix="learn-%d-%d" % (os.getpid(), int(time.time() * 1000)))
+                finally:
+                    caller.close()
+                path = ""
+                if res.best is not None:
+                    path = g.correction_path or os.path.join(self.params["correction_dir"],
+                                                             "%s.npz" % res.best.correction_id)
+                    res.best.save(path)
+                    self._publish(res.best)
+            except (ValueError, RuntimeError, TimeoutError) as exc:
+                self.get_logger().error("learning failed: %s" % exc)
+                return "aborted", LearnReference.Result(success=False, message=str(exc))
+        t = res.trials
+        msg = "ok" if not res.stopped else res.stopped
+        self.get_logger().info("learned: e_rms %.4g -> %.4g um (best trial %d); %s"
+                               % (t[0].e_rms_um, t[res.best_trial].e_rms_um, res.best_trial, msg))
+        return "succeeded", LearnReference.Result(
+            success=True, message=msg, correction_id=res.best.correction_id if res.best else "",
+            correction_path=os.path.abspath(path) if path else "", best_trial=res.best_trial,
+            trial=[x.trial for x in t], e_rms_um=[x.e_rms_um for x in t], e_pv_um=[x.e_pv_um for x in t],
+            e_rms_pct=[x.e_rms_pct for x in t], q_cutoff_hz=rep.q_cutoff_hz, convergence_margin=rep.margin,
+            convergence_basis=rep.basis, monotonic=rep.monotonic)
+
+
+def main(args=None):
+    from piezo_ros.node_main import run_nodes
+    return run_nodes([LearningNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

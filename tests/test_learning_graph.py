@@ -1,0 +1,57 @@
+"""Iterative learning through the graph: the learning node runs trials as experiments of the loop node,
+reports each as feedback, records each into a bag, hands the correction to the feed-forward path;
+the in-process and topic feed-forward paths give the same samples, bit for bit."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+REF = {"kind": "raster", "frequency_hz": 50.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 0.5, "ramp_s": 0.1,
+       "fade_s": 0.05}
+
+
+def _learn(graph, tmp_path, lines):
+    from piezo_bringup.bags import read_telemetry
+    from piezo_bringup.session import Session
+    out = tmp_path / graph
+    with Session(graph, params={"loop_node": {"stage_profile": "play_hysteresis"},
+                                "learning_node": {"correction_dir": str(out / "learned")}},
+                 log_dir=str(out / "logs"), progress=lines.append) as s:
+        res = s.learn(REF, "composite", trials=3, settle_s=0.25, bag_prefix=str(out / "bags" / "ilc"))
+        # the best correction was published: a later experiment names it and runs it again
+        again = s.run(REF, "composite", settle_s=0.25, correction_id=res.correction_id, quiet=True)
+    bags = [read_telemetry(str(out / "bags" / ("ilc_trial%02d" % k))) for k in res.trial]
+    return res, bags, again
+
+
+def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp_path):
+    from piezo_core.learned import load_correction
+    lines_a, lines_b = [], []
+    a, bags_a, again_a = _learn("sim", tmp_path, lines_a)
+    b, bags_b, again_b = _learn("multi", tmp_path, lines_b)
+    assert a.success and b.success, (a.message, b.message)
+    assert list(a.trial) == [0, 1, 2, 3] and a.message == "ok"
+    assert list(a.e_rms_um) == list(b.e_rms_um) and a.correction_id == b.correction_id != ""
+    # every trial's bag is complete and readable from its own stored definitions; the two paths agree
+    for ta, tb in zip(bags_a, bags_b):
+        assert ta["complete"] and tb["complete"]
+        for k in ("position_um", "u_ff_v", "u_v", "reference_um"):
+            assert np.array_equal(ta[k], tb[k]), k
+    # learning helped, and the feedback reported every trial
+    assert a.e_rms_um[-1] < a.e_rms_um[0] / 2
+    assert sum("learning trial" in ln for ln in lines_a) == 4
+    # the trials' u_ff differ by exactly the corrections (trial 0: none)
+    corr = load_correction(a.correction_path)
+    assert corr.correction_id == a.correction_id and corr.trial == a.best_trial
+    best = bags_a[a.best_trial]
+    assert np.array_equal(best["u_ff_v"], bags_a[0]["u_ff_v"] + corr.samples)
+    # reused later (with the sensor noise of a new experiment): as good as the trial that learned it
+    assert again_a.metrics.e_rms_um == again_b.metrics.e_rms_um
+    assert again_a.metrics.e_rms_um == pytest.approx(a.e_rms_um[a.best_trial], rel=0.1)
+    assert 0 < a.q_cutoff_hz and a.convergence_basis in ("measured", "model")
+    assert os.path.isfile(a.correction_path)
+    spec = json.loads(corr.reference_json)
+    assert spec["kind"] == "raster"
