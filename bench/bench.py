@@ -356,6 +356,42 @@ def bench_shutdowns(tmp, n):
                 None, None, None)]
 
 
+def bench_ilc(tmp, trials=10):
+    """Iterative learning through the graph (learning node -> loop node, every trial recorded) for a
+    1 s scan reference on a stage the model does not describe, against the same learning in process
+    (LoopTrialRunner, no ROS, no bags): trials per second, and the time until the error is within
+    10 % of the best."""
+    from piezo_bringup.session import Session
+    from piezo_feedback.ilc import IlcSettings, IterativeLearning, LoopTrialRunner
+    from piezo_feedback.runner import LoopRunner, SimulatedPlant
+    ref = {"kind": "raster", "frequency_hz": 50.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 1.0,
+           "ramp_s": 0.1, "fade_s": 0.05}
+    settle = 0.4
+
+    def converged(errs, per_trial_s):
+        best = min(errs)
+        k = next(i for i, e in enumerate(errs) if e <= 1.1 * best)
+        return (k + 1) * per_trial_s
+    with Session("sim", params={"loop_node": {"stage_profile": "play_hysteresis"},
+                                "learning_node": {"correction_dir": os.path.join(tmp, "learned")}},
+                 log_dir=os.path.join(tmp, "ilc-logs"), progress=False) as s:
+        t = time.perf_counter()
+        res = s.learn(ref, "composite", trials=trials, settle_s=settle, bag_prefix=os.path.join(tmp, "ilc", "t"))
+        wall = time.perf_counter() - t
+    m = default_model_dict()
+    t = time.perf_counter()
+    inproc = IterativeLearning(m, "composite", json.dumps(ref), settle, IlcSettings(trials=trials)).run(
+        LoopTrialRunner(LoopRunner(SimulatedPlant("play_hysteresis"), m)))
+    wall_in = time.perf_counter() - t
+    n = trials + 1
+    errs = list(res.e_rms_um)
+    return [row("ilc_graph_trials_per_s", n / wall, "trials/s (1 s raster, recorded)", "in-process trials/s",
+                n / wall_in, n, higher_is_better=True),
+            row("ilc_graph_time_to_converge_s", converged(errs, wall / n), "s to within 10 % of the best e_rms",
+                "in process", converged([x.e_rms_um for x in inproc.trials], wall_in / n), n),
+            row("ilc_graph_e_rms_first_last_um", errs[-1], "um (last trial)", "trial 0 (composite alone)", errs[0], n)]
+
+
 def bench_campaign(tmp):
     """`make run` as a user runs it, everything included, against the 2-minute goal."""
     import subprocess
@@ -415,6 +451,9 @@ def main(argv=None):
         if not a.skip_graph and a.shutdowns > 0:
             print("bench: %d graph shutdowns (SIGINT) in the middle of experiments" % a.shutdowns, flush=True)
             rows += bench_shutdowns(tmp, a.shutdowns)
+        if not a.skip_graph:
+            print("bench: iterative learning through the graph (11 trials of a 1 s raster)", flush=True)
+            rows += bench_ilc(tmp)
         if not a.skip_campaign:
             print("bench: campaign (make run)", flush=True)
             rows += bench_campaign(tmp)

@@ -161,13 +161,14 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         assert spec[0].model_version == model["model_version"]
         assert r.metrics.e_rms_um < 0.05
         bags = sorted(bag_dir.iterdir(), key=lambda p: int(p.name.rsplit("-", 1)[1]))
-        assert len(bags) == 6 and wait_for(lambda: all((b / "metadata.yaml").exists() for b in bags), 30)
+        assert len(bags) == 7 and wait_for(lambda: all((b / "metadata.yaml").exists() for b in bags), 30)
     finally:
         tel.close()
         la.stop()
-    # re-identify from the bags alone: the first 1 Hz record and the last white-noise record
+    # re-identify from the bags alone: the first 1 Hz record and the last white-noise record (the one
+    # before the held-out check)
     from piezo_bringup.replay import reidentify
-    again = reidentify(str(bags[0]), str(bags[-1]))
+    again = reidentify(str(bags[0]), str(bags[-2]))
     for k in ("alpha", "beta", "gamma", "d"):
         assert again["bouc_wen"][k] == pytest.approx(load_model(model_path)["bouc_wen"][k], rel=0.15)
     assert again["bouc_wen"]["fitness"] <= 0.02

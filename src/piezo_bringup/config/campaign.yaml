@@ -32,3 +32,27 @@ paper:                         # Tables 1-2: e_pv / e_rms in um, "PI" is the hig
 paper_loop_analysis:           # Figs. 10-11
   without_notch: {phase_margin_deg: 4.0, bandwidth_hz: 2.3}
   with_notch: {phase_margin_deg: 39.0, bandwidth_hz: 72.0}
+beyond:                        # beyond the paper (piezo_bringup.beyond)
+  settle_s: 0.5                # after the lead-in; the metrics window is the rest
+  measure_s: 1.0
+  controllers: [pi_notch, composite, composite_tuned]
+  references:
+    - {name: sine_40hz, kind: sine, frequency_hz: 40.0, amplitude: 2.0}
+    - {name: sine_100hz, kind: sine, frequency_hz: 100.0, amplitude: 2.0}
+    - {name: sine_150hz, kind: sine, frequency_hz: 150.0, amplitude: 2.0}
+    - {name: multisine_10_50hz, kind: multisine, frequencies_hz: [10.0, 20.0, 30.0, 40.0, 50.0],
+       amplitudes: [0.5, 0.5, 0.5, 0.5, 0.5]}
+    - {name: raster_25hz, kind: raster, frequency_hz: 25.0, amplitude: 2.0, turnaround_fraction: 0.2}
+    - {name: raster_50hz, kind: raster, frequency_hz: 50.0, amplitude: 2.0, turnaround_fraction: 0.2}
+    - {name: step_2um, kind: step, amplitude: 2.0}
+  modes:
+    quick:                     # make run: one stage, a few references (about a minute here)
+      stages: [realistic]
+      references: [sine_40hz, multisine_10_50hz, raster_50hz, step_2um]
+      trials: 5
+      identify: {swarm_size: 20, iterations: 25, noise_duration_s: 4.0, nperseg: 16384}
+    full:                      # make run RUN_ARGS="--beyond full"
+      stages: [paper_stage, play_hysteresis, rate_dependent, second_mode, payload, realistic]
+      references: all
+      trials: 10
+      identify: {}

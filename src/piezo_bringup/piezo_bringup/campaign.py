@@ -9,6 +9,10 @@ progress:
 2. runs feed-forward-only tracking of a 40 Hz sine (Fig. 8);
 3. analyses the loop with and without the notch (Figs. 9-11), continuous and discrete;
 4. runs every controller on every reference (Tables 1-2, Figs. 12-14), one MCAP bag each;
+5. goes beyond the paper (``piezo_bringup.beyond``): stage profiles the model does not describe,
+   each identified through the graph, scan references and a step, and iterative learning control
+   -- ``--beyond quick`` (the default: the ``realistic`` stage, a few references), ``full`` (every
+   profile, every reference, ten trials) or ``none``;
 
 and writes ``results/<UTC timestamp>/`` (``results/latest`` points to it): ``summary.json``,
 ``report.md``, ``report.html``, the figures, the model YAML and the bags.
@@ -67,7 +71,7 @@ def _ranges(seq):
     return ", ".join("%d-%d" % (a, b) if a != b else "%d" % a for a, b in out) or "none"
 
 
-def run_campaign(out_root="results", config=None, params_file=None, stage_profile=None):
+def run_campaign(out_root="results", config=None, params_file=None, stage_profile=None, beyond="quick"):
     """Run everything through a :class:`piezo_bringup.session.Session`; returns the results folder."""
     from .bags import read_telemetry
     from .report import analyse_design, write_report
@@ -132,8 +136,15 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
                  % (bad, os.path.join(out, "logs")))
     wall = time.monotonic() - t_start
     prog.say("experiments done in %.1f s; loop analysis and report" % wall, True)
+    beyond_result = None
+    if beyond != "none":
+        from .beyond import run_beyond
+        t_b = time.monotonic()
+        prog.say("beyond the paper (%s): %s" % (beyond, ", ".join(cfg["beyond"]["modes"][beyond]["stages"])))
+        beyond_result = run_beyond(out, cfg, beyond, prog.say, params_file)
+        prog.say("beyond the paper done in %.1f s" % (time.monotonic() - t_b))
     analysis = analyse_design(model)
-    write_report(out, cfg, profile, model, analysis, rows, ff_row, wall, node_exit_codes=codes)
+    write_report(out, cfg, profile, model, analysis, rows, ff_row, wall, node_exit_codes=codes, beyond=beyond_result)
     if bad:
         with open(os.path.join(out, "report.md"), "a") as f:
             f.write("\n**Warning:** after all experiments completed, nodes exited uncleanly: %s (see logs/).\n" % bad)
@@ -154,9 +165,11 @@ def main(argv=None):
     ap.add_argument("--config", default=None, help="campaign YAML (default: piezo_bringup config/campaign.yaml)")
     ap.add_argument("--params-file", default=None, help="node parameter YAML (default: config/graph.yaml)")
     ap.add_argument("--stage-profile", default=None, help="stage profile name or YAML (default: the config's)")
+    ap.add_argument("--beyond", default="quick", choices=("quick", "full", "none"),
+                    help="the beyond-the-paper part: quick (default, ~1 min), full (every profile) or none")
     a = ap.parse_args(argv)
     cfg = load_campaign_config(a.config)
-    out = run_campaign(a.out, cfg, a.params_file, a.stage_profile)
+    out = run_campaign(a.out, cfg, a.params_file, a.stage_profile, a.beyond)
     print("campaign: done -> %s" % out)
     return 0
 

@@ -220,8 +220,9 @@ def _table(cfg, rows, table):
     return "\n".join(lines)
 
 
-def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_exit_codes=None):
-    """report.md, report.html, the figures and summary.json (written here only) into ``out``."""
+def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_exit_codes=None, beyond=None):
+    """report.md, report.html, the figures and summary.json (written here only) into ``out``;
+    ``beyond``: the result of :func:`piezo_bringup.beyond.run_beyond` (its section, rows and figures)."""
     from piezo_ident.identify import load_report
     records = load_report(os.path.join(out, "model_records.npz"))
     summary = summary_dict(cfg, profile, model, analysis, rows, ff_row, wall_s)
@@ -229,6 +230,9 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_
         summary["campaign"]["node_exit_codes"] = node_exit_codes
     summary["identification"]["hysteresis_compensation"] = {
         k[len("comp_"):]: float(v) for k, v in records.items() if k.startswith("comp_")}
+    if beyond is not None:
+        from .beyond import summary_rows
+        summary.update(summary_rows(beyond))
     with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     figs = figures(out, model, analysis, rows, ff_row, records)
@@ -321,6 +325,10 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_
               "range to the "
               "whole ADC range (campaign.yaml, loop_node) so that the row can be recorded"),
            "- Loop-analysis numbers with the notch differ from the paper's 39 deg / 72 Hz as explained above.", ""]
+    if beyond is not None:
+        from .beyond import beyond_figures, beyond_markdown
+        bf = beyond_figures(beyond, out, lambda fig, name: _save(fig, out, name))
+        md += beyond_markdown(beyond) + ["![](%s)" % bf[k] for k in sorted(bf)] + [""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(md))
     write_html(out, "\n".join(md))

@@ -286,7 +286,8 @@ class Session:
         if samples.size:
             raise ValueError("learning needs a reference given by its spec (a Signal or a dict), not samples")
         goal = LearnReference.Goal(reference_json=ref_json, controller=controller, trials=int(trials),
-                                   settle_s=float(settle_s), bag_prefix=os.path.abspath(bag_prefix) if bag_prefix else "",
+                                   settle_s=float(settle_s),
+                                   bag_prefix=os.path.abspath(bag_prefix) if bag_prefix else "",
                                    correction_path=os.path.abspath(correction_path) if correction_path else "",
                                    gain=float(gain), q_cutoff_hz=float(q_cutoff_hz))
 

@@ -301,22 +301,35 @@ class Raster(Signal):
 
 
 class Step(Signal):
-    """``offset`` before ``t_step_s``, ``offset + amplitude`` from then on."""
+    """``offset`` before ``t_step_s``, ``offset + amplitude`` from then on.  ``ramp_s`` > 0 brings the
+    offset in from 0 along a quintic smooth step first (it must end before the step)."""
 
     kind = "step"
 
-    def __init__(self, amplitude, offset=0.0, t_step_s=0.0, sample_rate_hz=20000.0, duration_s=1.0):
+    def __init__(self, amplitude, offset=0.0, t_step_s=0.0, sample_rate_hz=20000.0, duration_s=1.0, ramp_s=0.0):
         super().__init__(sample_rate_hz, duration_s)
         self.amplitude = require_finite("amplitude", amplitude)
         self.offset = require_finite("offset", offset)
         self.t_step_s = require_nonnegative("t_step_s [s]", t_step_s)
+        self.ramp_s = require_nonnegative("ramp_s [s]", ramp_s)
+        if self.ramp_s > 0 and self.ramp_s > self.t_step_s:
+            raise PiezoValueError("the ramp (%g s) must end before the step (%g s)" % (self.ramp_s, self.t_step_s))
+
+    @property
+    def step_index(self):
+        """The first sample at the new level."""
+        return int(math.ceil(self.t_step_s * self.sample_rate_hz - 1e-9))
 
     def _evaluate(self, t):
-        return self.offset + np.where(t >= self.t_step_s, self.amplitude, 0.0), None, None
+        base = self.offset if self.ramp_s == 0.0 else self.offset * smoothstep5(t, 0.0, self.ramp_s)[0]
+        return base + np.where(t >= self.t_step_s, self.amplitude, 0.0), None, None
 
     def describe(self):
-        return {"kind": self.kind, "amplitude": self.amplitude, "offset": self.offset,
-                "t_step_s": self.t_step_s, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
+        d = {"kind": self.kind, "amplitude": self.amplitude, "offset": self.offset,
+             "t_step_s": self.t_step_s, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
+        if self.ramp_s:
+            d["ramp_s"] = self.ramp_s
+        return d
 
 
 class Chirp(Signal):

@@ -28,6 +28,7 @@ of the ramp are delivered.  Identification and learning trials use the same runn
 ``piezo_ident.identify.SimulatedRunner``).
 """
 import collections
+import hashlib
 import itertools
 import json
 import threading
@@ -497,33 +498,28 @@ class Plant:
 class SimulatedPlant(Plant):
     """The loop kernel on an in-process simulated stage, fresh at rest for every experiment.
 
-    ``fresh_noise`` (default): experiment n draws its sensor noise from stream ``seed + n``, as a
-    real sensor's noise differs from run to run (otherwise repeated trials would see the same
-    noise, and learning control could learn it); the sequence is the same in every graph.
+    An experiment with a learned correction draws its sensor noise from a stream of its own (the
+    stage's seed offset by a hash of the correction's id): a learning trial never sees the noise of
+    the trial its correction was learned from, as on a real sensor.  Everything else runs on the
+    profile's stream, so the same experiment gives the same samples in every graph.
     """
 
     kind = "sim"
 
-    def __init__(self, stage="paper_stage", clock=time.monotonic, sleep=time.sleep, fresh_noise=True):
+    def __init__(self, stage="paper_stage", clock=time.monotonic, sleep=time.sleep):
         self.stage = stage.params if isinstance(stage, SimulatedStage) else (
             stage if isinstance(stage, StageParams) else SimulatedStage(stage).params)
         self.clock, self.sleep = clock, sleep
-        self.fresh_noise = bool(fresh_noise)
-        self.experiments = 0            # experiments run so far (the next one's noise stream offset)
-        self._seeded = {}
 
     def safe_stop_text(self, guard, samples):
         return "output ramped to %g V at %g V/s (%d samples recorded)" % (
             guard.safe_voltage_v, guard.safe_slew_v_per_s, samples)
 
-    def loop(self, config, guard, n=0):
+    def loop(self, config, guard, correction_id=""):
         params = self.stage
-        if n and self.fresh_noise:
-            params = self._seeded.get(n)
-            if params is None:
-                params = self._seeded[n] = self.stage.with_changes(seed=(self.stage.seed + n) % 2 ** 53)
-                while len(self._seeded) > 4:
-                    self._seeded.pop(next(iter(self._seeded)))
+        if correction_id:
+            offset = int(hashlib.sha256(correction_id.encode()).hexdigest()[:12], 16)
+            params = self.stage.with_changes(seed=(self.stage.seed + offset) % 2 ** 53)
         return ClosedLoop.from_design(config.notches, config.pi, SimulatedStage(params), guard)
 
     def warm_up(self, model, guard):
@@ -533,8 +529,7 @@ class SimulatedPlant(Plant):
             loop.run(r, uff, mode)
 
     def run(self, experiment, source, sink, stop, guard, options):
-        loop = self.loop(experiment.config, guard, self.experiments)
-        self.experiments += 1
+        loop = self.loop(experiment.config, guard, experiment.spec.get("correction_id", ""))
         total, bs, fs = experiment.total, experiment.block_size, experiment.sample_rate_hz
         realtime, timeout = options.realtime, options.feedforward_timeout_s
         t0 = self.clock()

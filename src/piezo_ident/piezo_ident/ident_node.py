@@ -88,7 +88,7 @@ class IdentNode(Node):
             val = getattr(goal, field)
             if val:
                 kw[key] = float(val)
-        for field in ("sine_cycles", "swarm_size", "iterations", "seed"):
+        for field in ("sine_cycles", "swarm_size", "iterations", "seed", "nperseg"):
             val = getattr(goal, field)
             if val:
                 kw[field] = int(val)

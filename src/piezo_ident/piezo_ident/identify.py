@@ -339,6 +339,10 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     if not pi_check["stable"]:
         warnings.append("the paper's PI (kp %g, ki %g) with the designed notches is unstable on this model: use "
                         "composite_tuned" % s.pi)
+    model["identification"] = {"order": order["order"], "resonances_hz": order["resonances_hz"],
+                               "fit_band_hz": order["fit_band_hz"], "rel_error_by_order": order["rel_error_by_order"],
+                               "modes": [{"f_n_hz": f, "zeta": z} for f, z in modes],
+                               "holdout_rel_rms_error": holdout["rel_rms_error"], "warnings": list(warnings)}
     report = {"bouc_wen_fit": fit, "bouc_wen_fit_static": fit0, "hysteresis_record": (v, y),
               "hysteresis_compensation": comp, "compensation_records": comp_records, "frf": frf,
               "frf_fit_data": data, "levy": lf, "tuned_pi": tuned, "settings": s, "order": order,

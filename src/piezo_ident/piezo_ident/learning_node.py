@@ -9,6 +9,7 @@ trial as feedback, writes the best correction to a ``.npz`` file and publishes i
 later experiments of the same reference.  The model is the one on ``/piezo/model`` (with its
 measured frequency response, the convergence check's basis).
 """
+import hashlib
 import os
 import threading
 import time
@@ -86,6 +87,7 @@ class LearningNode(Node):
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=self.cb)
         self.pub = self.create_publisher(LearnedCorrection, TOPIC_CORRECTION, CORRECTION_QOS)
         self.busy = threading.Lock()
+        self.count = 0
         self.worker = Worker(self, "learning")
         ActionServer(self, LearnReference, ACTION_LEARN, execute_callback=self._execute, callback_group=self.cb,
                      goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() or self.worker.stopping.is_set()
@@ -111,6 +113,7 @@ class LearningNode(Node):
     def _execute_blocking(self, goal_handle):
         g = goal_handle.request
         with self.busy:
+            self.count += 1                     # trial ids: learn<count>-<reference digest>-trial<k>
             try:
                 if self.model is None:
                     raise ValueError("no model on %s yet" % TOPIC_MODEL)
@@ -139,7 +142,8 @@ class LearningNode(Node):
                 try:
                     res = ilc.run(GraphTrialRunner(caller, self._publish, model, self.params["trial_timeout_s"]),
                                   progress=progress, bag_path=(lambda k: "%s_trial%02d" % (prefix, k)) if prefix
-                                  else None, id_prefix="learn-%d-%d" % (os.getpid(), int(time.time() * 1000)))
+                                  else None, id_prefix="learn%d-%s" % (self.count, hashlib.sha256(
+                                      ilc.reference_json.encode()).hexdigest()[:8]))
                 finally:
                     caller.close()
                 path = ""

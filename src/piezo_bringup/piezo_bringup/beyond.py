@@ -1,0 +1,278 @@
+"""Beyond the paper: stages the model does not describe, scan references, iterative learning control.
+
+For each stage profile (a graph of its own, ``Session("sim")`` with that profile), through the graph:
+
+1. identification (Identify action; the model order, notches and warnings come from the
+   measurement -- nothing reads the profile), compared afterwards with the profile's truth;
+2. every reference with ``pi_notch``, ``composite`` and ``composite_tuned``;
+3. every periodic reference learned by ILC under ``composite`` (LearnReference action), each trial
+   an experiment with a bag of its own.
+
+Metrics come from the telemetry (the session's, or each trial's bag): e_pv / e_rms in um and as %
+of the scan range, for rasters also over the linear part of each line, and for the step its rise
+time, overshoot and settling times.  :func:`run_beyond` returns the ``stages`` and ``beyond`` rows of
+``summary.json``; :func:`beyond_figures` draws them.
+"""
+import json
+import math
+import os
+
+import numpy as np
+
+__all__ = ["run_beyond", "beyond_reference_spec", "beyond_figures", "beyond_markdown", "PERIODIC_KINDS"]
+
+PERIODIC_KINDS = ("sine", "multisine", "raster")
+
+
+def beyond_reference_spec(cfg, ref):
+    """JSON signal spec of a "beyond" reference (the campaign's offset, lead-in and durations)."""
+    c = cfg["beyond"]
+    dur = cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"] + c["measure_s"]
+    common = {"offset": cfg["offset_um"], "duration_s": dur}
+    lead = {"ramp_s": cfg["ramp_s"], "fade_s": cfg["fade_s"]}
+    kind = ref["kind"]
+    if kind == "sine":
+        return dict(common, **lead, kind="sine", frequency_hz=ref["frequency_hz"], amplitude=ref["amplitude"])
+    if kind == "multisine":
+        return dict(common, **lead, kind="multisine", frequencies_hz=ref["frequencies_hz"],
+                    amplitudes=ref["amplitudes"])
+    if kind == "raster":
+        return dict(common, **lead, kind="raster", frequency_hz=ref["frequency_hz"], amplitude=ref["amplitude"],
+                    turnaround_fraction=ref.get("turnaround_fraction", 0.2))
+    if kind == "step":                  # offset ramped in, settled, then the step; measured after it
+        t_step = cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]
+        return dict(common, kind="step", offset=cfg["offset_um"] - ref["amplitude"] / 2, amplitude=ref["amplitude"],
+                    t_step_s=t_step, ramp_s=cfg["ramp_s"])
+    raise ValueError("beyond reference %r: unknown kind %r" % (ref.get("name"), kind))
+
+
+def _metrics(spec, reference_um, position_um, settle):
+    """Scan metrics over the window from ``settle`` (and the linear part of a raster), or step metrics."""
+    from piezo_core.metrics import scan_metrics, step_metrics
+    from piezo_core.signals import make_signal
+    sig = make_signal(dict(spec, sample_rate_hz=20000.0))
+    r, y = np.asarray(reference_um), np.asarray(position_um)
+    w = slice(settle, None)
+    mask = sig.linear_mask()[w] if hasattr(sig, "linear_mask") else None
+    m = scan_metrics((y - r)[w], r[w], mask)
+    out = {"e_pv_um": m["e_pv_um"], "e_rms_um": m["e_rms_um"], "e_rms_pct": m["e_rms_pct"], "e_pv_pct": m["e_pv_pct"]}
+    if "linear" in m:
+        out.update(e_rms_linear_um=m["linear"]["e_rms_um"], e_pv_linear_um=m["linear"]["e_pv_um"],
+                   linear_fraction=m["linear"]["fraction"])
+    if spec["kind"] == "step":
+        k0 = sig.step_index
+        sm = step_metrics(y, sig.sample_rate_hz, k0, spec["offset"], spec["offset"] + spec["amplitude"])
+        out.update(sm.as_dict())
+        e = (y - r)[k0:]
+        out.update(e_pv_um=float(np.ptp(e)), e_rms_um=float(np.sqrt(np.mean(e * e))),
+                   e_rms_pct=100 * float(np.sqrt(np.mean(e * e))) / abs(spec["amplitude"]))
+    return out
+
+
+def _stage_row(profile, model):
+    from piezo_core.stage import load_stage_profile
+    st = load_stage_profile(profile)
+    m0 = st.effective_modes[0]
+    idn = model.get("identification", {})
+    return {"name": st.name, "description": st.description, "noise_std_um": st.noise_std_um,
+            "hysteresis": st.hysteresis_kind, "rate_dependent": st.rate_dependence is not None,
+            "first_mode_truth": {"f_n_hz": m0.f_n_hz, "zeta": m0.zeta},
+            "first_mode_identified": {"f_n_hz": model["linear"]["f_n_hz"], "zeta": model["linear"]["zeta"]},
+            "modes_truth": [{"f_n_hz": m.f_n_hz, "zeta": m.zeta} for m in st.effective_modes],
+            "modes_identified": idn.get("modes", []), "model_order": len(model["linear"]["den"]) - 1,
+            "notches": len(model["notches"]), "warnings": idn.get("warnings", []),
+            "holdout_rel_rms_error": idn.get("holdout_rel_rms_error"),
+            "bouc_wen": {k: model["bouc_wen"][k] for k in ("alpha", "beta", "gamma", "d", "fitness")}}
+
+
+def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
+    """Run the beyond-the-paper experiments (``mode``: a key of ``cfg["beyond"]["modes"]``) with results
+    under ``out``; returns ``{"stages": [...], "beyond": [...], "learning": [...], "records": {...}}``."""
+    from .bags import read_telemetry
+    from .session import Session
+    c = cfg["beyond"]
+    if mode not in c["modes"]:
+        raise ValueError("beyond mode %r unknown (known: %s)" % (mode, ", ".join(c["modes"])))
+    plan = c["modes"][mode]
+    refs = [r for r in c["references"] if plan["references"] == "all" or r["name"] in plan["references"]]
+    settle = int(round((cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]) * 20000.0))
+    stages, rows, learning, records = [], [], [], {}
+    for profile in plan["stages"]:
+        base = os.path.join(out, "beyond", profile)
+        os.makedirs(os.path.join(base, "bags"), exist_ok=True)
+        loop = dict(cfg.get("loop_node", {}), stage_profile=profile)
+        with Session("sim", params={"loop_node": loop, "ident_node": {"model_path": os.path.join(base, "model.yaml")},
+                                    "learning_node": {"correction_dir": os.path.join(base, "learned")}},
+                     params_file=params_file, log_dir=os.path.join(base, "logs"), progress=say) as s:
+            model = s.identify(os.path.join(base, "model.yaml"), **plan.get("identify", {}))
+            srow = _stage_row(profile, model)
+            stages.append(srow)
+            say("%s: identified order %d, first mode %.2f Hz (truth %.2f Hz), %d notch(es)%s"
+                % (profile, srow["model_order"], srow["first_mode_identified"]["f_n_hz"],
+                   srow["first_mode_truth"]["f_n_hz"], srow["notches"],
+                   "; warnings: " + " | ".join(srow["warnings"]) if srow["warnings"] else ""))
+            for ref in refs:
+                spec = beyond_reference_spec(cfg, ref)
+                settle_s = settle / 20000.0
+                for ctrl in c["controllers"]:
+                    name = "%s_%s" % (ctrl, ref["name"])
+                    try:
+                        r = s.run(spec, ctrl, settle_s=settle_s, bag=os.path.join(base, "bags", name),
+                                  experiment_id="%s-%s" % (profile, name), timeout_s=300, quiet=True)
+                        met = _metrics(spec, r.reference_um, r.position_um, settle)
+                        status = "ok"
+                        if ctrl == "composite":
+                            records[(profile, ref["name"], "composite")] = r.error_um
+                    except Exception as exc:       # an unstable or unreachable combination is a result too
+                        met, status = {"e_pv_um": math.nan, "e_rms_um": math.nan, "e_rms_pct": math.nan}, str(exc)
+                    rows.append(dict(stage=profile, reference=ref["name"], controller=ctrl, trial=None, status=status,
+                                     **met))
+                    say("%-16s %-18s %-16s e_rms %8.4f um (%.3f %%)%s" % (
+                        profile, ref["name"], ctrl, met["e_rms_um"], met["e_rms_pct"],
+                        "  linear part %.4f um" % met["e_rms_linear_um"] if "e_rms_linear_um" in met else ""))
+                if ref["kind"] not in PERIODIC_KINDS:
+                    continue
+                prefix = os.path.join(base, "bags", "ilc_%s" % ref["name"])
+                try:
+                    res = s.learn(spec, "composite", trials=plan["trials"], settle_s=settle_s, bag_prefix=prefix,
+                                  quiet=True)
+                except Exception as exc:
+                    learning.append({"stage": profile, "reference": ref["name"], "status": str(exc)})
+                    say("%-16s %-18s ILC failed: %s" % (profile, ref["name"], exc))
+                    continue
+                learning.append({"stage": profile, "reference": ref["name"], "status": res.message,
+                                 "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,
+                                 "convergence_basis": res.convergence_basis, "monotonic": bool(res.monotonic),
+                                 "best_trial": int(res.best_trial), "correction_id": res.correction_id})
+                for k in res.trial:
+                    t = read_telemetry("%s_trial%02d" % (prefix, k))
+                    met = _metrics(spec, t["reference_um"], t["position_um"], settle)
+                    rows.append(dict(stage=profile, reference=ref["name"], controller="composite_ilc", trial=int(k),
+                                     status="ok", **met))
+                    if k == res.trial[-1]:
+                        records[(profile, ref["name"], "ilc")] = t["error_um"]
+                last = [x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == profile
+                        and x["reference"] == ref["name"]]
+                key = "e_rms_linear_um" if "e_rms_linear_um" in last[0] else "e_rms_um"
+                say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s)%s" % (
+                    profile, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
+                    res.convergence_margin, res.convergence_basis, "; " + res.message if res.message != "ok" else ""))
+    return {"stages": stages, "beyond": rows, "learning": learning, "records": records, "settle_samples": settle,
+            "mode": mode}
+
+
+def _main_e(row):
+    return row.get("e_rms_linear_um", row["e_rms_um"])
+
+
+def beyond_markdown(result):
+    """The report's "Beyond the paper" section (markdown lines)."""
+    lines = ["## Beyond the paper: stages the model does not describe, scans, learning control", "",
+             "Mode `%s`. Each stage is identified through the graph (the order, notches and warnings come from the "
+             "measurement); then every reference runs with each controller, and the periodic ones are learned by "
+             "ILC under `composite` (each trial recorded). Rasters: e_rms over the linear part of each line. "
+             "e_rms includes the sensor noise, the floor no controller can go below." % result["mode"], "",
+             "| stage | noise rms | model order | notches | first mode truth / identified | warnings |",
+             "|---|---|---|---|---|---|"]
+    for s in result["stages"]:
+        lines.append("| %s | %.3f um | %d | %d | %.2f / %.2f Hz | %s |" % (
+            s["name"], s["noise_std_um"], s["model_order"], s["notches"], s["first_mode_truth"]["f_n_hz"],
+            s["first_mode_identified"]["f_n_hz"], "; ".join(s["warnings"]) or "none"))
+    lines += ["", "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last | "
+              "last / noise | composite / last | ILC bandwidth, margin |", "|---|---|---|---|---|---|---|---|---|---|"]
+    noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
+    learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
+    keys = []
+    for r in result["beyond"]:
+        if (r["stage"], r["reference"]) not in keys:
+            keys.append((r["stage"], r["reference"]))
+    for st, ref in keys:
+        rs = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref]
+        by = {r["controller"]: r for r in rs if r["trial"] is None}
+        ilc = [r for r in rs if r["controller"] == "composite_ilc"]
+
+        def f(r):
+            return "%.4f" % _main_e(r) if r is not None and math.isfinite(_main_e(r)) else "--"
+        if ref.startswith("step"):
+            sm = by.get("composite", {})
+            lines.append("| %s | %s | %s | %s | %s | rise %.3g ms, overshoot %.1f %%, settle (1 %%) %s | | | | |" % (
+                st, ref, f(by.get("pi_notch")), f(by.get("composite")), f(by.get("composite_tuned")),
+                1e3 * sm.get("rise_time_s", math.nan), sm.get("overshoot_pct", math.nan),
+                "%.3g ms" % (1e3 * sm["settling_time_1pct_s"]) if sm.get("settling_time_1pct_s") is not None
+                else "not settled"))
+            continue
+        lr = learn.get((st, ref), {})
+        last = ilc[-1] if ilc else None
+        comp = by.get("composite")
+        ratio = _main_e(comp) / _main_e(last) if last and comp and math.isfinite(_main_e(comp)) else math.nan
+        lines.append("| %s | %s | %s | %s | %s | %s | %s | %.2f | %.1f | %s |" % (
+            st, ref, f(by.get("pi_notch")), f(comp), f(by.get("composite_tuned")), f(ilc[1] if len(ilc) > 1 else None),
+            f(last), _main_e(last) / noise[st] if last else math.nan, ratio,
+            "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
+            if "q_cutoff_hz" in lr else lr.get("status", "--")))
+    return lines + [""]
+
+
+def beyond_figures(result, out, save):
+    """figB1 error vs trial per stage, figB2 the last trial's error against composite's; returns names."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    figs = {}
+    stages = [s["name"] for s in result["stages"]]
+    if not stages:
+        return figs
+    n = len(stages)
+    cols = min(n, 3)
+    rows_ = int(math.ceil(n / cols))
+    fig, axes = plt.subplots(rows_, cols, figsize=(5 * cols, 3.6 * rows_), squeeze=False)
+    for ax, st in zip(axes.flat, stages):
+        noise = next(s["noise_std_um"] for s in result["stages"] if s["name"] == st)
+        refs = []
+        for r in result["beyond"]:
+            if r["stage"] == st and r["controller"] == "composite_ilc" and r["reference"] not in refs:
+                refs.append(r["reference"])
+        for ref in refs:
+            tr = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref
+                  and r["controller"] == "composite_ilc"]
+            ax.semilogy([r["trial"] for r in tr], [_main_e(r) for r in tr], "o-", ms=3, label=ref)
+        ax.axhline(noise, color="k", lw=0.8, ls=":", label="sensor noise")
+        ax.axhline(2 * noise, color="k", lw=0.8, ls="--", label="2 x noise")
+        ax.set(title=st, xlabel="trial (0: composite alone)", ylabel="e_rms [um]")
+        ax.grid(True, which="both", alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle("Beyond the paper: ILC error vs trial (rasters: linear part)")
+    fig.tight_layout()
+    figs["figB1"] = save(fig, "figB1_ilc_error_vs_trial.png")
+    fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n), squeeze=False)
+    fs = 20000.0
+    for ax, st in zip(axes[:, 0], stages):
+        pick = [k for k in result["records"] if k[0] == st and k[2] == "ilc"]
+        pick = sorted(pick, key=lambda k: ("raster_50hz", "raster_25hz", "sine_40hz").index(k[1])
+                      if k[1] in ("raster_50hz", "raster_25hz", "sine_40hz") else 9)
+        if not pick:
+            ax.axis("off")
+            continue
+        ref = pick[0][1]
+        settle = result["settle_samples"]
+        for label, key in (("composite", (st, ref, "composite")), ("composite + ILC, last trial", (st, ref, "ilc"))):
+            e = result["records"].get(key)
+            if e is not None:
+                e = np.asarray(e)[settle:]
+                ax.plot(np.arange(e.size) / fs, e, lw=0.6, label=label)
+        ax.set(title="%s, %s" % (st, ref), xlabel="time in the metrics window [s]", ylabel="error [um]")
+        ax.legend(fontsize=7, loc="upper right")
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    figs["figB2"] = save(fig, "figB2_last_trial_error.png")
+    return figs
+
+
+def summary_rows(result):
+    """What summary.json keeps: stages, beyond rows (trial null for non-learning controllers), learning."""
+    def clean(d):
+        return json.loads(json.dumps(d, default=float).replace("NaN", "null"))
+    return {"stages": clean(result["stages"]), "beyond": clean(result["beyond"]),
+            "beyond_learning": clean(result["learning"]), "beyond_mode": result["mode"]}
