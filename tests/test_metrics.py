@@ -133,3 +133,18 @@ def test_scan_metrics_percent_and_linear_part():
     assert lin["e_rms_um"] > m["e_rms_um"]
     with pytest.raises(ValueError, match="does not move"):
         scan_metrics(e, np.ones_like(e))
+
+
+def test_step_metrics_smoothing_sees_through_sensor_noise():
+    fs, zeta, wn = 20000.0, 0.5, 2 * math.pi * 200.0
+    t = np.arange(8000) / fs
+    k0 = 400
+    clean = 5 + 2 * np.where(t >= k0 / fs, _second_order_step(np.maximum(t - k0 / fs, 0), zeta, wn), 0.0)
+    noisy = clean + 0.01 * np.random.default_rng(5).standard_normal(t.size)
+    exact = step_metrics(clean, fs, k0, 5.0, 7.0)
+    raw = step_metrics(noisy, fs, k0, 5.0, 7.0)
+    smooth = step_metrics(noisy, fs, k0, 5.0, 7.0, smooth_samples=20)
+    assert raw.settling_time_1pct_s > 5 * exact.settling_time_1pct_s       # noise leaves the 2-sigma band
+    assert smooth.settling_time_1pct_s == pytest.approx(exact.settling_time_1pct_s, rel=0.1)
+    assert smooth.rise_time_s == pytest.approx(exact.rise_time_s, rel=0.15)     # a 1.3 ms rise, 1 ms average
+    assert smooth.overshoot_pct == pytest.approx(exact.overshoot_pct, abs=1.5)    # the average rounds the peak

@@ -44,7 +44,7 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
        amplitudes: [0.5, 0.5, 0.5, 0.5, 0.5]}
     - {name: raster_25hz, kind: raster, frequency_hz: 25.0, amplitude: 2.0, turnaround_fraction: 0.2}
     - {name: raster_50hz, kind: raster, frequency_hz: 50.0, amplitude: 2.0, turnaround_fraction: 0.2}
-    - {name: step_2um, kind: step, amplitude: 2.0}
+    - {name: step_2um, kind: step, amplitude: 2.0, transition_s: 0.005}   # a quintic smooth step over 5 ms
   modes:
     quick:                     # make run: one stage, a few references (about a minute here)
       stages: [realistic]

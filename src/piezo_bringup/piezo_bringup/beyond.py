@@ -9,8 +9,9 @@ For each stage profile (a graph of its own, ``Session("sim")`` with that profile
    an experiment with a bag of its own.
 
 Metrics come from the telemetry (the session's, or each trial's bag): e_pv / e_rms in um and as %
-of the scan range, for rasters also over the linear part of each line, and for the step its rise
-time, overshoot and settling times.  :func:`run_beyond` returns the ``stages`` and ``beyond`` rows of
+of the scan range, for rasters also over the linear part of each line, and for the step (a quintic
+smooth step of 5 ms) its rise time, overshoot and settling times, on the measurement averaged over
+1 ms (``STEP_SMOOTH_SAMPLES``).  :func:`run_beyond` returns the ``stages`` and ``beyond`` rows of
 ``summary.json``; :func:`beyond_figures` draws them.
 """
 import json
@@ -22,6 +23,7 @@ import numpy as np
 __all__ = ["run_beyond", "beyond_reference_spec", "beyond_figures", "beyond_markdown", "PERIODIC_KINDS"]
 
 PERIODIC_KINDS = ("sine", "multisine", "raster")
+STEP_SMOOTH_SAMPLES = 20           # step metrics on the measurement averaged over 1 ms (the noise)
 
 
 def beyond_reference_spec(cfg, ref):
@@ -42,7 +44,7 @@ def beyond_reference_spec(cfg, ref):
     if kind == "step":                  # offset ramped in, settled, then the step; measured after it
         t_step = cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]
         return dict(common, kind="step", offset=cfg["offset_um"] - ref["amplitude"] / 2, amplitude=ref["amplitude"],
-                    t_step_s=t_step, ramp_s=cfg["ramp_s"])
+                    t_step_s=t_step, ramp_s=cfg["ramp_s"], transition_s=ref.get("transition_s", 0.0))
     raise ValueError("beyond reference %r: unknown kind %r" % (ref.get("name"), kind))
 
 
@@ -52,6 +54,15 @@ def _metrics(spec, reference_um, position_um, settle):
     from piezo_core.signals import make_signal
     sig = make_signal(dict(spec, sample_rate_hz=20000.0))
     r, y = np.asarray(reference_um), np.asarray(position_um)
+    if spec["kind"] == "step":          # from the step on; % of the step's height
+        k0 = sig.step_index
+        sm = step_metrics(y, sig.sample_rate_hz, k0, spec["offset"], spec["offset"] + spec["amplitude"],
+                          smooth_samples=STEP_SMOOTH_SAMPLES)
+        e = (y - r)[k0:]
+        rms = float(np.sqrt(np.mean(e * e)))
+        h = abs(spec["amplitude"])
+        return dict(sm.as_dict(), e_pv_um=float(np.ptp(e)), e_rms_um=rms, e_rms_pct=100 * rms / h,
+                    e_pv_pct=100 * float(np.ptp(e)) / h)
     w = slice(settle, None)
     mask = sig.linear_mask()[w] if hasattr(sig, "linear_mask") else None
     m = scan_metrics((y - r)[w], r[w], mask)
@@ -59,13 +70,6 @@ def _metrics(spec, reference_um, position_um, settle):
     if "linear" in m:
         out.update(e_rms_linear_um=m["linear"]["e_rms_um"], e_pv_linear_um=m["linear"]["e_pv_um"],
                    linear_fraction=m["linear"]["fraction"])
-    if spec["kind"] == "step":
-        k0 = sig.step_index
-        sm = step_metrics(y, sig.sample_rate_hz, k0, spec["offset"], spec["offset"] + spec["amplitude"])
-        out.update(sm.as_dict())
-        e = (y - r)[k0:]
-        out.update(e_pv_um=float(np.ptp(e)), e_rms_um=float(np.sqrt(np.mean(e * e))),
-                   e_rms_pct=100 * float(np.sqrt(np.mean(e * e))) / abs(spec["amplitude"]))
     return out
 
 

@@ -220,11 +220,21 @@ def _settling(t, dev, band, t_step):
     return float(t[i] + frac * (t[i + 1] - t[i]) - t_step)
 
 
-def step_metrics(y_um, sample_rate_hz, step_index, y0_um, y1_um, abs_band_um=0.1):
+def step_metrics(y_um, sample_rate_hz, step_index, y0_um, y1_um, abs_band_um=0.1, smooth_samples=0):
     """:class:`StepMetrics` of the measured ``y_um`` for a step from ``y0_um`` to ``y1_um`` applied at
     sample ``step_index`` (sample i is at time i / sample_rate_hz).  A downward step is measured on
-    the mirrored record.  Crossings are interpolated linearly between samples."""
+    the mirrored record.  Crossings are interpolated linearly between samples.
+
+    ``smooth_samples`` > 1 first averages the record over that many samples, centred (a sensor's
+    noise would otherwise leave a +-1 % band of a small step again and again: with 10 nm rms noise
+    a 2 um step's band is only 2 sigma wide).  The average stretches a rise as short as its window
+    by about 10 %.
+    """
     y = require_finite_array("position y [um]", y_um)
+    k = int(smooth_samples)
+    if k > 1:
+        pad = np.r_[np.full(k // 2, y[0]), y, np.full(k - 1 - k // 2, y[-1])]
+        y = np.convolve(pad, np.ones(k) / k, mode="valid")
     fs = float(sample_rate_hz)
     k0 = int(step_index)
     if not 0 <= k0 < y.size - 2:

@@ -301,34 +301,54 @@ class Raster(Signal):
 
 
 class Step(Signal):
-    """``offset`` before ``t_step_s``, ``offset + amplitude`` from then on.  ``ramp_s`` > 0 brings the
-    offset in from 0 along a quintic smooth step first (it must end before the step)."""
+    """``offset`` before ``t_step_s``, ``offset + amplitude`` from then on.
+
+    ``ramp_s`` > 0 brings the offset in from 0 along a quintic smooth step first (it must end
+    before the step).  ``transition_s`` > 0 makes the step itself a quintic smooth step of that
+    duration starting at ``t_step_s`` (a trajectory a feed-forward can follow), with exact
+    derivatives; 0 is the ideal step (no derivatives).
+    """
 
     kind = "step"
 
-    def __init__(self, amplitude, offset=0.0, t_step_s=0.0, sample_rate_hz=20000.0, duration_s=1.0, ramp_s=0.0):
+    def __init__(self, amplitude, offset=0.0, t_step_s=0.0, sample_rate_hz=20000.0, duration_s=1.0, ramp_s=0.0,
+                 transition_s=0.0):
         super().__init__(sample_rate_hz, duration_s)
         self.amplitude = require_finite("amplitude", amplitude)
         self.offset = require_finite("offset", offset)
         self.t_step_s = require_nonnegative("t_step_s [s]", t_step_s)
         self.ramp_s = require_nonnegative("ramp_s [s]", ramp_s)
+        self.transition_s = require_nonnegative("transition_s [s]", transition_s)
         if self.ramp_s > 0 and self.ramp_s > self.t_step_s:
             raise PiezoValueError("the ramp (%g s) must end before the step (%g s)" % (self.ramp_s, self.t_step_s))
 
     @property
+    def has_derivatives(self):
+        return self.transition_s > 0
+
+    @property
     def step_index(self):
-        """The first sample at the new level."""
+        """The first sample of the step."""
         return int(math.ceil(self.t_step_s * self.sample_rate_hz - 1e-9))
 
     def _evaluate(self, t):
-        base = self.offset if self.ramp_s == 0.0 else self.offset * smoothstep5(t, 0.0, self.ramp_s)[0]
-        return base + np.where(t >= self.t_step_s, self.amplitude, 0.0), None, None
+        if self.ramp_s > 0:
+            b, db, ddb = (self.offset * x for x in smoothstep5(t, 0.0, self.ramp_s))
+        else:
+            b, db, ddb = np.full_like(t, self.offset), np.zeros_like(t), np.zeros_like(t)
+        if self.transition_s == 0:
+            return b + np.where(t >= self.t_step_s, self.amplitude, 0.0), None, None
+        s, ds, dds = smoothstep5(t, self.t_step_s, self.t_step_s + self.transition_s)
+        a = self.amplitude
+        return b + a * s, db + a * ds, ddb + a * dds
 
     def describe(self):
         d = {"kind": self.kind, "amplitude": self.amplitude, "offset": self.offset,
              "t_step_s": self.t_step_s, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
         if self.ramp_s:
             d["ramp_s"] = self.ramp_s
+        if self.transition_s:
+            d["transition_s"] = self.transition_s
         return d
 
 
