@@ -65,10 +65,10 @@ def composite_inputs(n):
     return m, r, uff
 
 
-def bench_kernel(n, repeat):
+def bench_kernel(n, repeat, profile="paper_stage"):
     m, r, uff = composite_inputs(n)
     cfg = controller_config(m, "composite")
-    stage = load_stage_profile("paper_stage")
+    stage = load_stage_profile(profile)
 
     def run():
         loop = ClosedLoop.from_design(cfg.notches, cfg.pi, SimulatedStage(stage))
@@ -441,6 +441,10 @@ def main(argv=None):
         row("kernel_agreement_python_loop_um", agree_py, "um (max |y_kernel - y_python|)", None, None, n),
         row("kernel_agreement_python_control_um", agree_pc, "um (max |y_kernel - y_python_control|)", None, None, n),
     ]
+    t_r = bench_kernel(max(n, 200000), a.repeat, "realistic")[0]
+    rows.append(row("kernel_composite_realistic_ns_per_sample", t_r / max(n, 200000) * 1e9,
+                    "ns/sample (play hysteresis x8, rate dependence, 3 modes)", "the same kernel on paper_stage", ns_k,
+                    max(n, 200000)))
     print("bench: PSO identification", flush=True)
     rows += bench_pso(a.swarm, a.iterations, 3)
     import tempfile
