@@ -218,3 +218,33 @@ def test_learning_reaches_the_noise_floor_on_stages_the_model_does_not_describe(
     assert res.best is not None and res.best.e_rms_um == min(errs)
     if "raster" in reference:
         assert res.trials[-1].linear["fraction"] == pytest.approx(0.8, abs=0.01)
+
+
+def test_periodic_averaging_keeps_what_repeats_and_the_lead_in():
+    from piezo_core.signals import make_signal
+    from piezo_feedback.ilc import period_samples
+    assert period_samples(make_signal({"kind": "sine", "frequency_hz": 150.0, "amplitude": 1.0})) == 400
+    assert period_samples(make_signal({"kind": "multisine", "frequencies_hz": [10, 20, 30, 40, 50],
+                                       "amplitudes": 0.5})) == 2000
+    assert period_samples(make_signal({"kind": "raster", "frequency_hz": 50.0, "amplitude": 1.0})) == 400
+    assert period_samples(make_signal({"kind": "step", "amplitude": 1.0})) is None
+    model = _model()
+    ilc = IterativeLearning(model, "composite", SINE, settle_s=0.25)          # 40 Hz: 500 samples a period
+    assert ilc.period == 500
+    n = ilc.signal.n_samples
+    k = np.arange(n)
+    rng = np.random.default_rng(11)
+    repeating = 0.05 * np.sin(2 * np.pi * 40 * k / FS) + 0.02 * np.cos(2 * np.pi * 120 * k / FS)
+    e = repeating + rng.normal(0, 0.01, n)
+    got = ilc.learning_error(e)
+    s = ilc.settle
+    assert np.array_equal(got[:s], e[:s])                                    # the lead-in as it was
+    first = -(-s // 500) * 500
+    periods = (n - first) // 500
+    want = e[first:first + periods * 500].reshape(periods, 500).mean(axis=0)   # the slow way, phase by phase
+    for i in range(s, n, 97):
+        assert got[i] == pytest.approx(want[i % 500], abs=1e-15)
+    # what repeats stays, the noise shrinks by the square root of the number of periods
+    resid = got[s:] - repeating[s:]
+    assert np.std(resid) < 0.01 / np.sqrt(periods) * 1.5
+    assert IterativeLearning(model, "composite", SINE, 0.25, IlcSettings(periodic_average=False)).period is None

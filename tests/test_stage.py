@@ -29,17 +29,20 @@ def test_noise_is_the_counter_based_normal_of_the_reference():
     assert abs(np.corrcoef(z[:-1], z[1:])[0, 1]) < 0.01
 
 
+def _reference_run(params, u):
+    """The measurement after each command, sample by sample from the reference stage."""
+    ref = RefStage(params)
+    out = []
+    for uk in u:
+        ref.advance(uk)
+        out.append(ref.measure())
+    return out
+
+
 def test_stage_matches_reference_implementation_without_quantisation():
     p = PAPER.with_changes(dac_bits=0, adc_bits=0)
     u = 3 + 2 * np.sin(2 * np.pi * 30 * np.arange(4000) / 20000)
-    st = SimulatedStage(p)
-    y = st.process(u)
-    ref = RefStage(p)
-    yr = []
-    for uk in u:
-        ref.advance(uk)
-        yr.append(ref.measure())
-    assert_allclose(y, yr, rtol=0, atol=1e-12)
+    assert_allclose(SimulatedStage(p).process(u), _reference_run(p, u), rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("profile", ["play_hysteresis", "rate_dependent", "second_mode", "payload", "realistic"])
@@ -47,13 +50,7 @@ def test_profiles_beyond_the_model_match_the_reference_implementation(profile):
     p = load_stage_profile(profile).with_changes(dac_bits=0, adc_bits=0)
     t = np.arange(6000) / 20000
     u = 4 + 3 * np.sin(2 * np.pi * 60 * t) * np.minimum(1, t / 0.05) + 1.5 * np.sin(2 * np.pi * 7 * t)
-    y = SimulatedStage(p).process(u)
-    ref = RefStage(p)
-    yr = []
-    for uk in u:
-        ref.advance(uk)
-        yr.append(ref.measure())
-    assert_allclose(y, yr, rtol=0, atol=1e-11)
+    assert_allclose(SimulatedStage(p).process(u), _reference_run(p, u), rtol=0, atol=1e-11)
 
 
 def _loop_width(params, f_hz, cycles=12):

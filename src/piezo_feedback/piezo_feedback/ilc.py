@@ -52,7 +52,7 @@ from .loop_analysis import zoh_tf
 from .notch import notch_sos
 
 __all__ = ["IlcSettings", "LearningFilter", "ConvergenceReport", "TrialRequest", "TrialRecord", "TrialRunner",
-           "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics", "plant_response",
+           "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics", "plant_response", "period_samples",
            "controller_parts", "process_sensitivity", "model_slope_um_per_v", "measured_plant_response",
            "clip_learned_command"]
 
@@ -72,6 +72,8 @@ class IlcSettings:
     pad_samples: int = 4096
     u_margin_v: float = 0.0           # the learned command stays this far inside the voltage range
     require_monotonic: bool = True    # refuse to learn when the measured-response check fails
+    periodic_average: bool = True     # learn from the error averaged over the periods of a periodic
+    #                                   reference's steady part (what does not repeat averages out)
 
     def __post_init__(self):
         require_int_in_range("ILC trials", self.trials, 1, 1000)
@@ -290,6 +292,29 @@ class LearningFilter:
         return scipy.fft.irfft(self.Q * (U + self.L * E), self.m)[:self.n]
 
 
+def period_samples(signal, max_multiple=50):
+    """The period of a periodic reference in whole samples (the smallest whole multiple of its
+    fundamental's period that is an integer number of samples), or None: sines and multisines whose
+    frequencies share a fundamental, rasters and triangles."""
+    fs = signal.sample_rate_hz
+    kind = getattr(signal, "kind", "")
+    if kind not in ("sine", "multisine", "raster", "triangle"):
+        return None
+    freqs = signal.frequencies
+    if not freqs:
+        return None
+    f0 = freqs[0]
+    for f in freqs[1:]:                              # the fundamental: the largest f0 dividing every f
+        f0 = math.gcd(int(round(f0 * 1000)), int(round(f * 1000))) / 1000.0
+    if f0 <= 0:
+        return None
+    for m in range(1, max_multiple + 1):
+        p = m * fs / f0
+        if abs(p - round(p)) < 1e-9 * p:
+            return int(round(p))
+    return None
+
+
 def clip_learned_command(u_ff_v, correction_v, u_min_v, u_max_v, slew_v_per_sample):
     """(correction, clipped mask) so that u_ff + correction stays in [u_min, u_max] and moves at most
     ``slew_v_per_sample`` per sample (forward pass); the returned correction is the one applied."""
@@ -441,6 +466,7 @@ class IterativeLearning:
         self._limits = (lim["u_min_v"] + settings.u_margin_v, lim["u_max_v"] - settings.u_margin_v,
                         cfg.pi.slew_rate_v_per_s / self.model["sample_rate_hz"])
         self._mask = self.signal.linear_mask()[self.settle:] if hasattr(self.signal, "linear_mask") else None
+        self.period = period_samples(self.signal) if settings.periodic_average else None
 
     @property
     def report(self):
@@ -453,9 +479,26 @@ class IterativeLearning:
         return TrialMetrics(trial, m["e_pv_um"], m["e_rms_um"], m["e_rms_pct"], m["e_pv_pct"], m.get("linear"),
                             n_clipped, record.experiment_id)
 
+    def learning_error(self, e):
+        """The error L learns from: with ``periodic_average`` and a periodic reference, the steady part
+        (from ``settle_s``) replaced by its average over whole periods, phase by phase (a trial's noise
+        and anything else that does not repeat averages out; the lead-in is kept as it was)."""
+        e = np.array(e, dtype=float)
+        P = self.period
+        if P is None:
+            return e
+        first = -(-self.settle // P) * P                  # whole periods, counted from sample 0
+        n_per = (e.size - first) // P
+        if n_per < 2:
+            return e
+        mean = e[first:first + n_per * P].reshape(n_per, P).mean(axis=0)
+        idx = np.arange(self.settle, e.size)
+        e[self.settle:] = mean[idx % P]
+        return e
+
     def next_correction(self, correction_v, record, trial):
         """The correction learned from a trial that ran with ``correction_v`` (clipped, as applied)."""
-        raw = self.filter.apply(correction_v, record.reference_um - record.position_um)
+        raw = self.filter.apply(correction_v, self.learning_error(record.reference_um - record.position_um))
         u_model = record.u_ff_v - correction_v                   # the model's feed-forward alone
         lo, hi, du = self._limits
         corr, clipped = clip_learned_command(u_model, raw, lo, hi, du)

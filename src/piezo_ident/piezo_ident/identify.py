@@ -27,7 +27,7 @@ import numpy as np
 
 import scipy.signal
 
-from piezo_core.bouc_wen import BoucWen
+from piezo_core.bouc_wen import BoucWen, BoucWenParams
 from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from piezo_core.signals import BandLimitedNoise, Multisine, Sine
 from piezo_core.sos import zoh_sos
@@ -221,7 +221,6 @@ def predict_position(model, v):
     """The model's position for the voltage record ``v`` (from rest at v[0]): Bouc-Wen, then G
     (zero-order hold, steady state at the start) and the loop delay -- as the stage would measure."""
     bw = model["bouc_wen"]
-    from piezo_core.bouc_wen import BoucWenParams
     w = BoucWen(BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"]), v0_v=float(v[0])).process(v)
     fs = model["sample_rate_hz"]
     sos, extra = zoh_sos(model["linear"]["num"], model["linear"]["den"], fs)

@@ -135,7 +135,10 @@ class LearningNode(Node):
                     done.append(t)
                     fb = LearnReference.Feedback(trial=t.trial, e_rms_um=t.e_rms_um, e_pv_um=t.e_pv_um,
                                                  e_rms_pct=t.e_rms_pct, best_trial=best[0], n_clipped=t.n_clipped)
-                    self.executor.create_task(goal_handle.publish_feedback, fb)
+                    if self.executor is None:
+                        goal_handle.publish_feedback(fb)
+                    else:                   # from the executor's thread, as every other action-server call
+                        self.executor.create_task(goal_handle.publish_feedback, fb)
                 done = []
                 prefix = g.bag_prefix
                 caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "learning_node_client")
