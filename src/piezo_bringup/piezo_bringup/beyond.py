@@ -186,6 +186,7 @@ def beyond_markdown(result):
               "last / noise | composite / last | ILC bandwidth, margin |", "|---|---|---|---|---|---|---|---|---|---|"]
     noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
     learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
+    steps = []
     keys = []
     for r in result["beyond"]:
         if (r["stage"], r["reference"]) not in keys:
@@ -198,12 +199,7 @@ def beyond_markdown(result):
         def f(r):
             return "%.4f" % _main_e(r) if r is not None and math.isfinite(_main_e(r)) else "--"
         if ref.startswith("step"):
-            sm = by.get("composite", {})
-            lines.append("| %s | %s | %s | %s | %s | rise %.3g ms, overshoot %.1f %%, settle (1 %%) %s | | | | |" % (
-                st, ref, f(by.get("pi_notch")), f(by.get("composite")), f(by.get("composite_tuned")),
-                1e3 * sm.get("rise_time_s", math.nan), sm.get("overshoot_pct", math.nan),
-                "%.3g ms" % (1e3 * sm["settling_time_1pct_s"]) if sm.get("settling_time_1pct_s") is not None
-                else "not settled"))
+            steps.extend(r for r in rs if r["trial"] is None)
             continue
         lr = learn.get((st, ref), {})
         last = ilc[-1] if ilc else None
@@ -214,6 +210,20 @@ def beyond_markdown(result):
             f(last), _main_e(last) / noise[st] if last else math.nan, ratio,
             "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
             if "q_cutoff_hz" in lr else lr.get("status", "--")))
+    if steps:
+        def ms(x):
+            return "not settled" if x is None or not math.isfinite(x) else "%.1f ms" % (1e3 * x)
+        lines += ["", "The step (2 um, a 5 ms quintic; metrics on the measurement averaged over 1 ms):", "",
+                  "| stage | controller | rise 10-90 % | overshoot | settled to +-1 % | to +-0.1 um | "
+                  "e_rms after the step |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in steps:
+            if "rise_time_s" not in r:
+                lines.append("| %s | %s | %s | | | | |" % (r["stage"], r["controller"], r.get("status", "failed")))
+                continue
+            lines.append("| %s | %s | %s | %.1f %% | %s | %s | %.4f um |" % (
+                r["stage"], r["controller"], ms(r["rise_time_s"]), r["overshoot_pct"], ms(r["settling_time_1pct_s"]),
+                ms(r["settling_time_abs_s"]), r["e_rms_um"]))
     return lines + [""]
 
 
