@@ -168,3 +168,12 @@ def test_a_session_brings_the_graph_up_with_the_loop_active(ros, tmp_path):
         assert _state(ros) == "active"
         procs = list(s.launcher.procs.values())
     assert all(p.poll() is not None for p in procs)
+
+
+def test_learn_a_raster_scan_example(tmp_path):
+    out = _run([os.path.join(EXAMPLES, "learn_a_raster_scan.py")], tmp_path)
+    errs = [float(x) for x in re.findall(r"trial \d+ e_rms_um=(\S+)", out)]
+    assert len(errs) == 6 and errs[-1] < errs[0] / 2
+    reused = float(re.search(r"reused: e_rms_um=(\S+)", out).group(1))
+    assert reused < errs[0] / 2
+    assert re.search(r"correction lc-[0-9a-f]{16} -> \S+\.npz", out)
