@@ -27,6 +27,7 @@ class ActionCaller:
             rclpy.init()
         self.node = rclpy.create_node("%s_%d_%d" % (node_name, os.getpid(), next(_ids)))
         self.client = ActionClient(self.node, action_type, action_name)
+        self.feedback_topic = action_name.rstrip("/") + "/_action/feedback"
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
@@ -57,6 +58,12 @@ class ActionCaller:
         with self.lock:
             if not self.client.wait_for_server(timeout_sec=30.0):
                 raise TimeoutError("action server not available")
+            if feedback is not None:
+                # the server's services can be matched before its feedback publisher is: a short goal
+                # would then be over before any feedback could reach us (seen with a busy core)
+                end = time.monotonic() + 10.0
+                while self.node.count_publishers(self.feedback_topic) < 1 and time.monotonic() < end:
+                    self.executor.spin_once(timeout_sec=0.02)
             handle = self._spin_until(self.client.send_goal_async(goal, feedback_callback=feedback), timeout_s,
                                       "goal")
             if not handle.accepted:
