@@ -48,11 +48,12 @@ def beyond_reference_spec(cfg, ref):
     raise ValueError("beyond reference %r: unknown kind %r" % (ref.get("name"), kind))
 
 
-def _metrics(spec, reference_um, position_um, settle):
-    """Scan metrics over the window from ``settle`` (and the linear part of a raster), or step metrics."""
+def _metrics(spec, reference_um, position_um, settle, fs):
+    """Scan metrics over the window from sample ``settle`` (and the linear part of a raster), or step
+    metrics; ``fs`` the sample rate, Hz."""
     from piezo_core.metrics import scan_metrics, step_metrics
     from piezo_core.signals import make_signal
-    sig = make_signal(dict(spec, sample_rate_hz=20000.0))
+    sig = make_signal(dict(spec, sample_rate_hz=fs))
     r, y = np.asarray(reference_um), np.asarray(position_um)
     if spec["kind"] == "step":          # from the step on; % of the step's height
         k0 = sig.step_index
@@ -99,7 +100,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
         raise ValueError("beyond mode %r unknown (known: %s)" % (mode, ", ".join(c["modes"])))
     plan = c["modes"][mode]
     refs = [r for r in c["references"] if plan["references"] == "all" or r["name"] in plan["references"]]
-    settle = int(round((cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]) * 20000.0))
+    settle_s = cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]
+    fs = None
     stages, rows, learning, records = [], [], [], {}
     for profile in plan["stages"]:
         base = os.path.join(out, "beyond", profile)
@@ -109,6 +111,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                                     "learning_node": {"correction_dir": os.path.join(base, "learned")}},
                      params_file=params_file, log_dir=os.path.join(base, "logs"), progress=say) as s:
             model = s.identify(os.path.join(base, "model.yaml"), **plan.get("identify", {}))
+            fs = model["sample_rate_hz"]
+            settle = int(round(settle_s * fs))
             srow = _stage_row(profile, model)
             stages.append(srow)
             say("%s: identified order %d, first mode %.2f Hz (truth %.2f Hz), %d notch(es)%s"
@@ -117,13 +121,12 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                    "; warnings: " + " | ".join(srow["warnings"]) if srow["warnings"] else ""))
             for ref in refs:
                 spec = beyond_reference_spec(cfg, ref)
-                settle_s = settle / 20000.0
                 for ctrl in c["controllers"]:
                     name = "%s_%s" % (ctrl, ref["name"])
                     try:
                         r = s.run(spec, ctrl, settle_s=settle_s, bag=os.path.join(base, "bags", name),
                                   experiment_id="%s-%s" % (profile, name), timeout_s=300, quiet=True)
-                        met = _metrics(spec, r.reference_um, r.position_um, settle)
+                        met = _metrics(spec, r.reference_um, r.position_um, settle, fs)
                         status = "ok"
                         if ctrl == "composite":
                             records[(profile, ref["name"], "composite")] = r.error_um
@@ -150,7 +153,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                                  "best_trial": int(res.best_trial), "correction_id": res.correction_id})
                 for k in res.trial:
                     t = read_telemetry("%s_trial%02d" % (prefix, k))
-                    met = _metrics(spec, t["reference_um"], t["position_um"], settle)
+                    met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs)
                     rows.append(dict(stage=profile, reference=ref["name"], controller="composite_ilc", trial=int(k),
                                      status="ok", **met))
                     if k == res.trial[-1]:
@@ -161,8 +164,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s)%s" % (
                     profile, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
                     res.convergence_margin, res.convergence_basis, "; " + res.message if res.message != "ok" else ""))
-    return {"stages": stages, "beyond": rows, "learning": learning, "records": records, "settle_samples": settle,
-            "mode": mode}
+    return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
+            "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode}
 
 
 def _main_e(row):
@@ -261,7 +264,7 @@ def beyond_figures(result, out, save):
     fig.tight_layout()
     figs["figB1"] = save(fig, "figB1_ilc_error_vs_trial.png")
     fig, axes = plt.subplots(n, 1, figsize=(10, 2.6 * n), squeeze=False)
-    fs = 20000.0
+    fs = result["sample_rate_hz"]
     for ax, st in zip(axes[:, 0], stages):
         pick = [k for k in result["records"] if k[0] == st and k[2] == "ilc"]
         pick = sorted(pick, key=lambda k: ("raster_50hz", "raster_25hz", "sine_40hz").index(k[1])
