@@ -14,7 +14,7 @@ import sys
 from piezo_bringup.session import Session
 from piezo_core.signals import Raster
 
-SCAN = Raster(50.0, 2.0, 6.0, turnaround_fraction=0.2, duration_s=1.8, ramp_s=0.2, fade_s=0.1)
+SCAN = Raster(50.0, 2.0, 6.0, turnaround_fraction=0.25, duration_s=1.8, ramp_s=0.2, fade_s=0.1)
 SETTLE_S = 0.8
 
 

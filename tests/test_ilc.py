@@ -46,7 +46,7 @@ def _slow_process_sensitivity(model, f):
 def test_learning_update_matches_a_slow_reference_implementation():
     model = _model()
     n, pad = 700, 300
-    s = IlcSettings(pad_samples=pad, q_cutoff_hz=300.0, gain=0.8, regularization=0.05)
+    s = IlcSettings(pad_samples=pad, q_cutoff_hz=300.0, gain=0.8, regularization=0.05, q_order=8)
     filt = LearningFilter(model, "composite", n, s)
     M = filt.m
     assert M >= n + pad
@@ -57,7 +57,9 @@ def test_learning_update_matches_a_slow_reference_implementation():
     PS = _slow_process_sensitivity(model, f)
     beta = 0.05 * np.max(np.abs(PS))
     L = 0.8 * np.conj(PS) / (np.abs(PS) ** 2 + beta ** 2)
-    Q = 1 / (1 + (f / 300.0) ** 8)
+    Q = 1 / (1 + (f / 300.0) ** 16)
+    ratio = 1.0 + 0.5 * np.exp(1j * f / 97.0)          # measured / model P_S, as the harmonic estimate gives
+    L_corr = L / ratio
     # explicit DFT sums of the zero-padded records, then the explicit inverse real DFT
     k = np.arange(M // 2 + 1)[:, None]
     idx = np.arange(n)[None, :]
@@ -72,6 +74,13 @@ def test_learning_update_matches_a_slow_reference_implementation():
         out[j] = acc / M
     got = filt.apply(u, e)
     assert np.max(np.abs(got - out)) <= 1e-12 * max(1.0, np.max(np.abs(out)))
+    Y = Q * (kernel @ u + L_corr * (kernel @ e))               # the same with L divided by a ratio
+    out2 = np.array([(Y[0].real + (Y[M // 2].real * (-1) ** j if M % 2 == 0 else 0.0)
+                      + 2 * np.sum((Y[1:(M // 2 if M % 2 == 0 else M // 2 + 1)]
+                                    * np.exp(2j * math.pi * np.arange(1, M // 2 if M % 2 == 0 else M // 2 + 1)
+                                             * j / M)).real)) / M for j in range(n)])
+    got2 = filt.apply(u, e, ratio)
+    assert np.max(np.abs(got2 - out2)) <= 1e-12 * max(1.0, np.max(np.abs(out2)))
 
 
 def test_convergence_check_on_a_measured_response_and_wrong_models():
@@ -248,3 +257,90 @@ def test_periodic_averaging_keeps_what_repeats_and_the_lead_in():
     resid = got[s:] - repeating[s:]
     assert np.std(resid) < 0.01 / np.sqrt(periods) * 1.5
     assert IterativeLearning(model, "composite", SINE, 0.25, IlcSettings(periodic_average=False)).period is None
+
+
+def _trial(y, uff):
+    from piezo_feedback.ilc import TrialRecord
+    return TrialRecord(reference_um=np.zeros_like(y), position_um=y, u_ff_v=uff, u_v=None, flags=None)
+
+
+def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
+    """Two synthetic trials whose feed-forward change moves the position by c x the model's P_S at
+    harmonics 1 and 3 (c known), with seeded noise: the estimate finds c; an explicit DFT gives
+    the same harmonic amplitudes; a harmonic without change stays unknown; a weaker response never
+    raises L; a stage that stops responding (saturated) is not believed."""
+    from piezo_feedback.ilc import HarmonicEstimate, process_sensitivity
+    model = _model()
+    P, settle, n = 400, 8000, 36000                   # 50 Hz fundamental, 70 periods after settling
+    t = np.arange(n)
+    est = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
+    assert est.first == 8000 and est.n_per == 70 and est.f_hz[0] == pytest.approx(50.0)
+    rng = np.random.default_rng(11)
+    ps = process_sensitivity(model, "composite", [50.0, 150.0])
+    c = 1.8 * np.exp(1j * math.radians(12.0))
+    du = np.zeros(n)
+    dy = np.zeros(n)
+    for h, a, p in ((1, 0.05, ps[0]), (3, 0.03, ps[1])):
+        w = 2 * math.pi * h * t / P
+        du += a * np.cos(w)
+        dy += (a * c * p * np.exp(1j * w)).real
+    y0 = rng.normal(0, 0.01, n)
+    before = _trial(y0, np.zeros(n))
+    after = _trial(y0[::-1] + dy, du)               # fresh noise in the second trial
+    # harmonics against an explicit DFT of the period average
+    X, sigma = est.harmonics(after.position_um)
+    seg = after.position_um[8000:8000 + 70 * P].reshape(70, P).mean(axis=0)
+    for i, h in enumerate(est.h[:4]):
+        ref = 2.0 / P * np.sum(seg * np.exp(-2j * math.pi * h * np.arange(P) / P))
+        assert X[i] == pytest.approx(ref, abs=1e-12)
+    assert sigma == pytest.approx(0.01 * 2 / math.sqrt(P * 70), rel=0.05)
+    assert est.update(before, after) == 2
+    f, r = est.harmonic_ratios()
+    assert f.tolist() == [50.0, 150.0]
+    assert np.all(np.abs(r / c - 1) < 0.03), r
+    # on a grid: c at the harmonics, linear between, 1 one fundamental beyond
+    g = est.ratio([0.0, 50.0, 100.0, 150.0, 175.0, 200.0, 250.0])
+    assert g[0] == 1 and g[5] == 1 and g[6] == 1 and g[4] == pytest.approx((1 + r[1]) / 2)
+    assert g[1] == pytest.approx(r[0]) and g[2] == pytest.approx((r[0] + r[1]) / 2)
+    # a weaker stage (c = 0.5) is not learned faster: the ratio stays at magnitude 1
+    weak = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
+    weak.update(before, _trial(y0[::-1] + dy * (0.5 / abs(c)), du))
+    assert np.allclose(np.abs(weak.harmonic_ratios()[1]), 1.0)
+    # a stage that barely responds (c = 0.1: saturated) is not used at all
+    sat = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
+    assert sat.update(before, _trial(y0[::-1] + dy * (0.1 / abs(c)), du)) == 0
+    assert np.all(sat.ratio(np.linspace(0, 500, 11)) == 1)
+
+
+def test_harmonic_estimate_lets_learning_converge_where_the_small_signal_model_stalls():
+    """realistic, 150 Hz sine: the loop at the scan's amplitude responds twice as much as the
+    identified (small-signal) P_S near its crossover, so L from the model alone stalls (|1 - L P_S|
+    ~ 1 at 150 Hz); with the harmonic estimate learning reaches 2 x the sensor noise."""
+    from piezo_ident.identify import IdentificationSettings, SimulatedRunner, identify
+    quick = IdentificationSettings(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
+    model, _ = identify(SimulatedRunner("realistic"), quick)
+    noise = load_stage_profile("realistic").noise_std_um
+    ref = json.dumps({"kind": "sine", "frequency_hz": 150, "amplitude": 2, "offset": 6, "duration_s": 1.3,
+                      "ramp_s": 0.2, "fade_s": 0.1})
+    out = {}
+    for on in (False, True):
+        runner = LoopTrialRunner(LoopRunner(SimulatedPlant("realistic"), model))
+        res = IterativeLearning(model, "composite", ref, settle_s=0.5,
+                                settings=IlcSettings(trials=8, harmonic_update=on)).run(runner)
+        out[on] = (res, [t.e_rms_um for t in res.trials])
+    plain, learned = out[False][1], out[True][1]
+    assert min(plain) > 5 * noise, plain                               # stalls far above the noise
+    assert learned[-1] <= 2 * noise and min(learned) < min(plain) / 3, learned
+    h = out[True][0].harmonic
+    i = h["f_hz"].index(150.0)
+    assert 1.4 < h["ratio_abs"][i] < 2.6 and abs(h["ratio_deg"][i]) < 30, h
+
+
+def test_coherent_band_ends_where_coherence_is_lost_not_at_a_lucky_point():
+    from piezo_feedback.ilc import coherent_band_top
+    f = np.arange(1.0, 901.0, 10.0)
+    coh = np.where(f <= 451.0, 0.95, 0.2)
+    coh[f == 301.0] = 0.5                      # one dip inside the band does not end it
+    coh[f == 811.0] = 0.9                      # one lucky point far above it does not extend it
+    assert coherent_band_top(f, coh, 0.6) == 451.0
+    assert coherent_band_top(f, np.full(f.size, 0.1), 0.6) == 0.0

@@ -148,3 +148,31 @@ def test_step_metrics_smoothing_sees_through_sensor_noise():
     assert smooth.settling_time_1pct_s == pytest.approx(exact.settling_time_1pct_s, rel=0.1)
     assert smooth.rise_time_s == pytest.approx(exact.rise_time_s, rel=0.15)     # a 1.3 ms rise, 1 ms average
     assert smooth.overshoot_pct == pytest.approx(exact.overshoot_pct, abs=1.5)    # the average rounds the peak
+
+
+def test_repeatable_error_against_its_closed_form():
+    """A periodic error (rms A / sqrt 2) plus seeded white noise sigma: the period average keeps the
+    periodic part (its rms, with noise^2 / n_periods on top) and the noise estimate is sigma / sqrt(n);
+    a mask picks phases; a record shorter than two periods gives None."""
+    from piezo_core.metrics import period_average, repeatable_error
+    rng = np.random.default_rng(5)
+    P, n, A, sigma = 400, 30000, 0.03, 0.01
+    t = np.arange(n)
+    periodic = A * np.sin(2 * np.pi * t / P)
+    e = periodic + rng.normal(0, sigma, n)
+    seg, first = period_average(e, 1234, P)
+    assert first == 1600 and seg.shape == ((n - 1600) // P, P)
+    np.testing.assert_array_equal(seg[1], e[2000:2400])
+    rep = repeatable_error(e, 1234, P)
+    k = rep["periods"]
+    assert k == 71 and rep["period_samples"] == P
+    assert rep["e_rms_um"] == pytest.approx(np.sqrt(A ** 2 / 2 + sigma ** 2 / k), rel=0.02)
+    assert rep["noise_um"] == pytest.approx(sigma / np.sqrt(k), rel=0.05)
+    mask = (t % P) < P // 2                       # the positive half of the sine: rms A / sqrt 2 too
+    half = repeatable_error(e, 1234, P, mask)
+    assert half["e_rms_um"] == pytest.approx(rep["e_rms_um"], rel=0.03)
+    only_noise = repeatable_error(rng.normal(0, sigma, n), 0, P)
+    assert only_noise["e_rms_um"] == pytest.approx(only_noise["noise_um"], rel=0.15)
+    assert repeatable_error(e[:700], 0, P) is None
+    with pytest.raises(ValueError):
+        repeatable_error(e, 0, P, np.zeros(n, dtype=bool))

@@ -42,8 +42,11 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
     - {name: sine_150hz, kind: sine, frequency_hz: 150.0, amplitude: 2.0}
     - {name: multisine_10_50hz, kind: multisine, frequencies_hz: [10.0, 20.0, 30.0, 40.0, 50.0],
        amplitudes: [0.5, 0.5, 0.5, 0.5, 0.5]}
-    - {name: raster_25hz, kind: raster, frequency_hz: 25.0, amplitude: 2.0, turnaround_fraction: 0.2}
-    - {name: raster_50hz, kind: raster, frequency_hz: 50.0, amplitude: 2.0, turnaround_fraction: 0.2}
+    # Rasters turn around over 25 % of each period (75 % linear): at 50 Hz on `realistic` (81 Hz
+    # first mode, 4th-order G^-1) a 20 % turnaround needs more slew than its 5000 V/s amplifier has
+    # (the command rides the 10000 V/s limit at every turnaround; unlimited it peaks near 18000 V/s).
+    - {name: raster_25hz, kind: raster, frequency_hz: 25.0, amplitude: 2.0, turnaround_fraction: 0.25}
+    - {name: raster_50hz, kind: raster, frequency_hz: 50.0, amplitude: 2.0, turnaround_fraction: 0.25}
     - {name: step_2um, kind: step, amplitude: 2.0, transition_s: 0.005}   # a quintic smooth step over 5 ms
   modes:
     quick:                     # make run: one stage, a few references (about a minute here)

@@ -50,9 +50,12 @@ def beyond_reference_spec(cfg, ref):
 
 def _metrics(spec, reference_um, position_um, settle, fs):
     """Scan metrics over the window from sample ``settle`` (and the linear part of a raster), or step
-    metrics; ``fs`` the sample rate, Hz."""
-    from piezo_core.metrics import scan_metrics, step_metrics
+    metrics; ``fs`` the sample rate, Hz.  Periodic references also get the repeatable error
+    ``e_rep_um`` (rms of the period-averaged error, rasters on their linear part) and
+    ``e_rep_noise_um``, what the sensor noise leaves in that average."""
+    from piezo_core.metrics import repeatable_error, scan_metrics, step_metrics
     from piezo_core.signals import make_signal
+    from piezo_feedback.ilc import period_samples
     sig = make_signal(dict(spec, sample_rate_hz=fs))
     r, y = np.asarray(reference_um), np.asarray(position_um)
     if spec["kind"] == "step":          # from the step on; % of the step's height
@@ -71,7 +74,20 @@ def _metrics(spec, reference_um, position_um, settle, fs):
     if "linear" in m:
         out.update(e_rms_linear_um=m["linear"]["e_rms_um"], e_pv_linear_um=m["linear"]["e_pv_um"],
                    linear_fraction=m["linear"]["fraction"])
+    P = period_samples(sig) if spec["kind"] in PERIODIC_KINDS else None
+    rep = repeatable_error(y - r, settle, P, sig.linear_mask() if hasattr(sig, "linear_mask") else None) if P else None
+    if rep:
+        out.update(e_rep_um=rep["e_rms_um"], e_rep_noise_um=rep["noise_um"], e_rep_periods=rep["periods"])
     return out
+
+
+def _envelope(ref, model):
+    """(within, why): the issue's scan envelope -- sines up to twice the identified first resonance."""
+    f1 = float(model["linear"]["f_n_hz"])
+    f = max(ref.get("frequencies_hz") or [ref.get("frequency_hz") or 0.0])
+    if ref["kind"] in ("sine", "multisine") and f > 2.0 * f1:
+        return False, "%.0f Hz is beyond twice the identified first mode (2 x %.1f Hz)" % (f, f1)
+    return True, ""
 
 
 def _stage_row(profile, model):
@@ -147,10 +163,15 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                     learning.append({"stage": profile, "reference": ref["name"], "status": str(exc)})
                     say("%-16s %-18s ILC failed: %s" % (profile, ref["name"], exc))
                     continue
+                within, why = _envelope(ref, model)
                 learning.append({"stage": profile, "reference": ref["name"], "status": res.message,
                                  "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,
                                  "convergence_basis": res.convergence_basis, "monotonic": bool(res.monotonic),
-                                 "best_trial": int(res.best_trial), "correction_id": res.correction_id})
+                                 "best_trial": int(res.best_trial), "correction_id": res.correction_id,
+                                 "within_envelope": within, "envelope": why,
+                                 "harmonic_estimate": {"f_hz": list(res.harmonic_f_hz),
+                                                       "ratio_abs": list(res.harmonic_ratio_abs),
+                                                       "ratio_deg": list(res.harmonic_ratio_deg)}})
                 for k in res.trial:
                     t = read_telemetry("%s_trial%02d" % (prefix, k))
                     met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs)
@@ -161,9 +182,11 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 last = [x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == profile
                         and x["reference"] == ref["name"]]
                 key = "e_rms_linear_um" if "e_rms_linear_um" in last[0] else "e_rms_um"
-                say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s)%s" % (
+                say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s; repeatable %.4f -> %.4f um)%s%s" % (
                     profile, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
-                    res.convergence_margin, res.convergence_basis, "; " + res.message if res.message != "ok" else ""))
+                    res.convergence_margin, res.convergence_basis, last[0].get("e_rep_um", math.nan),
+                    last[-1].get("e_rep_um", math.nan), "; " + res.message if res.message != "ok" else "",
+                    "; " + why if why else ""))
     return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode}
 
@@ -185,8 +208,12 @@ def beyond_markdown(result):
         lines.append("| %s | %.3f um | %d | %d | %.2f / %.2f Hz | %s |" % (
             s["name"], s["noise_std_um"], s["model_order"], s["notches"], s["first_mode_truth"]["f_n_hz"],
             s["first_mode_identified"]["f_n_hz"], "; ".join(s["warnings"]) or "none"))
-    lines += ["", "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last | "
-              "last / noise | composite / last | ILC bandwidth, margin |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "Repeatable error: the rms of the error averaged period by period (what learning can remove; "
+              "the sensor noise averages out to the floor given, its rms over sqrt(periods)). Sines beyond twice "
+              "the identified first mode are outside the scan envelope (marked).", "",
+              "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last | "
+              "last / noise | composite / last | repeatable composite -> ILC (floor) | ILC bandwidth, margin |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
     learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
     steps = []
@@ -208,9 +235,14 @@ def beyond_markdown(result):
         last = ilc[-1] if ilc else None
         comp = by.get("composite")
         ratio = _main_e(comp) / _main_e(last) if last and comp and math.isfinite(_main_e(comp)) else math.nan
-        lines.append("| %s | %s | %s | %s | %s | %s | %s | %.2f | %.1f | %s |" % (
-            st, ref, f(by.get("pi_notch")), f(comp), f(by.get("composite_tuned")), f(ilc[1] if len(ilc) > 1 else None),
-            f(last), _main_e(last) / noise[st] if last else math.nan, ratio,
+        rep = "--"
+        if last and comp and "e_rep_um" in last and "e_rep_um" in comp:
+            rep = "%.4f -> %.4f (%.4f), %.1fx" % (comp["e_rep_um"], last["e_rep_um"], last["e_rep_noise_um"],
+                                                  comp["e_rep_um"] / last["e_rep_um"])
+        lines.append("| %s | %s%s | %s | %s | %s | %s | %s | %.2f | %.1f | %s | %s |" % (
+            st, ref, "" if lr.get("within_envelope", True) else " (beyond 2 f1)", f(by.get("pi_notch")), f(comp),
+            f(by.get("composite_tuned")), f(ilc[1] if len(ilc) > 1 else None),
+            f(last), _main_e(last) / noise[st] if last else math.nan, ratio, rep,
             "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
             if "q_cutoff_hz" in lr else lr.get("status", "--")))
     if steps:

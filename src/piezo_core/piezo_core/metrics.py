@@ -13,7 +13,8 @@ import numpy as np
 from .validation import PiezoValueError, require_finite_array
 
 __all__ = ["tracking_error", "e_pv", "e_rms", "e_max_abs", "TrackingMetrics", "compute_metrics",
-           "steady_state_window", "MetricsAccumulator", "StepMetrics", "step_metrics", "scan_metrics"]
+           "steady_state_window", "MetricsAccumulator", "StepMetrics", "step_metrics", "scan_metrics",
+           "period_average", "repeatable_error"]
 
 
 def tracking_error(x_um, x_d_um):
@@ -177,6 +178,44 @@ def scan_metrics(error_um, reference_um, mask=None):
             raise PiezoValueError("the mask keeps no sample")
         out["linear"] = dict(part(e[mask]), fraction=float(mask.mean()))
     return out
+
+
+def period_average(x, start, period):
+    """``(segments, first)``: the whole periods of ``x`` from the first multiple of ``period`` at or
+    after ``start`` (periods counted from sample 0), one per row -- or ``(None, first)`` if fewer
+    than two fit.  Their mean over the rows is what repeats; the rest is what does not."""
+    x = np.asarray(x, dtype=float)
+    P = int(period)
+    if P < 1:
+        raise PiezoValueError("period must be >= 1 sample, got %r" % period)
+    first = -(-int(start) // P) * P
+    n_per = (x.size - first) // P
+    if n_per < 2:
+        return None, first
+    return x[first:first + n_per * P].reshape(n_per, P), first
+
+
+def repeatable_error(error_um, start, period, mask=None):
+    """The error that repeats from period to period of a periodic reference -- what learning can
+    remove and the sensor noise does not hide: e_rms of the period-averaged error from ``start``
+    (over the phases where the periodic ``mask`` is true, e.g. a raster's linear part), and
+    ``noise_um``, what the part that does not repeat leaves in that average (its rms over
+    sqrt(number of periods)).  None if fewer than two periods fit."""
+    e = require_finite_array("error [um]", error_um)
+    seg, first = period_average(e, start, period)
+    if seg is None:
+        return None
+    mean = seg.mean(axis=0)
+    resid = seg - mean
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)[first:first + int(period)]
+        if not m.any():
+            raise PiezoValueError("the mask keeps no phase of the period")
+        mean, resid = mean[m], resid[:, m]
+    n_per = seg.shape[0]
+    return {"e_rms_um": float(np.sqrt(np.mean(mean ** 2))),
+            "noise_um": float(np.sqrt(np.mean(resid ** 2) * n_per / (n_per - 1)) / math.sqrt(n_per)),
+            "periods": int(n_per), "period_samples": int(period)}
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,12 @@ with a learned correction u_k (V) added to the feed-forward; its error e_k = r -
   error), and L stays bounded there.  The whole trial is known, so L looks ahead: its phase
   cancels the loop delay (the preview the delay needs) and the lag of the loop.
 * **Q** is a zero-phase low-pass, ``|Q| = 1 / (1 + (f / f_c)^(2 n))`` -- a Butterworth of order
-  n run forward and backward.  Its cut-off f_c is the learning bandwidth.
+  n run forward and backward.  Its cut-off f_c is the learning bandwidth.  With n = 8 it is
+  flat where it learns: what Q leaves out of the update stays in the error (the fixed point keeps
+  ``1 - Q`` of it), and at order 4 that was 4 % of a 150 Hz sine's error under a 225 Hz cut-off.
+* For a periodic reference, L is corrected at its harmonics by what the trials measure
+  (:class:`HarmonicEstimate`): the small-signal P_S can be off by 2x at a scan's amplitude near the
+  loop's crossover, where the model's L would stall.
 
 Both act in the frequency domain on the trial zero-padded by ``pad_samples`` (one real FFT of
 length M >= N + pad; the padding keeps the look-ahead of the trial's end out of its start).
@@ -42,7 +47,7 @@ import numpy as np
 import scipy.fft
 
 from piezo_core.learned import LearnedCorrection, canonical_reference
-from piezo_core.metrics import scan_metrics
+from piezo_core.metrics import period_average, scan_metrics
 from piezo_core.model_file import validate_model
 from piezo_core.signals import make_signal
 from piezo_core.validation import PiezoValueError, require_in_range, require_int_in_range, require_positive
@@ -51,10 +56,10 @@ from .controller_config import controller_config
 from .loop_analysis import zoh_tf
 from .notch import notch_sos
 
-__all__ = ["IlcSettings", "LearningFilter", "ConvergenceReport", "TrialRequest", "TrialRecord", "TrialRunner",
-           "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics", "plant_response", "period_samples",
-           "controller_parts", "process_sensitivity", "model_slope_um_per_v", "measured_plant_response",
-           "clip_learned_command"]
+__all__ = ["IlcSettings", "LearningFilter", "HarmonicEstimate", "ConvergenceReport", "TrialRequest", "TrialRecord",
+           "TrialRunner", "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics", "plant_response",
+           "period_samples", "controller_parts", "process_sensitivity", "model_slope_um_per_v",
+           "measured_plant_response", "clip_learned_command", "coherent_band_top"]
 
 
 @dataclass(frozen=True)
@@ -64,7 +69,8 @@ class IlcSettings:
     trials: int = 10                  # learning trials after the first (plain) one
     gain: float = 1.0                 # learning gain in L (1: the full model inverse)
     regularization: float = 0.02      # beta = this * max |P_S|
-    q_order: int = 4                  # Butterworth order of Q (run forward and backward)
+    q_order: int = 8                  # Butterworth order of Q (run forward and backward): flat where
+    #                                   it learns (|Q| > 0.995 below 0.72 f_c), 0.0015 at 1.5 f_c
     q_cutoff_hz: float = None         # None: the highest that keeps the convergence margin
     margin: float = 0.2               # demanded: max |Q (1 - L P_S,meas)| <= 1 - margin
     q_cutoff_max_hz: float = 2000.0   # never learn above this
@@ -74,6 +80,12 @@ class IlcSettings:
     require_monotonic: bool = True    # refuse to learn when the measured-response check fails
     periodic_average: bool = True     # learn from the error averaged over the periods of a periodic
     #                                   reference's steady part (what does not repeat averages out)
+    harmonic_update: bool = True      # periodic references: correct L at the reference's harmonics by
+    #                                   the process sensitivity the trials measure (secant estimate)
+    harmonic_snr: float = 8.0         # a harmonic's estimate is updated only when its response change
+    #                                   is this many times its noise
+    harmonic_max_ratio: float = 4.0   # measured / model P_S kept within [1/this, this] in magnitude
+    harmonic_forgetting: float = 0.5  # weight of the earlier trial pairs in the estimate
 
     def __post_init__(self):
         require_int_in_range("ILC trials", self.trials, 1, 1000)
@@ -87,6 +99,9 @@ class IlcSettings:
         require_in_range("ILC divergence_factor", self.divergence_factor, 1.0, 100.0)
         require_int_in_range("ILC pad_samples", self.pad_samples, 0, 1 << 22)
         require_in_range("ILC u_margin_v [V]", self.u_margin_v, 0.0, 100.0)
+        require_in_range("ILC harmonic_snr", self.harmonic_snr, 1.0, 1e6)
+        require_in_range("ILC harmonic_max_ratio", self.harmonic_max_ratio, 1.0, 100.0)
+        require_in_range("ILC harmonic_forgetting", self.harmonic_forgetting, 0.0, 1.0)
 
 
 # ---- frequency responses of the identified loop ---------------------------------------------------
@@ -146,6 +161,23 @@ def process_sensitivity(model, controller, f_hz, plant=None):
     z, num, N = controller_parts(cfg, f_hz, m["sample_rate_hz"])
     P = plant_response(m, f_hz) if plant is None else np.asarray(plant)
     return P * (z - 1.0) / ((z - 1.0) + P * N * num)
+
+
+def coherent_band_top(f_hz, coherence, min_coherence, run=5):
+    """The top of the measured response's coherent band: the last coherent point (above 5 Hz)
+    before the first incoherent one from which fewer than half of ``run`` points reach
+    ``min_coherence`` -- the band the response was measured in, not a lucky coherent point above it
+    (a single dip inside the band does not end it)."""
+    f = np.asarray(f_hz, dtype=float)
+    good = np.asarray(coherence, dtype=float) >= min_coherence
+    idx = np.flatnonzero(f > 5.0)
+    top = None
+    for j, i in enumerate(idx):
+        if good[i]:
+            top = f[i]
+        elif good[idx[j:j + run]].mean() < 0.5:
+            break
+    return float(top) if top is not None else float(f[good].max()) if good.any() else 0.0
 
 
 def _q_magnitude(f, fc, order):
@@ -216,6 +248,7 @@ class LearningFilter:
         if meas is None:
             return None
         f, P, coh = meas
+        self.coherent_band_hz = coherent_band_top(f, coh, self.MIN_COHERENCE)
         keep = (coh >= self.MIN_COHERENCE) & (f > 0)
         if not keep.any():
             return None
@@ -249,7 +282,7 @@ class LearningFilter:
         else:
             f_top = s.q_cutoff_max_hz
             if meas is not None:
-                f_top = min(f_top, float(meas[0].max()) / 2.0)
+                f_top = min(f_top, self.coherent_band_hz / 2.0)
             else:
                 f_top = min(f_top, 2.0 * float(self.model["linear"].get("f_n_hz") or 100.0))
             fc = None
@@ -278,8 +311,9 @@ class LearningFilter:
                                  f_hz=self.f_hz, model_curve=model_curve,
                                  measured_f_hz=None if meas is None else meas[0], measured_curve=curve)
 
-    def apply(self, u, e):
-        """Q (u + L e) for a trial: ``u`` the correction it ran with (V), ``e`` its error r - y (um)."""
+    def apply(self, u, e, ratio=None):
+        """Q (u + L e) for a trial: ``u`` the correction it ran with (V), ``e`` its error r - y (um).
+        ``ratio`` (complex, on :attr:`f_hz`) divides L: measured / model P_S where that is known."""
         u = np.asarray(u, dtype=float)
         e = np.asarray(e, dtype=float)
         if u.shape != (self.n,) or e.shape != (self.n,):
@@ -289,7 +323,8 @@ class LearningFilter:
             raise PiezoValueError("ILC update: u or e holds non-finite values")
         U = scipy.fft.rfft(u, self.m)
         E = scipy.fft.rfft(e, self.m)
-        return scipy.fft.irfft(self.Q * (U + self.L * E), self.m)[:self.n]
+        L = self.L if ratio is None else self.L / np.asarray(ratio)
+        return scipy.fft.irfft(self.Q * (U + L * E), self.m)[:self.n]
 
 
 def period_samples(signal, max_multiple=50):
@@ -331,6 +366,108 @@ def clip_learned_command(u_ff_v, correction_v, u_min_v, u_max_v, slew_v_per_samp
                 out[i] = lo
                 clipped[i] = True
     return out - np.asarray(u_ff_v, dtype=float), clipped
+
+
+class HarmonicEstimate:
+    """The process sensitivity a periodic reference's trials measure at its harmonics.
+
+    The identified P_S is a small-signal response: at a scan's amplitude the hysteresis' incremental
+    slope differs, and near the loop's crossover a 20 % gain error can double P_S (measured: x2.0 at
+    150 Hz on ``realistic``), which stalls the model-based L (``|1 - L P_S|`` ~ 1).  Two trials that
+    ran with different corrections measure it: over the steady part, averaged period by period, the
+    change of the position over the change of the feed-forward at harmonic h,
+    ``P_h = dY_h / dU_h`` (a secant of the loop at this reference).  Estimates accumulate over trial
+    pairs by least squares with a forgetting factor, a harmonic only where its response change -- the
+    measured one and the one the model predicts for dU_h -- is ``snr`` times its noise (estimated
+    from what does not repeat from period to period).
+
+    A trial pair whose ratio to the model lies outside ``[1/max_ratio, max_ratio]`` at a harmonic is
+    not used there (a stage that stops responding is saturated, not weak).  :meth:`ratio` gives
+    measured / model P_S on a frequency grid: at the estimated harmonics, linear in between,
+    tapering to 1 over one fundamental outside them; its magnitude is kept within ``[1, max_ratio]``
+    -- the estimate slows learning where the stage responds more than the model says, and turns
+    its phase, but never speeds it up.  The learning filter divides L by it (the secant method,
+    per harmonic).  Without an estimate the ratio is 1 (L as identified).
+    """
+
+    def __init__(self, model, controller, period, settle, n_samples, f_max_hz, snr=8.0, max_ratio=4.0,
+                 forgetting=0.5):
+        fs = model["sample_rate_hz"]
+        self.P = int(period)
+        self.settle = int(settle)
+        self.first = -(-self.settle // self.P) * self.P
+        self.n_per = (int(n_samples) - self.first) // self.P
+        if self.n_per < 2:
+            raise PiezoValueError("harmonic estimate needs >= 2 periods after the settling time, have %d" % self.n_per)
+        self.f1 = fs / self.P
+        self.h = np.arange(1, max(1, min(int(f_max_hz // self.f1), self.P // 2 - 1)) + 1)
+        self.f_hz = self.h * self.f1
+        self.model_ps = process_sensitivity(model, controller, self.f_hz)
+        self.snr, self.max_ratio, self.forgetting = float(snr), float(max_ratio), float(forgetting)
+        self.S = np.zeros(self.h.size, dtype=complex)
+        self.D = np.zeros(self.h.size)
+        self.pairs = 0
+
+    def harmonics(self, x):
+        """(complex amplitudes at the harmonics of the steady part's period average, their noise std)."""
+        seg, _ = period_average(x, self.settle, self.P)
+        mean = seg.mean(axis=0)
+        X = scipy.fft.rfft(mean)[self.h] * (2.0 / self.P)
+        sigma = float(np.std(seg - mean)) * 2.0 / math.sqrt(self.P * self.n_per)
+        return X, sigma
+
+    def update(self, before, after):
+        """Add the trial pair (:class:`TrialRecord` before, after); returns how many harmonics it updated."""
+        y0, s0 = self.harmonics(before.position_um)
+        y1, s1 = self.harmonics(after.position_um)
+        u0, _ = self.harmonics(before.u_ff_v)
+        u1, _ = self.harmonics(after.u_ff_v)
+        dy, du = y1 - y0, u1 - u0
+        noise = self.snr * math.hypot(s0, s1)
+        ok = (np.abs(dy) >= noise) & (np.abs(self.model_ps * du) >= noise)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pair = np.abs(dy / (du * self.model_ps))
+        ok &= (pair >= 1.0 / self.max_ratio) & (pair <= self.max_ratio)   # else saturated, or not this loop
+        self.S = self.forgetting * self.S + np.where(ok, np.conj(du) * dy, 0.0)
+        self.D = self.forgetting * self.D + np.where(ok, np.abs(du) ** 2, 0.0)
+        self.pairs += 1
+        return int(ok.sum())
+
+    @property
+    def known(self):
+        return self.D > 0
+
+    def measured(self):
+        """(f_hz, measured P_S) at the harmonics with an estimate."""
+        k = self.known
+        return self.f_hz[k], self.S[k] / self.D[k]
+
+    def _clamp(self, r):
+        mag = np.clip(np.abs(r), 1.0, self.max_ratio)
+        return mag * np.exp(1j * np.angle(r))
+
+    def harmonic_ratios(self):
+        f, ps = self.measured()
+        return f, self._clamp(ps / self.model_ps[self.known])
+
+    def ratio(self, f_grid):
+        """measured / model P_S on ``f_grid`` (1 where nothing is known)."""
+        f_grid = np.asarray(f_grid, dtype=float)
+        out = np.ones(f_grid.shape, dtype=complex)
+        f, r = self.harmonic_ratios()
+        if f.size == 0:
+            return out
+        xs = np.r_[max(f[0] - self.f1, 0.0), f, f[-1] + self.f1]
+        rs = np.r_[1.0 + 0j, r, 1.0 + 0j]
+        inside = (f_grid >= xs[0]) & (f_grid <= xs[-1])
+        fi = f_grid[inside]
+        out[inside] = np.interp(fi, xs, rs.real) + 1j * np.interp(fi, xs, rs.imag)
+        return self._clamp(out)
+
+    def as_dict(self):
+        f, r = self.harmonic_ratios()
+        return {"pairs": self.pairs, "f_hz": f.tolist(), "ratio_abs": np.abs(r).tolist(),
+                "ratio_deg": np.degrees(np.angle(r)).tolist()}
 
 
 # ---- trials -----------------------------------------------------------------------------------------
@@ -431,6 +568,7 @@ class IlcResult:
     stopped: str                       # why learning stopped early ("" if it ran every trial)
     report: ConvergenceReport
     corrections: list = field(default_factory=list)   # the correction each trial ran with (None first)
+    harmonic: dict = None              # HarmonicEstimate.as_dict() at the end (None: not periodic / off)
 
 
 class IterativeLearning:
@@ -467,6 +605,13 @@ class IterativeLearning:
                         cfg.pi.slew_rate_v_per_s / self.model["sample_rate_hz"])
         self._mask = self.signal.linear_mask()[self.settle:] if hasattr(self.signal, "linear_mask") else None
         self.period = period_samples(self.signal) if settings.periodic_average else None
+        self.harmonic = None
+        if self.period is not None and settings.harmonic_update and \
+                (self.signal.n_samples - self.settle) // self.period >= 2:
+            self.harmonic = HarmonicEstimate(self.model, controller, self.period, self.settle, self.signal.n_samples,
+                                             min(self.model["sample_rate_hz"] / 2, 2.0 * self.report.q_cutoff_hz),
+                                             settings.harmonic_snr, settings.harmonic_max_ratio,
+                                             settings.harmonic_forgetting)
 
     @property
     def report(self):
@@ -487,18 +632,18 @@ class IterativeLearning:
         P = self.period
         if P is None:
             return e
-        first = -(-self.settle // P) * P                  # whole periods, counted from sample 0
-        n_per = (e.size - first) // P
-        if n_per < 2:
+        seg, _ = period_average(e, self.settle, P)      # whole periods, counted from sample 0
+        if seg is None:
             return e
-        mean = e[first:first + n_per * P].reshape(n_per, P).mean(axis=0)
+        mean = seg.mean(axis=0)
         idx = np.arange(self.settle, e.size)
         e[self.settle:] = mean[idx % P]
         return e
 
     def next_correction(self, correction_v, record, trial):
         """The correction learned from a trial that ran with ``correction_v`` (clipped, as applied)."""
-        raw = self.filter.apply(correction_v, self.learning_error(record.reference_um - record.position_um))
+        ratio = self.harmonic.ratio(self.filter.f_hz) if self.harmonic is not None else None
+        raw = self.filter.apply(correction_v, self.learning_error(record.reference_um - record.position_um), ratio)
         u_model = record.u_ff_v - correction_v                   # the model's feed-forward alone
         lo, hi, du = self._limits
         corr, clipped = clip_learned_command(u_model, raw, lo, hi, du)
@@ -506,7 +651,8 @@ class IterativeLearning:
                                  self.model["sample_rate_hz"], corr, clipped, trial=trial,
                                  info={"q_cutoff_hz": self.report.q_cutoff_hz, "gain": self.settings.gain,
                                        "regularization": self.settings.regularization,
-                                       "margin": self.report.margin, "basis": self.report.basis})
+                                       "margin": self.report.margin, "basis": self.report.basis,
+                                       "harmonic_estimate": self.harmonic.as_dict() if self.harmonic else None})
 
     def run(self, runner, trials=None, progress=None, bag_path=None, id_prefix="ilc"):
         """Trial 0 without correction, then up to ``trials`` learning trials; returns :class:`IlcResult`.
@@ -526,6 +672,7 @@ class IterativeLearning:
         n = self.signal.n_samples
         corr = None
         history, used = [], []
+        prev = None
         best = (math.inf, None, 0)
         stopped = ""
         for k in range(trials + 1):
@@ -548,6 +695,9 @@ class IterativeLearning:
                 break
             if k == trials:
                 break
+            if self.harmonic is not None and prev is not None:
+                self.harmonic.update(prev, rec)
+            prev = rec
             base = np.zeros(n) if corr is None else np.asarray(corr.samples)
             corr = self.next_correction(base, rec, k + 1)
         b = best[1]
@@ -555,4 +705,4 @@ class IterativeLearning:
             b = LearnedCorrection(b.reference_json, b.controller, b.model_version, b.sample_rate_hz, b.samples,
                                   b.clipped, trial=best[2], e_rms_um=best[0], info=b.info)
         return IlcResult(trials=history, best=b, best_trial=best[2], stopped=stopped, report=self.report,
-                         corrections=used)
+                         corrections=used, harmonic=self.harmonic.as_dict() if self.harmonic else None)

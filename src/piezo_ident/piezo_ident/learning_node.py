@@ -159,6 +159,7 @@ class LearningNode(Node):
                 self.get_logger().error("learning failed: %s" % exc)
                 return "aborted", LearnReference.Result(success=False, message=str(exc))
         t = res.trials
+        h = res.harmonic or {}
         msg = "ok" if not res.stopped else res.stopped
         self.get_logger().info("learned: e_rms %.4g -> %.4g um (best trial %d); %s"
                                % (t[0].e_rms_um, t[res.best_trial].e_rms_um, res.best_trial, msg))
@@ -167,7 +168,9 @@ class LearningNode(Node):
             correction_path=os.path.abspath(path) if path else "", best_trial=res.best_trial,
             trial=[x.trial for x in t], e_rms_um=[x.e_rms_um for x in t], e_pv_um=[x.e_pv_um for x in t],
             e_rms_pct=[x.e_rms_pct for x in t], q_cutoff_hz=rep.q_cutoff_hz, convergence_margin=rep.margin,
-            convergence_basis=rep.basis, monotonic=rep.monotonic)
+            convergence_basis=rep.basis, monotonic=rep.monotonic,
+            harmonic_f_hz=list(h.get("f_hz", [])), harmonic_ratio_abs=list(h.get("ratio_abs", [])),
+            harmonic_ratio_deg=list(h.get("ratio_deg", [])))
 
 
 def main(args=None):
