@@ -80,11 +80,12 @@ class IlcSettings:
     require_monotonic: bool = True    # refuse to learn when the measured-response check fails
     periodic_average: bool = True     # learn from the error averaged over the periods of a periodic
     #                                   reference's steady part (what does not repeat averages out)
-    harmonic_update: bool = True      # periodic references: correct L at the reference's harmonics by
-    #                                   the process sensitivity the trials measure (secant estimate)
+    harmonic_update: bool = True      # periodic references (with periodic_average): correct L at the
+    #                                   reference's harmonics by the P_S the trials measure (secant)
     harmonic_snr: float = 8.0         # a harmonic's estimate is updated only when its response change
     #                                   is this many times its noise
-    harmonic_max_ratio: float = 4.0   # measured / model P_S kept within [1/this, this] in magnitude
+    harmonic_max_ratio: float = 4.0   # a trial pair is used where measured / model P_S is within
+    #                                   [1/this, this] in magnitude; L is divided by at most this
     harmonic_forgetting: float = 0.5  # weight of the earlier trial pairs in the estimate
 
     def __post_init__(self):
@@ -605,13 +606,16 @@ class IterativeLearning:
                         cfg.pi.slew_rate_v_per_s / self.model["sample_rate_hz"])
         self._mask = self.signal.linear_mask()[self.settle:] if hasattr(self.signal, "linear_mask") else None
         self.period = period_samples(self.signal) if settings.periodic_average else None
-        self.harmonic = None
-        if self.period is not None and settings.harmonic_update and \
-                (self.signal.n_samples - self.settle) // self.period >= 2:
-            self.harmonic = HarmonicEstimate(self.model, controller, self.period, self.settle, self.signal.n_samples,
-                                             min(self.model["sample_rate_hz"] / 2, 2.0 * self.report.q_cutoff_hz),
-                                             settings.harmonic_snr, settings.harmonic_max_ratio,
-                                             settings.harmonic_forgetting)
+        self.harmonic = self._harmonic_estimate()
+
+    def _harmonic_estimate(self):
+        """A fresh :class:`HarmonicEstimate` for this reference (None: not periodic, too short, or off)."""
+        s = self.settings
+        if self.period is None or not s.harmonic_update or (self.signal.n_samples - self.settle) // self.period < 2:
+            return None
+        return HarmonicEstimate(self.model, self.controller, self.period, self.settle, self.signal.n_samples,
+                                min(self.model["sample_rate_hz"] / 2, 2.0 * self.report.q_cutoff_hz),
+                                s.harmonic_snr, s.harmonic_max_ratio, s.harmonic_forgetting)
 
     @property
     def report(self):
@@ -673,6 +677,7 @@ class IterativeLearning:
         corr = None
         history, used = [], []
         prev = None
+        self.harmonic = self._harmonic_estimate()          # what earlier runs measured does not carry over
         best = (math.inf, None, 0)
         stopped = ""
         for k in range(trials + 1):
