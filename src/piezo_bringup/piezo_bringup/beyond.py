@@ -212,8 +212,9 @@ def beyond_markdown(result):
               "the sensor noise averages out to the floor given, its rms over sqrt(periods)). Sines beyond twice "
               "the identified first mode are outside the scan envelope (marked).", "",
               "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last | "
-              "last / noise | composite / last | repeatable composite -> ILC (floor) | ILC bandwidth, margin |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "last / noise | composite / last | repeatable: composite -> ILC (floor) | repeatable: composite / ILC "
+              "| ILC bandwidth, margin |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
     learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
     steps = []
@@ -235,14 +236,14 @@ def beyond_markdown(result):
         last = ilc[-1] if ilc else None
         comp = by.get("composite")
         ratio = _main_e(comp) / _main_e(last) if last and comp and math.isfinite(_main_e(comp)) else math.nan
-        rep = "--"
+        rep, rep_ratio = "--", "--"
         if last and comp and "e_rep_um" in last and "e_rep_um" in comp:
-            rep = "%.4f -> %.4f (%.4f), %.1fx" % (comp["e_rep_um"], last["e_rep_um"], last["e_rep_noise_um"],
-                                                  comp["e_rep_um"] / last["e_rep_um"])
-        lines.append("| %s | %s%s | %s | %s | %s | %s | %s | %.2f | %.1f | %s | %s |" % (
+            rep = "%.4f -> %.4f (%.4f)" % (comp["e_rep_um"], last["e_rep_um"], last["e_rep_noise_um"])
+            rep_ratio = "%.1f" % (comp["e_rep_um"] / last["e_rep_um"])
+        lines.append("| %s | %s%s | %s | %s | %s | %s | %s | %.2f | %.1f | %s | %s | %s |" % (
             st, ref, "" if lr.get("within_envelope", True) else " (beyond 2 f1)", f(by.get("pi_notch")), f(comp),
             f(by.get("composite_tuned")), f(ilc[1] if len(ilc) > 1 else None),
-            f(last), _main_e(last) / noise[st] if last else math.nan, ratio, rep,
+            f(last), _main_e(last) / noise[st] if last else math.nan, ratio, rep, rep_ratio,
             "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
             if "q_cutoff_hz" in lr else lr.get("status", "--")))
     if steps:
