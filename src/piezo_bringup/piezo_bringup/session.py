@@ -278,7 +278,8 @@ class Session:
         (LearnReference action): trial 0 with ``controller`` alone, then ``trials`` learning trials
         (0: the node's default), each a recorded experiment when ``bag_prefix`` is given
         (``<bag_prefix>_trial<k>``).  Returns the action's result (per-trial e_rms, the best
-        correction's id and file, the learning bandwidth and convergence margin); the best
+        correction's id and file, the learning bandwidth and convergence margin, and for a periodic
+        reference the harmonics where the trials measured the loop with measured / model P_S); the best
         correction is published, so later experiments can name it (:meth:`run` ``correction_id``)."""
         from piezo_msgs.action import LearnReference
         say = (lambda text: None) if quiet else self._say
