@@ -344,3 +344,24 @@ def test_coherent_band_ends_where_coherence_is_lost_not_at_a_lucky_point():
     coh[f == 811.0] = 0.9                      # one lucky point far above it does not extend it
     assert coherent_band_top(f, coh, 0.6) == 451.0
     assert coherent_band_top(f, np.full(f.size, 0.1), 0.6) == 0.0
+
+
+def test_a_reference_the_stage_cannot_follow_is_reported_not_learned_faster():
+    """payload (first mode 71.4 Hz), 150 Hz sine of 2 um: beyond the amplifier's slew, the stage
+    moves far less than the model predicts for each learned change. The harmonic estimate does not
+    believe those pairs (L is not raised), and the result says where the stage did not respond."""
+    from piezo_ident.identify import IdentificationSettings, SimulatedRunner, identify
+    quick = IdentificationSettings(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
+    model, _ = identify(SimulatedRunner("payload"), quick)
+    ref = json.dumps({"kind": "sine", "frequency_hz": 150, "amplitude": 2, "offset": 6, "duration_s": 1.3,
+                      "ramp_s": 0.2, "fade_s": 0.1})
+    res = IterativeLearning(model, "composite", ref, settle_s=0.5, settings=IlcSettings(trials=6)).run(
+        LoopTrialRunner(LoopRunner(SimulatedPlant("payload"), model)))
+    errs = [t.e_rms_um for t in res.trials]
+    assert min(errs) > 0.8 * errs[0] and not res.stopped, errs       # nothing to learn, nothing blown up
+    assert 150.0 in res.harmonic["unresponsive_hz"]
+    assert res.warnings and "150 Hz" in res.warnings[0] and "saturated" in res.warnings[0]
+    ok = IterativeLearning(model, "composite", ref.replace("150", "100"), settle_s=0.5,
+                           settings=IlcSettings(trials=3)).run(LoopTrialRunner(LoopRunner(SimulatedPlant("payload"),
+                                                                                          model)))
+    assert ok.warnings == [] and ok.harmonic["unresponsive_hz"] == []

@@ -168,7 +168,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                                  "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,
                                  "convergence_basis": res.convergence_basis, "monotonic": bool(res.monotonic),
                                  "best_trial": int(res.best_trial), "correction_id": res.correction_id,
-                                 "within_envelope": within, "envelope": why,
+                                 "within_envelope": within, "envelope": why, "warnings": list(res.warnings),
                                  "harmonic_estimate": {"f_hz": list(res.harmonic_f_hz),
                                                        "ratio_abs": list(res.harmonic_ratio_abs),
                                                        "ratio_deg": list(res.harmonic_ratio_deg)}})
@@ -182,11 +182,11 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 last = [x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == profile
                         and x["reference"] == ref["name"]]
                 key = "e_rms_linear_um" if "e_rms_linear_um" in last[0] else "e_rms_um"
-                say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s; repeatable %.4f -> %.4f um)%s%s" % (
+                say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s; repeatable %.4f -> %.4f um)%s%s%s" % (
                     profile, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
                     res.convergence_margin, res.convergence_basis, last[0].get("e_rep_um", math.nan),
                     last[-1].get("e_rep_um", math.nan), "; " + res.message if res.message != "ok" else "",
-                    "; " + why if why else ""))
+                    "; " + why if why else "", "".join("; warning: " + w for w in res.warnings)))
     return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode}
 
@@ -246,6 +246,10 @@ def beyond_markdown(result):
             f(last), _main_e(last) / noise[st] if last else math.nan, ratio, rep, rep_ratio,
             "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
             if "q_cutoff_hz" in lr else lr.get("status", "--")))
+    warned = [x for x in result["learning"] if x.get("warnings")]
+    if warned:
+        lines += ["", "ILC warnings:", ""]
+        lines += ["- %s, %s: %s" % (x["stage"], x["reference"], "; ".join(x["warnings"])) for x in warned]
     if steps:
         def ms(x):
             return "not settled" if x is None or not math.isfinite(x) else "%.1f ms" % (1e3 * x)

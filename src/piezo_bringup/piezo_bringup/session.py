@@ -300,6 +300,8 @@ class Session:
         res = self._call(LearnReference, "/piezo/learn_reference", goal, timeout_s, fb)
         if not res.success:
             raise SessionError("learning failed: %s" % res.message)
+        for w in res.warnings:
+            self._say("learning: warning: %s" % w)
         if bag_prefix:
             for k in res.trial:
                 self._wait_bag("%s_trial%02d" % (os.path.abspath(bag_prefix), k))

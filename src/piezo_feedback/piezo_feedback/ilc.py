@@ -407,6 +407,7 @@ class HarmonicEstimate:
         self.snr, self.max_ratio, self.forgetting = float(snr), float(max_ratio), float(forgetting)
         self.S = np.zeros(self.h.size, dtype=complex)
         self.D = np.zeros(self.h.size)
+        self.unresponsive = np.zeros(self.h.size, dtype=int)   # pairs where the stage moved < 1/max_ratio
         self.pairs = 0
 
     def harmonics(self, x):
@@ -425,10 +426,11 @@ class HarmonicEstimate:
         u1, _ = self.harmonics(after.u_ff_v)
         dy, du = y1 - y0, u1 - u0
         noise = self.snr * math.hypot(s0, s1)
-        ok = (np.abs(dy) >= noise) & (np.abs(self.model_ps * du) >= noise)
+        expected = np.abs(self.model_ps * du) >= noise
         with np.errstate(divide="ignore", invalid="ignore"):
             pair = np.abs(dy / (du * self.model_ps))
-        ok &= (pair >= 1.0 / self.max_ratio) & (pair <= self.max_ratio)   # else saturated, or not this loop
+        self.unresponsive += expected & ~(pair >= 1.0 / self.max_ratio)   # the model said it would move
+        ok = expected & (np.abs(dy) >= noise) & (pair >= 1.0 / self.max_ratio) & (pair <= self.max_ratio)
         self.S = self.forgetting * self.S + np.where(ok, np.conj(du) * dy, 0.0)
         self.D = self.forgetting * self.D + np.where(ok, np.abs(du) ** 2, 0.0)
         self.pairs += 1
@@ -465,10 +467,24 @@ class HarmonicEstimate:
         out[inside] = np.interp(fi, xs, rs.real) + 1j * np.interp(fi, xs, rs.imag)
         return self._clamp(out)
 
+    def unresponsive_hz(self):
+        """Harmonics where, in at least half of the trial pairs (and two), the stage moved less than
+        1/max_ratio of what the model predicts for the change of the correction: saturated there."""
+        k = (self.unresponsive >= 2) & (2 * self.unresponsive >= max(self.pairs, 1))
+        return self.f_hz[k].tolist()
+
+    def warnings(self):
+        f = self.unresponsive_hz()
+        if not f:
+            return []
+        return ["at %s Hz the stage moved less than 1/%g of what the model predicts for the learned change, in most "
+                "trial pairs: it is saturated there (voltage range or amplifier slew) -- the reference is probably "
+                "beyond what this stage can do" % (", ".join("%.0f" % x for x in f), self.max_ratio)]
+
     def as_dict(self):
         f, r = self.harmonic_ratios()
         return {"pairs": self.pairs, "f_hz": f.tolist(), "ratio_abs": np.abs(r).tolist(),
-                "ratio_deg": np.degrees(np.angle(r)).tolist()}
+                "ratio_deg": np.degrees(np.angle(r)).tolist(), "unresponsive_hz": self.unresponsive_hz()}
 
 
 # ---- trials -----------------------------------------------------------------------------------------
@@ -570,6 +586,7 @@ class IlcResult:
     report: ConvergenceReport
     corrections: list = field(default_factory=list)   # the correction each trial ran with (None first)
     harmonic: dict = None              # HarmonicEstimate.as_dict() at the end (None: not periodic / off)
+    warnings: list = field(default_factory=list)      # e.g. a stage that does not respond (saturated)
 
 
 class IterativeLearning:
@@ -710,4 +727,5 @@ class IterativeLearning:
             b = LearnedCorrection(b.reference_json, b.controller, b.model_version, b.sample_rate_hz, b.samples,
                                   b.clipped, trial=best[2], e_rms_um=best[0], info=b.info)
         return IlcResult(trials=history, best=b, best_trial=best[2], stopped=stopped, report=self.report,
-                         corrections=used, harmonic=self.harmonic.as_dict() if self.harmonic else None)
+                         corrections=used, harmonic=self.harmonic.as_dict() if self.harmonic else None,
+                         warnings=self.harmonic.warnings() if self.harmonic else [])

@@ -163,6 +163,8 @@ class LearningNode(Node):
         msg = "ok" if not res.stopped else res.stopped
         self.get_logger().info("learned: e_rms %.4g -> %.4g um (best trial %d); %s"
                                % (t[0].e_rms_um, t[res.best_trial].e_rms_um, res.best_trial, msg))
+        for w in res.warnings:
+            self.get_logger().warning("learning: %s" % w)
         return "succeeded", LearnReference.Result(
             success=True, message=msg, correction_id=res.best.correction_id if res.best else "",
             correction_path=os.path.abspath(path) if path else "", best_trial=res.best_trial,
@@ -170,7 +172,7 @@ class LearningNode(Node):
             e_rms_pct=[x.e_rms_pct for x in t], q_cutoff_hz=rep.q_cutoff_hz, convergence_margin=rep.margin,
             convergence_basis=rep.basis, monotonic=rep.monotonic,
             harmonic_f_hz=list(h.get("f_hz", [])), harmonic_ratio_abs=list(h.get("ratio_abs", [])),
-            harmonic_ratio_deg=list(h.get("ratio_deg", [])))
+            harmonic_ratio_deg=list(h.get("ratio_deg", [])), warnings=list(res.warnings))
 
 
 def main(args=None):
