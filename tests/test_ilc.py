@@ -265,10 +265,11 @@ def _trial(y, uff):
 
 
 def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
-    """Two synthetic trials whose feed-forward change moves the position by c x the model's P_S at
-    harmonics 1 and 3 (c known), with seeded noise: the estimate finds c; an explicit DFT gives
+    """Synthetic trial pairs whose feed-forward change moves the position by c x the model's P_S at
+    harmonics 1 and 3 (c known), with seeded noise: two agreeing pairs give c; an explicit DFT gives
     the same harmonic amplitudes; a harmonic without change stays unknown; a weaker response never
-    raises L; a stage that stops responding (saturated) is not believed."""
+    raises L; a stage that stops responding (saturated) is not believed and is reported; a pair
+    that does not repeat the one before is not used."""
     from piezo_feedback.ilc import HarmonicEstimate, process_sensitivity
     model = _model()
     P, settle, n = 400, 8000, 36000                   # 50 Hz fundamental, 70 periods after settling
@@ -284,9 +285,12 @@ def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
         w = 2 * math.pi * h * t / P
         du += a * np.cos(w)
         dy += (a * c * p * np.exp(1j * w)).real
-    y0 = rng.normal(0, 0.01, n)
-    before = _trial(y0, np.zeros(n))
-    after = _trial(y0[::-1] + dy, du)               # fresh noise in the second trial
+    noise = [rng.normal(0, 0.01, n) for _ in range(4)]
+    before = _trial(noise[0], np.zeros(n))
+    after = _trial(noise[1] + dy, du)
+
+    def pair(scale=1.0):                            # another pair with fresh noise, the response x scale
+        return _trial(noise[2], np.zeros(n)), _trial(noise[3] + dy * scale, du)
     # harmonics against an explicit DFT of the period average
     X, sigma = est.harmonics(after.position_um)
     seg = after.position_um[8000:8000 + 70 * P].reshape(70, P).mean(axis=0)
@@ -294,7 +298,8 @@ def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
         ref = 2.0 / P * np.sum(seg * np.exp(-2j * math.pi * h * np.arange(P) / P))
         assert X[i] == pytest.approx(ref, abs=1e-12)
     assert sigma == pytest.approx(0.01 * 2 / math.sqrt(P * 70), rel=0.05)
-    assert est.update(before, after) == 2
+    assert est.update(before, after) == 0            # a first pair is only a candidate ...
+    assert est.update(*pair()) == 2                  # ... the next one, agreeing, is used
     f, r = est.harmonic_ratios()
     assert f.tolist() == [50.0, 150.0]
     assert np.all(np.abs(r / c - 1) < 0.03), r
@@ -304,12 +309,20 @@ def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
     assert g[1] == pytest.approx(r[0]) and g[2] == pytest.approx((r[0] + r[1]) / 2)
     # a weaker stage (c = 0.5) is not learned faster: the ratio stays at magnitude 1
     weak = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
-    weak.update(before, _trial(y0[::-1] + dy * (0.5 / abs(c)), du))
+    weak.update(*pair(0.5 / abs(c)))
+    assert weak.update(*pair(0.5 / abs(c))) == 2
     assert np.allclose(np.abs(weak.harmonic_ratios()[1]), 1.0)
-    # a stage that barely responds (c = 0.1: saturated) is not used at all
+    # a stage that barely responds (c = 0.1: saturated) is not used at all, and is reported
     sat = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
-    assert sat.update(before, _trial(y0[::-1] + dy * (0.1 / abs(c)), du)) == 0
+    assert sat.update(*pair(0.1 / abs(c))) == 0 and sat.update(*pair(0.1 / abs(c))) == 0
     assert np.all(sat.ratio(np.linspace(0, 500, 11)) == 1)
+    assert sat.unresponsive_hz() == [50.0, 150.0] and "saturated" in sat.warnings()[0]
+    # a pair that does not repeat the one before (phase 40 deg off) is not used
+    odd = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
+    odd.update(before, after)
+    b2, a2 = pair()
+    turned = _trial(b2.position_um + np.fft.irfft(np.fft.rfft(dy) * np.exp(0.7j), n), du)   # 40 deg turned
+    assert odd.update(b2, turned) == 0 and not odd.known.any()
 
 
 def test_harmonic_estimate_lets_learning_converge_where_the_small_signal_model_stalls():

@@ -87,6 +87,7 @@ class IlcSettings:
     harmonic_max_ratio: float = 4.0   # a trial pair is used where measured / model P_S is within
     #                                   [1/this, this] in magnitude; L is divided by at most this
     harmonic_forgetting: float = 0.5  # weight of the earlier trial pairs in the estimate
+    harmonic_max_phase_deg: float = 60.0  # a trial pair more than this from the model in phase is not used
 
     def __post_init__(self):
         require_int_in_range("ILC trials", self.trials, 1, 1000)
@@ -103,6 +104,7 @@ class IlcSettings:
         require_in_range("ILC harmonic_snr", self.harmonic_snr, 1.0, 1e6)
         require_in_range("ILC harmonic_max_ratio", self.harmonic_max_ratio, 1.0, 100.0)
         require_in_range("ILC harmonic_forgetting", self.harmonic_forgetting, 0.0, 1.0)
+        require_in_range("ILC harmonic_max_phase_deg [deg]", self.harmonic_max_phase_deg, 0.0, 180.0)
 
 
 # ---- frequency responses of the identified loop ---------------------------------------------------
@@ -382,8 +384,13 @@ class HarmonicEstimate:
     measured one and the one the model predicts for dU_h -- is ``snr`` times its noise (estimated
     from what does not repeat from period to period).
 
-    A trial pair whose ratio to the model lies outside ``[1/max_ratio, max_ratio]`` at a harmonic is
-    not used there (a stage that stops responding is saturated, not weak).  :meth:`ratio` gives
+    A trial pair whose ratio to the model lies outside ``[1/max_ratio, max_ratio]`` in magnitude, or
+    more than ``max_phase_deg`` from it in phase, at a harmonic is not used there (a stage that
+    stops responding is saturated, not weak; near saturation the pairs' phase is measured: 50-100
+    deg on ``payload`` at 150 Hz, where turning L by it made the next trial diverge).  And a pair is
+    used only when the pair before it measured the same ratio within 25 %: a secant that does not
+    repeat is not the loop (on a slew-limited 15 g payload at 150 Hz, 1.18 at 40 deg, then 153 deg
+    off); so the estimate acts from the third trial on.  :meth:`ratio` gives
     measured / model P_S on a frequency grid: at the estimated harmonics, linear in between,
     tapering to 1 over one fundamental outside them; its magnitude is kept within ``[1, max_ratio]``
     -- the estimate slows learning where the stage responds more than the model says, and turns
@@ -391,8 +398,10 @@ class HarmonicEstimate:
     per harmonic).  Without an estimate the ratio is 1 (L as identified).
     """
 
+    AGREE = 0.25                       # a pair is used when within this of the last one (relative)
+
     def __init__(self, model, controller, period, settle, n_samples, f_max_hz, snr=8.0, max_ratio=4.0,
-                 forgetting=0.5):
+                 forgetting=0.5, max_phase_deg=60.0):
         fs = model["sample_rate_hz"]
         self.P = int(period)
         self.settle = int(settle)
@@ -405,9 +414,11 @@ class HarmonicEstimate:
         self.f_hz = self.h * self.f1
         self.model_ps = process_sensitivity(model, controller, self.f_hz)
         self.snr, self.max_ratio, self.forgetting = float(snr), float(max_ratio), float(forgetting)
+        self.max_phase_deg = float(max_phase_deg)
         self.S = np.zeros(self.h.size, dtype=complex)
         self.D = np.zeros(self.h.size)
         self.unresponsive = np.zeros(self.h.size, dtype=int)   # pairs where the stage moved < 1/max_ratio
+        self._last = np.full(self.h.size, np.nan + 0j)         # the last usable pair's ratio, per harmonic
         self.pairs = 0
 
     def harmonics(self, x):
@@ -428,9 +439,14 @@ class HarmonicEstimate:
         noise = self.snr * math.hypot(s0, s1)
         expected = np.abs(self.model_ps * du) >= noise
         with np.errstate(divide="ignore", invalid="ignore"):
-            pair = np.abs(dy / (du * self.model_ps))
+            r = dy / (du * self.model_ps)
+        pair, turn = np.abs(r), np.degrees(np.abs(np.angle(r)))
         self.unresponsive += expected & ~(pair >= 1.0 / self.max_ratio)   # the model said it would move
-        ok = expected & (np.abs(dy) >= noise) & (pair >= 1.0 / self.max_ratio) & (pair <= self.max_ratio)
+        cand = expected & (np.abs(dy) >= noise) & (pair >= 1.0 / self.max_ratio) & (pair <= self.max_ratio) & \
+            (turn <= self.max_phase_deg)
+        with np.errstate(invalid="ignore"):
+            ok = cand & (np.abs(r - self._last) <= self.AGREE * np.abs(self._last))    # confirmed by the pair before
+        self._last = np.where(cand, r, self._last)
         self.S = self.forgetting * self.S + np.where(ok, np.conj(du) * dy, 0.0)
         self.D = self.forgetting * self.D + np.where(ok, np.abs(du) ** 2, 0.0)
         self.pairs += 1
@@ -632,7 +648,7 @@ class IterativeLearning:
             return None
         return HarmonicEstimate(self.model, self.controller, self.period, self.settle, self.signal.n_samples,
                                 min(self.model["sample_rate_hz"] / 2, 2.0 * self.report.q_cutoff_hz),
-                                s.harmonic_snr, s.harmonic_max_ratio, s.harmonic_forgetting)
+                                s.harmonic_snr, s.harmonic_max_ratio, s.harmonic_forgetting, s.harmonic_max_phase_deg)
 
     @property
     def report(self):
