@@ -378,3 +378,13 @@ def test_a_reference_the_stage_cannot_follow_is_reported_not_learned_faster():
                            settings=IlcSettings(trials=3)).run(LoopTrialRunner(LoopRunner(SimulatedPlant("payload"),
                                                                                           model)))
     assert ok.warnings == [] and ok.harmonic["unresponsive_hz"] == []
+
+
+def test_a_reference_with_fewer_than_two_whole_periods_learns_without_the_harmonic_estimate():
+    """50 Hz (400 samples a period), 1000 samples, settling 2 samples: two periods fit after the
+    settling time, but only one whole period counted from sample 0 -- no estimate, no error."""
+    ref = json.dumps({"kind": "sine", "frequency_hz": 50, "amplitude": 1, "offset": 6, "duration_s": 0.05})
+    ilc = IterativeLearning(_model(), "composite", ref, settle_s=0.0001)
+    assert ilc.period == 400 and ilc.harmonic is None
+    e = np.linspace(0, 1, 1000)
+    assert np.array_equal(ilc.learning_error(e), e)

@@ -14,7 +14,7 @@ from .validation import PiezoValueError, require_finite_array
 
 __all__ = ["tracking_error", "e_pv", "e_rms", "e_max_abs", "TrackingMetrics", "compute_metrics",
            "steady_state_window", "MetricsAccumulator", "StepMetrics", "step_metrics", "scan_metrics",
-           "period_average", "repeatable_error"]
+           "whole_periods", "period_average", "repeatable_error"]
 
 
 def tracking_error(x_um, x_d_um):
@@ -180,16 +180,23 @@ def scan_metrics(error_um, reference_um, mask=None):
     return out
 
 
-def period_average(x, start, period):
-    """``(segments, first)``: the whole periods of ``x`` from the first multiple of ``period`` at or
-    after ``start`` (periods counted from sample 0), one per row -- or ``(None, first)`` if fewer
-    than two fit.  Their mean over the rows is what repeats; the rest is what does not."""
-    x = np.asarray(x, dtype=float)
+def whole_periods(n_samples, start, period):
+    """``(first, count)``: the first multiple of ``period`` at or after ``start`` (periods counted
+    from sample 0), and how many whole periods of a record of ``n_samples`` fit from there."""
     P = int(period)
     if P < 1:
         raise PiezoValueError("period must be >= 1 sample, got %r" % period)
     first = -(-int(start) // P) * P
-    n_per = (x.size - first) // P
+    return first, max(0, (int(n_samples) - first) // P)
+
+
+def period_average(x, start, period):
+    """``(segments, first)``: the whole periods of ``x`` from :func:`whole_periods`, one per row --
+    or ``(None, first)`` if fewer than two fit.  Their mean over the rows is what repeats; the rest
+    is what does not."""
+    x = np.asarray(x, dtype=float)
+    P = int(period)
+    first, n_per = whole_periods(x.size, start, P)
     if n_per < 2:
         return None, first
     return x[first:first + n_per * P].reshape(n_per, P), first

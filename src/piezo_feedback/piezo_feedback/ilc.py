@@ -47,7 +47,7 @@ import numpy as np
 import scipy.fft
 
 from piezo_core.learned import LearnedCorrection, canonical_reference
-from piezo_core.metrics import period_average, scan_metrics
+from piezo_core.metrics import period_average, scan_metrics, whole_periods
 from piezo_core.model_file import validate_model
 from piezo_core.signals import make_signal
 from piezo_core.validation import PiezoValueError, require_in_range, require_int_in_range, require_positive
@@ -405,8 +405,7 @@ class HarmonicEstimate:
         fs = model["sample_rate_hz"]
         self.P = int(period)
         self.settle = int(settle)
-        self.first = -(-self.settle // self.P) * self.P
-        self.n_per = (int(n_samples) - self.first) // self.P
+        self.first, self.n_per = whole_periods(n_samples, self.settle, self.P)
         if self.n_per < 2:
             raise PiezoValueError("harmonic estimate needs >= 2 periods after the settling time, have %d" % self.n_per)
         self.f1 = fs / self.P
@@ -644,7 +643,8 @@ class IterativeLearning:
     def _harmonic_estimate(self):
         """A fresh :class:`HarmonicEstimate` for this reference (None: not periodic, too short, or off)."""
         s = self.settings
-        if self.period is None or not s.harmonic_update or (self.signal.n_samples - self.settle) // self.period < 2:
+        if self.period is None or not s.harmonic_update or \
+                whole_periods(self.signal.n_samples, self.settle, self.period)[1] < 2:
             return None
         return HarmonicEstimate(self.model, self.controller, self.period, self.settle, self.signal.n_samples,
                                 min(self.model["sample_rate_hz"] / 2, 2.0 * self.report.q_cutoff_hz),
