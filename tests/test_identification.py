@@ -205,3 +205,35 @@ def test_identification_on_every_profile_finds_order_notches_and_warns(profile, 
     if warned:
         assert any("search bound" in w for w in rep["warnings"])
         assert any("held-out" in w for w in rep["warnings"]) and rep["holdout"]["rel_rms_error"] > 0.1
+
+
+def test_predicted_mode_shift_tolerance_holds_on_the_simulated_stage(tmp_path):
+    """The tolerance comes from the identified model only; the simulated stage (its truth, its 1450 Hz
+    mode, its quantisation) must run composite_tuned with a payload inside it and lose the loop with
+    one outside."""
+    import json
+    from piezo_core.stage import write_derived_profile
+    from piezo_feedback.ilc import LoopTrialRunner, TrialRequest
+    from piezo_feedback.runner import LoopRunner, SimulatedPlant
+    model, _ = identify(SimulatedRunner("paper_stage"), IdentificationSettings(**QUICK))
+    tol = model["identification"]["mode_shift_tolerance"]
+    assert set(tol) == {"pi", "pi_tuned"}
+    t = tol["pi_tuned"]
+    assert 1.02 < t["mass_ratio_max"] < 1.3 and 0.0 < t["f_shift_down_pct"] < 15.0
+    assert tol["pi"]["mass_ratio_max"] > t["mass_ratio_max"]            # the paper's slower PI tolerates more
+    m = load_stage_profile("payload").payload.moving_mass_kg
+    spec = json.dumps({"kind": "sine", "frequency_hz": 10.0, "amplitude": 0.5, "offset": 6.0, "duration_s": 3.0,
+                       "ramp_s": 0.2, "fade_s": 0.1})
+    outcome = {}
+    for frac in (0.8, 1.35):
+        payload_kg = frac * (t["mass_ratio_max"] - 1.0) * m
+        prof = write_derived_profile("paper_stage", str(tmp_path / ("p%.2f.yaml" % frac)), "p",
+                                     {"payload": {"moving_mass_kg": m, "payload_kg": payload_kg}})
+        runner = LoopTrialRunner(LoopRunner(SimulatedPlant(prof), model))
+        try:
+            runner.run_trial(TrialRequest(reference_json=spec, controller="composite_tuned", settle_s=0.5))
+            outcome[frac] = "ran"
+        except RuntimeError as exc:
+            outcome[frac] = str(exc)
+    assert outcome[0.8] == "ran"
+    assert "sensor fault" in outcome[1.35]

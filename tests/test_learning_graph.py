@@ -55,3 +55,35 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
     assert os.path.isfile(a.correction_path)
     spec = json.loads(corr.reference_json)
     assert spec["kind"] == "raster"
+
+
+def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ros, tmp_path):
+    """The campaign's payload_stale entry through the graph: identification in one session on the bare
+    stage, the experiments in another on the loaded one with that model applied; learning beats it."""
+    from piezo_bringup.beyond import beyond_markdown, run_beyond
+    from piezo_bringup.campaign import load_campaign_config
+    cfg = load_campaign_config()
+    entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"] if isinstance(x, dict))
+    cfg["beyond"]["controllers"] = ["composite"]
+    cfg["beyond"]["modes"]["mini"] = {"stages": [entry], "references": ["sine_100hz"], "trials": 2,
+                                      "identify": {"swarm_size": 20, "iterations": 25, "noise_duration_s": 4.0,
+                                                   "nperseg": 16384}}
+    lines = []
+    res = run_beyond(str(tmp_path), cfg, "mini", say=lines.append)
+    st, = res["stages"]
+    assert st["name"] == entry["name"] and st["identified_in_another_state"]["runs_with"] == entry["runs_with"]
+    bare = _first_mode_hz(str(tmp_path / "beyond" / entry["name"] / "stage_identified.yaml"))
+    assert st["first_mode_identified"]["f_n_hz"] == pytest.approx(bare, rel=0.005)
+    assert st["first_mode_truth"]["f_n_hz"] < 0.98 * bare                  # the payload moved it
+    assert st["mode_shift_tolerance"]["pi"]["mass_ratio_max"] > 1.0
+    comp, = [r for r in res["beyond"] if r["controller"] == "composite"]
+    ilc = [r for r in res["beyond"] if r["controller"] == "composite_ilc"]
+    assert comp["status"] == "ok" and comp["e_rms_um"] > 10 * st["noise_std_um"]   # the stale model costs
+    assert [r["trial"] for r in ilc] == [0, 1, 2] and ilc[-1]["e_rms_um"] < comp["e_rms_um"] / 3
+    assert any("identified as stage_identified.yaml" in ln for ln in lines)
+    assert any(entry["name"] in ln and "a stale model" in ln for ln in beyond_markdown(res))
+
+
+def _first_mode_hz(path):
+    from piezo_core.stage import load_stage_profile
+    return load_stage_profile(path).effective_modes[0].f_n_hz

@@ -86,3 +86,53 @@ def test_malformed_design_raises():
         LoopDesign(NUM, DEN, (), -1.0, 20.0)
     with pytest.raises(ValueError):
         LoopDesign(NUM, (1.0, float("nan"), 1.0), (), 1.0, 20.0)
+
+
+def _heavier(m, c, k, gain, r):
+    """gain * k / (r m s^2 + c s + k) normalised: the closed form of a mode carrying r times its mass."""
+    return np.array([gain * k / (r * m)]), np.array([1.0, c / (r * m), k / (r * m)])
+
+
+def test_first_mode_scaled_is_the_closed_form_of_a_heavier_mass():
+    from piezo_feedback.loop_analysis import first_mode_scaled
+    m, c, k = 0.05, 0.05 * 35.6, 0.05 * 3.62e5                    # the paper's mode as m, c, k
+    n0, d0 = _heavier(m, c, k, 1.0, 1.0)
+    for r in (1.3, 0.7):
+        n, d = first_mode_scaled(n0, d0, r)
+        nr, dr = _heavier(m, c, k, 1.0, r)
+        assert np.allclose(d, dr, rtol=1e-12) and np.allclose(n, nr, rtol=1e-12)
+    # a fourth-order model: only the lower pair moves, the DC gain stays
+    w2, z2 = 2 * math.pi * 410.0, 0.015
+    hi = np.array([1.0, 2 * z2 * w2, w2 * w2])
+    n4, d4 = np.convolve(n0, [w2 * w2]), np.convolve(d0, hi)
+    n, d = first_mode_scaled(n4, d4, 1.5)
+    nr, dr = _heavier(m, c, k, 1.0, 1.5)
+    assert np.allclose(np.sort_complex(np.roots(d)), np.sort_complex(np.r_[np.roots(dr), np.roots(hi)]), rtol=1e-9)
+    assert n[0] / d[-1] == pytest.approx(n4[0] / d4[-1], rel=1e-12)
+    with pytest.raises(ValueError, match="no resonance"):
+        first_mode_scaled([1.0], [1.0, 3.0, 2.0], 1.2)              # real poles only
+    with pytest.raises(ValueError):
+        first_mode_scaled(n0, d0, 0.0)
+
+
+@pytest.mark.parametrize("kp, ki", [(0.73, 280.0), (0.35, 455.0)])
+def test_mass_tolerance_edges_are_where_python_control_finds_the_loop_unstable(kp, ki):
+    """The edges come from our characteristic polynomial; python-control's closed-loop poles of the
+    closed-form heavier (lighter) plant must be stable just inside them and unstable just outside."""
+    from piezo_feedback.loop_analysis import mass_tolerance
+    m, c, k = 0.05, 0.05 * 35.6, 0.05 * 3.62e5
+    design = LoopDesign(NUM, DEN, (NOTCH,), kp, ki, 20000.0, 2)
+    t = mass_tolerance(design)
+    assert t["f_identified_hz"] == pytest.approx(math.sqrt(3.62e5) / (2 * math.pi), rel=1e-9)
+    edges = [r for r in (t["mass_ratio_max"], t["mass_ratio_min"]) if r is not None]
+    assert t["mass_ratio_max"] is not None and 1.0 < t["mass_ratio_max"] < 1.5
+    for r_edge in edges:
+        for r, stable in ((r_edge ** 0.999, True), (r_edge ** 1.001, False)):
+            num, den = _heavier(m, c, k, NUM[0] / 3.62e5, r)
+            poles = control.poles(control.feedback(_control_tf(LoopDesign(num, den, (NOTCH,), kp, ki, 20000.0, 2),
+                                                               dt=True), 1))
+            assert bool(np.all(np.abs(poles) < 1)) == stable, (r_edge, r)
+    assert t["f_low_hz"] == pytest.approx(t["f_identified_hz"] / math.sqrt(t["mass_ratio_max"]), rel=1e-12)
+    assert t["f_shift_down_pct"] == pytest.approx(100 * (1 - t["f_low_hz"] / t["f_identified_hz"]), rel=1e-12)
+    with pytest.raises(ValueError, match="unstable on the model"):
+        mass_tolerance(LoopDesign(NUM, DEN, (), 0.73, 20.0, 20000.0, 3))

@@ -169,3 +169,20 @@ def test_malformed_profiles_raise():
         PAPER.with_changes(payload={"moving_mass_kg": 0.0, "payload_kg": 0.01})
     with pytest.raises(ValueError, match="payload"):
         PAPER.with_changes(payload={"mass": 1.0})
+
+
+def test_derived_profile_merges_nested_changes_and_validates(tmp_path):
+    from piezo_core.stage import write_derived_profile
+    p = write_derived_profile("payload", str(tmp_path / "light.yaml"), "payload_light",
+                              {"payload": {"payload_kg": 0.003}, "seed": 11}, "a 3 g sample")
+    st, base = load_stage_profile(p), load_stage_profile("payload")
+    assert st.name == "payload_light" and st.seed == 11
+    assert st.payload.payload_kg == 0.003 and st.payload.moving_mass_kg == base.payload.moving_mass_kg
+    assert st.effective_modes[0].f_n_hz == pytest.approx(base.modes[0].f_n_hz * math.sqrt(0.05 / 0.053), rel=1e-12)
+    assert st.modes == base.modes and st.bouc_wen == base.bouc_wen
+    assert "a 3 g sample" in open(p).readline()
+    with pytest.raises(ValueError, match="payload"):
+        write_derived_profile("payload", str(tmp_path / "bad.yaml"), "bad", {"payload": {"payload_kg": -1.0}})
+    assert not (tmp_path / "bad.yaml").exists()
+    with pytest.raises(ValueError, match="mapping"):
+        write_derived_profile("payload", str(tmp_path / "bad.yaml"), "bad", [1, 2])

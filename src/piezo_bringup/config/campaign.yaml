@@ -55,7 +55,24 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
       trials: 5
       identify: {swarm_size: 20, iterations: 25, noise_duration_s: 4.0, nperseg: 16384}
     full:                      # make run RUN_ARGS="--beyond full"
-      stages: [paper_stage, play_hysteresis, rate_dependent, second_mode, payload, realistic]
+      stages:
+        - paper_stage
+        - play_hysteresis
+        - rate_dependent
+        - second_mode
+        - payload              # 40 g, identified as it is: identification finds the mode where it is
+        # The paper stage identified bare, then a 3 g sample mounted without identifying again: the
+        # first mode moves 95.8 -> 93.0 Hz (-2.9 %), inside what the loops tolerate (the bare
+        # model says -6.3 % for composite's PI, -3.9 % for composite_tuned's; the simulated stage
+        # agrees: composite_tuned holds 3.5 g and trips at 5 g, pi_notch holds 7 g and trips at
+        # 9 g), so the notch and G^-1 are detuned but the loops stable: learning must beat a stale
+        # model.
+        - name: payload_stale
+          profile: payload
+          identified_with: {payload: {payload_kg: 0.0}}
+          runs_with: {payload: {payload_kg: 0.003}}
+          why: "a 3 g sample mounted after identification (first mode -2.9 %)"
+        - realistic
       references: all
       trials: 10
       identify: {}

@@ -3,7 +3,9 @@
 For each stage profile (a graph of its own, ``Session("sim")`` with that profile), through the graph:
 
 1. identification (Identify action; the model order, notches and warnings come from the
-   measurement -- nothing reads the profile), compared afterwards with the profile's truth;
+   measurement -- nothing reads the profile), compared afterwards with the profile's truth; a
+   stage entry with ``identified_with`` / ``runs_with`` changes is identified in a graph of its
+   own in the first state and its model applied to the graph of the second (a stale model);
 2. every reference with ``pi_notch``, ``composite`` and ``composite_tuned``;
 3. every periodic reference learned by ILC under ``composite`` (LearnReference action), each trial
    an experiment with a bag of its own.
@@ -90,12 +92,40 @@ def _envelope(ref, model):
     return True, ""
 
 
-def _stage_row(profile, model):
+def _stage_states(entry, root):
+    """(name, profile, identification profile, mounted) of a plan's stage entry.
+
+    An entry is a profile name, identified and run as it is (mounted None), or a mapping
+    ``{name, profile, identified_with: {...}, runs_with: {...}, why}``: one stage identified in one
+    state and then run in another (a payload mounted after identification: the model is stale).
+    The two states are written under ``root`` as profile YAMLs; mounted is the entry."""
+    from piezo_core.stage import write_derived_profile
+    if isinstance(entry, str):
+        return os.path.splitext(os.path.basename(entry))[0], entry, entry, None
+    if not isinstance(entry, dict) or not {"name", "profile"} <= set(entry):
+        raise ValueError("a beyond stage entry is a profile name or a mapping with name and profile, got %r"
+                         % (entry,))
+    d = os.path.join(root, entry["name"])
+    os.makedirs(d, exist_ok=True)
+    why = entry.get("why", "")
+    run = write_derived_profile(entry["profile"], os.path.join(d, "stage.yaml"), entry["name"],
+                                entry.get("runs_with", {}), why)
+    ident = write_derived_profile(entry["profile"], os.path.join(d, "stage_identified.yaml"),
+                                  entry["name"] + "_as_identified", entry.get("identified_with", {}),
+                                  "the state it was identified in")
+    return entry["name"], run, ident, dict(entry, why=why or "run in another state")
+
+
+def _stage_row(profile, model, mounted=None):
     from piezo_core.stage import load_stage_profile
     st = load_stage_profile(profile)
     m0 = st.effective_modes[0]
     idn = model.get("identification", {})
     return {"name": st.name, "description": st.description, "noise_std_um": st.noise_std_um,
+            "identified_in_another_state": None if mounted is None else {
+                "identified_with": mounted.get("identified_with", {}), "runs_with": mounted.get("runs_with", {}),
+                "why": mounted["why"]},
+            "mode_shift_tolerance": idn.get("mode_shift_tolerance"),
             "hysteresis": st.hysteresis_kind, "rate_dependent": st.rate_dependence is not None,
             "first_mode_truth": {"f_n_hz": m0.f_n_hz, "zeta": m0.zeta},
             "first_mode_identified": {"f_n_hz": model["linear"]["f_n_hz"], "zeta": model["linear"]["zeta"]},
@@ -119,39 +149,52 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
     settle_s = cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]
     fs = None
     stages, rows, learning, records = [], [], [], {}
-    for profile in plan["stages"]:
-        base = os.path.join(out, "beyond", profile)
+    for entry in plan["stages"]:
+        sname, profile, ident_profile, mounted = _stage_states(entry, os.path.join(out, "beyond"))
+        base = os.path.join(out, "beyond", sname)
         os.makedirs(os.path.join(base, "bags"), exist_ok=True)
-        loop = dict(cfg.get("loop_node", {}), stage_profile=profile)
-        with Session("sim", params={"loop_node": loop, "ident_node": {"model_path": os.path.join(base, "model.yaml")},
-                                    "learning_node": {"correction_dir": os.path.join(base, "learned")}},
-                     params_file=params_file, log_dir=os.path.join(base, "logs"), progress=say) as s:
-            model = s.identify(os.path.join(base, "model.yaml"), **plan.get("identify", {}))
+
+        def session(prof, logs):
+            return Session("sim", params={"loop_node": dict(cfg.get("loop_node", {}), stage_profile=prof),
+                                          "ident_node": {"model_path": os.path.join(base, "model.yaml")},
+                                          "learning_node": {"correction_dir": os.path.join(base, "learned")}},
+                           params_file=params_file, log_dir=os.path.join(base, logs), progress=say)
+        model = None
+        if mounted:                         # identified in one state, the experiments in another
+            with session(ident_profile, "logs_identification") as s0:
+                model = s0.identify(os.path.join(base, "model.yaml"), **plan.get("identify", {}))
+            say("%s: identified as %s; then %s" % (sname, os.path.basename(ident_profile), mounted["why"]))
+        with session(profile, "logs") as s:
+            if model is None:
+                model = s.identify(os.path.join(base, "model.yaml"), **plan.get("identify", {}))
+            else:
+                current = s.model["model_version"] if s.model is not None else 0
+                s.apply_model(dict(model, model_version=max(int(model["model_version"]), current + 1)))
             fs = model["sample_rate_hz"]
             settle = int(round(settle_s * fs))
-            srow = _stage_row(profile, model)
+            srow = _stage_row(profile, model, mounted)
             stages.append(srow)
             say("%s: identified order %d, first mode %.2f Hz (truth %.2f Hz), %d notch(es)%s"
-                % (profile, srow["model_order"], srow["first_mode_identified"]["f_n_hz"],
+                % (sname, srow["model_order"], srow["first_mode_identified"]["f_n_hz"],
                    srow["first_mode_truth"]["f_n_hz"], srow["notches"],
                    "; warnings: " + " | ".join(srow["warnings"]) if srow["warnings"] else ""))
             for ref in refs:
                 spec = beyond_reference_spec(cfg, ref)
                 for ctrl in c["controllers"]:
-                    name = "%s_%s" % (ctrl, ref["name"])
+                    exp = "%s_%s" % (ctrl, ref["name"])
                     try:
-                        r = s.run(spec, ctrl, settle_s=settle_s, bag=os.path.join(base, "bags", name),
-                                  experiment_id="%s-%s" % (profile, name), timeout_s=300, quiet=True)
+                        r = s.run(spec, ctrl, settle_s=settle_s, bag=os.path.join(base, "bags", exp),
+                                  experiment_id="%s-%s" % (sname, exp), timeout_s=300, quiet=True)
                         met = _metrics(spec, r.reference_um, r.position_um, settle, fs)
                         status = "ok"
                         if ctrl == "composite":
-                            records[(profile, ref["name"], "composite")] = r.error_um
+                            records[(sname, ref["name"], "composite")] = r.error_um
                     except Exception as exc:       # an unstable or unreachable combination is a result too
                         met, status = {"e_pv_um": math.nan, "e_rms_um": math.nan, "e_rms_pct": math.nan}, str(exc)
-                    rows.append(dict(stage=profile, reference=ref["name"], controller=ctrl, trial=None, status=status,
+                    rows.append(dict(stage=sname, reference=ref["name"], controller=ctrl, trial=None, status=status,
                                      **met))
                     say("%-16s %-18s %-16s e_rms %8.4f um (%.3f %%)%s" % (
-                        profile, ref["name"], ctrl, met["e_rms_um"], met["e_rms_pct"],
+                        sname, ref["name"], ctrl, met["e_rms_um"], met["e_rms_pct"],
                         "  linear part %.4f um" % met["e_rms_linear_um"] if "e_rms_linear_um" in met else ""))
                 if ref["kind"] not in PERIODIC_KINDS:
                     continue
@@ -160,11 +203,11 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                     res = s.learn(spec, "composite", trials=plan["trials"], settle_s=settle_s, bag_prefix=prefix,
                                   quiet=True)
                 except Exception as exc:
-                    learning.append({"stage": profile, "reference": ref["name"], "status": str(exc)})
-                    say("%-16s %-18s ILC failed: %s" % (profile, ref["name"], exc))
+                    learning.append({"stage": sname, "reference": ref["name"], "status": str(exc)})
+                    say("%-16s %-18s ILC failed: %s" % (sname, ref["name"], exc))
                     continue
                 within, why = _envelope(ref, model)
-                learning.append({"stage": profile, "reference": ref["name"], "status": res.message,
+                learning.append({"stage": sname, "reference": ref["name"], "status": res.message,
                                  "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,
                                  "convergence_basis": res.convergence_basis, "monotonic": bool(res.monotonic),
                                  "best_trial": int(res.best_trial), "correction_id": res.correction_id,
@@ -175,20 +218,34 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 for k in res.trial:
                     t = read_telemetry("%s_trial%02d" % (prefix, k))
                     met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs)
-                    rows.append(dict(stage=profile, reference=ref["name"], controller="composite_ilc", trial=int(k),
+                    rows.append(dict(stage=sname, reference=ref["name"], controller="composite_ilc", trial=int(k),
                                      status="ok", **met))
                     if k == res.trial[-1]:
-                        records[(profile, ref["name"], "ilc")] = t["error_um"]
-                last = [x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == profile
+                        records[(sname, ref["name"], "ilc")] = t["error_um"]
+                last = [x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == sname
                         and x["reference"] == ref["name"]]
                 key = "e_rms_linear_um" if "e_rms_linear_um" in last[0] else "e_rms_um"
                 say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s; repeatable %.4f -> %.4f um)%s%s%s" % (
-                    profile, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
+                    sname, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
                     res.convergence_margin, res.convergence_basis, last[0].get("e_rep_um", math.nan),
                     last[-1].get("e_rep_um", math.nan), "; " + res.message if res.message != "ok" else "",
                     "; " + why if why else "", "".join("; warning: " + w for w in res.warnings)))
     return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode}
+
+
+def tolerance_text(t):
+    """'-6.7 % to +30.2 %' for a mode_shift_tolerance entry ('> +100 %': stable to the end of the scan)."""
+    if not t:
+        return "--"
+    if "error" in t:
+        return "unstable on the model"
+    lo, hi = t["scanned_mass_ratio"]
+    down = ("-%.1f %%" % t["f_shift_down_pct"] if t.get("f_shift_down_pct") is not None
+            else "< -%.0f %%" % (100.0 * (1.0 - 1.0 / math.sqrt(hi))))
+    up = ("+%.1f %%" % t["f_shift_up_pct"] if t.get("f_shift_up_pct") is not None
+          else "> +%.0f %%" % (100.0 * (1.0 / math.sqrt(lo) - 1.0)))
+    return "%s to %s" % (down, up)
 
 
 def _main_e(row):
@@ -202,13 +259,19 @@ def beyond_markdown(result):
              "measurement); then every reference runs with each controller, and the periodic ones are learned by "
              "ILC under `composite` (each trial recorded). Rasters: e_rms over the linear part of each line. "
              "e_rms includes the sensor noise, the floor no controller can go below." % result["mode"], "",
-             "| stage | noise rms | model order | notches | first mode truth / identified | warnings |",
-             "|---|---|---|---|---|---|"]
+             "| stage | noise rms | model order | notches | first mode truth / identified | first-mode shift "
+             "composite tolerates | composite_tuned tolerates | warnings |",
+             "|---|---|---|---|---|---|---|---|"]
     for s in result["stages"]:
-        lines.append("| %s | %.3f um | %d | %d | %.2f / %.2f Hz | %s |" % (
+        other = s.get("identified_in_another_state")
+        tol = s.get("mode_shift_tolerance") or {}
+        lines.append("| %s | %.3f um | %d | %d | %.2f / %.2f Hz%s | %s | %s | %s |" % (
             s["name"], s["noise_std_um"], s["model_order"], s["notches"], s["first_mode_truth"]["f_n_hz"],
-            s["first_mode_identified"]["f_n_hz"], "; ".join(s["warnings"]) or "none"))
-    lines += ["", "Repeatable error: the rms of the error averaged period by period (what learning can remove; "
+            s["first_mode_identified"]["f_n_hz"], " (a stale model: %s)" % other["why"] if other else "",
+            tolerance_text(tol.get("pi")), tolerance_text(tol.get("pi_tuned")), "; ".join(s["warnings"]) or "none"))
+    lines += ["", "First-mode shift tolerated: from the identified model, how far the first mode may move (as a "
+              "payload's mass moves it) before the loop with that controller's PI and notches goes unstable.", "",
+              "Repeatable error: the rms of the error averaged period by period (what learning can remove; "
               "the sensor noise averages out to the floor given, its rms over sqrt(periods)). Sines beyond twice "
               "the identified first mode are outside the scan envelope (marked).", "",
               "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last | "

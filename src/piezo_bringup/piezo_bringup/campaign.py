@@ -140,7 +140,8 @@ def run_campaign(out_root="results", config=None, params_file=None, stage_profil
     if beyond != "none":
         from .beyond import run_beyond
         t_b = time.monotonic()
-        prog.say("beyond the paper (%s): %s" % (beyond, ", ".join(cfg["beyond"]["modes"][beyond]["stages"])))
+        names = [x if isinstance(x, str) else x["name"] for x in cfg["beyond"]["modes"][beyond]["stages"]]
+        prog.say("beyond the paper (%s): %s" % (beyond, ", ".join(names)))
         beyond_result = run_beyond(out, cfg, beyond, prog.say, params_file)
         prog.say("beyond the paper done in %.1f s" % (time.monotonic() - t_b))
     analysis = analyse_design(model)

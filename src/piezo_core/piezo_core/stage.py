@@ -40,7 +40,7 @@ __all__ = [
     "StageArrays", "stage_step", "stage_measure", "fill_noise", "gauss_pair", "stage_position", "stage_run",
     "quantize", "amplifier", "gauss_noise", "stage_state_load", "stage_state_store", "block_noise",
     "MAX_DELAY_SAMPLES", "PROFILE_DIR", "SENSOR_FAULT_KINDS", "HYSTERESIS_KINDS", "stage_hysteresis",
-    "PlayHysteresis", "RateDependence", "Payload", "stage_profile_names",
+    "PlayHysteresis", "RateDependence", "Payload", "stage_profile_names", "write_derived_profile",
 ]
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
@@ -445,6 +445,33 @@ def load_stage_profile(name_or_path="paper_stage", **overrides):
     d = dict(doc["stage"])
     d.update(overrides)
     return StageParams.from_dict(d)
+
+
+def _merged(base, changes):
+    out = dict(base)
+    for k, v in changes.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def write_derived_profile(name_or_path, path, name, changes, why=""):
+    """Write the profile ``name_or_path`` with ``changes`` merged into its ``stage`` mapping (nested
+    mappings merged key by key, e.g. ``{"payload": {"payload_kg": 0.003}}``) as a profile YAML at
+    ``path``, named ``name``; validated first (PiezoValueError).  Returns ``path``.  For the same
+    stage in another state: a payload mounted or taken off."""
+    import yaml
+    src = stage_profile_path(name_or_path)
+    doc = read_yaml(src, "stage profile")
+    if not isinstance(doc, dict) or not isinstance(doc.get("stage"), dict):
+        raise PiezoValueError("stage profile %s needs a top-level mapping 'stage'" % src)
+    if not isinstance(changes, dict):
+        raise PiezoValueError("profile changes must be a mapping, got %r" % (changes,))
+    d = _merged(doc["stage"], dict(changes, name=name))
+    StageParams.from_dict(d)
+    with open(path, "w") as f:
+        f.write("# %s, derived from %s%s\n" % (name, src, ": " + why if why else ""))
+        yaml.safe_dump({"stage": d}, f, sort_keys=False, default_flow_style=None)
+    return path
 
 
 # ---- compiled per-sample primitives ------------------------------------------------------

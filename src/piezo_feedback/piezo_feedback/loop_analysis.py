@@ -28,6 +28,7 @@ from .notch import notch_sos, notch_tf
 DB3 = 10.0 ** (-3.0 / 20.0)
 
 __all__ = ["LoopDesign", "LoopAnalysis", "analyse_loop", "open_loop_response", "frequency_grid",
+           "first_mode_scaled", "is_stable", "mass_tolerance",
            "pi_tf", "zoh_tf"]
 
 
@@ -215,3 +216,81 @@ def analyse_loop(design, discrete=False, f_hz=None, refine=True):
     return LoopAnalysis(phase_margin_deg=float(pm), phase_crossover_hz=float(pm_f), gain_margin_db=float(gm),
                         gain_margin_hz=float(gm_f), bandwidth_hz=float(bw), peak_sensitivity=ms,
                         peak_sensitivity_db=20 * math.log10(ms), stable=stable)
+
+
+def _first_pair(den):
+    """(omega, zeta, other roots) of the lowest-frequency complex pole pair of ``den``."""
+    roots = np.roots(np.asarray(den, float))
+    cplx = [i for i, p in enumerate(roots) if p.imag > 1e-9 * max(1.0, abs(p))]
+    if not cplx:
+        raise PiezoValueError("the model has no resonance (no complex pole pair) to shift")
+    i = min(cplx, key=lambda k: abs(roots[k]))
+    p = roots[i]
+    j = min((k for k in range(roots.size) if k != i), key=lambda k: abs(roots[k] - np.conj(p)))   # its conjugate
+    omega = abs(p)
+    return omega, -p.real / omega, np.delete(roots, [i, j])
+
+
+def first_mode_scaled(num, den, mass_ratio):
+    """G = num/den with its first (lowest-frequency) mode as if the moving mass were ``mass_ratio``
+    times larger, stiffness and damping coefficient unchanged -- what a payload does: that pair's
+    omega -> omega / sqrt(r), zeta -> zeta / sqrt(r); every other pole and the DC gain stay.
+    Returns (num, den) as arrays."""
+    r = require_positive("mass_ratio", mass_ratio)
+    omega, zeta, rest = _first_pair(den)
+    lead = float(np.asarray(den, float)[0])
+    den_new = lead * np.polymul(np.real(np.poly(rest)) if rest.size else np.array([1.0]),
+                                [1.0, 2.0 * zeta * omega / r, omega * omega / r])
+    return np.asarray(num, float) / r, den_new
+
+
+def is_stable(design):
+    """Whether the loop as implemented (discrete, with its delay) is stable."""
+    return bool(np.all(np.abs(_characteristic_roots(design, True)) < 1.0))
+
+
+def mass_tolerance(design, max_ratio=4.0, grid=48, iters=40):
+    """How far the first mode may move before ``design``'s loop (as implemented) goes unstable.
+
+    The plant's first mode is shifted as a change of moving mass would shift it
+    (:func:`first_mode_scaled`), the notches and PI kept.  Scanning the mass ratio r from 1 up to
+    ``max_ratio`` and down to 1/``max_ratio`` (log grid, then bisection), the first r where the
+    loop loses stability bounds each side.  Returns a dict: ``mass_ratio_max`` / ``mass_ratio_min``
+    (None where the loop stays stable up to the scan's end), the first mode's frequency range
+    ``f_low_hz`` .. ``f_high_hz`` and the same as % shifts, with ``f_identified_hz``.
+    Raises PiezoValueError when the design is unstable as it stands."""
+    require_positive("max_ratio", max_ratio)
+    if max_ratio <= 1.0:
+        raise PiezoValueError("max_ratio must exceed 1, got %r" % max_ratio)
+    omega, _, _ = _first_pair(design.den)
+
+    def stable(r):
+        n, d = first_mode_scaled(design.num, design.den, r)
+        return is_stable(LoopDesign(n, d, design.notches, design.kp, design.ki, design.sample_rate_hz,
+                                    design.delay_samples))
+
+    if not stable(1.0):
+        raise PiezoValueError("the loop is unstable on the model itself: no tolerance to report")
+
+    def edge(hi_end):
+        rs = np.exp(np.linspace(0.0, math.log(hi_end), grid + 1)[1:])
+        prev = 1.0
+        for r in rs:
+            if not stable(r):
+                a, b = math.log(prev), math.log(r)
+                for _ in range(iters):
+                    m = 0.5 * (a + b)
+                    a, b = (m, b) if stable(math.exp(m)) else (a, m)
+                return math.exp(a)
+            prev = r
+        return None
+
+    r_up, r_down = edge(max_ratio), edge(1.0 / max_ratio)
+    f0 = omega / (2.0 * math.pi)
+    f_low = f0 / math.sqrt(r_up) if r_up else None
+    f_high = f0 / math.sqrt(r_down) if r_down else None
+    return {"f_identified_hz": f0, "mass_ratio_max": r_up, "mass_ratio_min": r_down,
+            "f_low_hz": f_low, "f_high_hz": f_high,
+            "f_shift_down_pct": 100.0 * (1.0 - f_low / f0) if f_low else None,
+            "f_shift_up_pct": 100.0 * (f_high / f0 - 1.0) if f_high else None,
+            "scanned_mass_ratio": [1.0 / max_ratio, max_ratio]}

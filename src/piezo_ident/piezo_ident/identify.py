@@ -338,10 +338,13 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     if not pi_check["stable"]:
         warnings.append("the paper's PI (kp %g, ki %g) with the designed notches is unstable on this model: use "
                         "composite_tuned" % s.pi)
+    tolerance = {name: _mode_shift_tolerance(lf, notches, gains, fs, s.loop_delay_samples)
+                 for name, gains in (("pi", s.pi), ("pi_tuned", (tuned.kp, tuned.ki)))}
     model["identification"] = {"order": order["order"], "resonances_hz": order["resonances_hz"],
                                "fit_band_hz": order["fit_band_hz"], "rel_error_by_order": order["rel_error_by_order"],
                                "modes": [{"f_n_hz": f, "zeta": z} for f, z in modes],
-                               "holdout_rel_rms_error": holdout["rel_rms_error"], "warnings": list(warnings)}
+                               "holdout_rel_rms_error": holdout["rel_rms_error"], "warnings": list(warnings),
+                               "mode_shift_tolerance": tolerance}
     report = {"bouc_wen_fit": fit, "bouc_wen_fit_static": fit0, "hysteresis_record": (v, y),
               "hysteresis_compensation": comp, "compensation_records": comp_records, "frf": frf,
               "frf_fit_data": data, "levy": lf, "tuned_pi": tuned, "settings": s, "order": order,
@@ -367,6 +370,19 @@ def _loop_check(lf, notches, pi, fs, delay):
     a = analyse_loop(LoopDesign(lf.num, lf.den, tuple(notches), pi[0], pi[1], fs, delay), discrete=True,
                      refine=False)
     return {"stable": a.stable, "phase_margin_deg": a.phase_margin_deg, "gain_margin_db": a.gain_margin_db}
+
+
+def _mode_shift_tolerance(lf, notches, pi, fs, delay):
+    """How far the first mode may move (a payload mounted, a sample removed) before the loop with
+    these PI gains and notches goes unstable, on the model (loop_analysis.mass_tolerance); a dict of
+    plain floats (None: stable to the end of the scan), or ``{"error": why}``."""
+    from piezo_feedback.loop_analysis import LoopDesign, mass_tolerance
+    try:
+        t = mass_tolerance(LoopDesign(lf.num, lf.den, tuple(notches), pi[0], pi[1], fs, delay))
+    except PiezoValueError as exc:
+        return {"error": str(exc)}
+    return {k: (None if v is None else [float(x) for x in v] if isinstance(v, list) else float(v))
+            for k, v in t.items()}
 
 
 def save_report(report, path):
