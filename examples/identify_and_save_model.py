@@ -5,11 +5,13 @@
 The identification node runs the paper's excitations as open-loop experiments of the loop node
 (a 1 Hz voltage sine for Bouc-Wen by PSO, band-limited noise through H^-1 for the Levy fit) and
 publishes the model, which the graph applies from its next experiment on.  Here it is also
-saved where asked and read back.
+saved where asked and read back, and it says how far the first mode may move (a sample mounted
+on the stage lowers it) before each loop goes unstable: past that, identify again.
 """
 import sys
 
 from piezo_bringup.session import Session
+from piezo_feedback.loop_analysis import describe_tolerance
 
 
 def main(path="identified_model.yaml"):
@@ -26,6 +28,12 @@ def main(path="identified_model.yaml"):
           % (lin["num"][-1], lin["den"][1], lin["den"][2], lin["f_n_hz"], lin["zeta"]))
     print("PI with notch kp=%.3f ki=%.1f; auto-tuned kp=%.3f ki=%.1f"
           % (model["pi"]["kp"], model["pi"]["ki"], model["pi_tuned"]["kp"], model["pi_tuned"]["ki"]))
+    tol = model["identification"]["mode_shift_tolerance"]
+    for ctrl, key in (("composite", "pi"), ("composite_tuned", "pi_tuned")):
+        t = tol[key]
+        extra = ("; a payload of up to %.1f %% of the moving mass" % (100 * (t["mass_ratio_max"] - 1))
+                 if t.get("mass_ratio_max") else "")
+        print("%s stays stable for first-mode shifts of %s%s" % (ctrl, describe_tolerance(t), extra))
 
 
 if __name__ == "__main__":

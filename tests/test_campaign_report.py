@@ -88,13 +88,3 @@ def test_html_report_renders_every_table_whole(tmp_path):
     html = open(write_html(str(tmp_path), md)).read()
     assert_html_tables_whole(html, md)
     assert "data:image/png;base64," in html and "fig.png" not in html and "<strong>bold</strong>" in html
-
-
-def test_tolerance_text_says_each_edge_or_that_the_scan_ended_stable():
-    from piezo_bringup.beyond import tolerance_text
-    both = {"f_shift_down_pct": 3.54, "f_shift_up_pct": 29.6, "scanned_mass_ratio": [0.25, 4.0]}
-    assert tolerance_text(both) == "-3.5 % to +29.6 %"
-    assert tolerance_text(dict(both, f_shift_up_pct=None)) == "-3.5 % to > +100 %"
-    assert tolerance_text(dict(both, f_shift_down_pct=None, scanned_mass_ratio=[0.5, 2.0])) == "< -29 % to +29.6 %"
-    assert tolerance_text({"error": "the loop is unstable on the model itself"}) == "unstable on the model"
-    assert tolerance_text(None) == "--"

@@ -68,6 +68,7 @@ def test_identify_and_save_model_example(tmp_path):
     out = _run([os.path.join(EXAMPLES, "identify_and_save_model.py"), "stage.yaml"], tmp_path)
     m = load_model(str(tmp_path / "stage.yaml"))
     assert "model v%d saved" % m["model_version"] in out and m["linear"]["f_n_hz"] == pytest.approx(95.76, rel=0.01)
+    assert "composite stays stable for first-mode shifts of -" in out and "of the moving mass" in out
 
 
 def test_record_and_reanalyse_example(tmp_path):

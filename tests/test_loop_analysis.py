@@ -136,3 +136,13 @@ def test_mass_tolerance_edges_are_where_python_control_finds_the_loop_unstable(k
     assert t["f_shift_down_pct"] == pytest.approx(100 * (1 - t["f_low_hz"] / t["f_identified_hz"]), rel=1e-12)
     with pytest.raises(ValueError, match="unstable on the model"):
         mass_tolerance(LoopDesign(NUM, DEN, (), 0.73, 20.0, 20000.0, 3))
+
+
+def test_describe_tolerance_says_each_edge_or_that_the_scan_ended_stable():
+    from piezo_feedback.loop_analysis import describe_tolerance
+    both = {"f_shift_down_pct": 3.54, "f_shift_up_pct": 29.6, "scanned_mass_ratio": [0.25, 4.0]}
+    assert describe_tolerance(both) == "-3.5 % to +29.6 %"
+    assert describe_tolerance(dict(both, f_shift_up_pct=None)) == "-3.5 % to > +100 %"
+    assert describe_tolerance(dict(both, f_shift_down_pct=None, scanned_mass_ratio=[0.5, 2.0])) == "< -29 % to +29.6 %"
+    assert describe_tolerance({"error": "the loop is unstable on the model itself"}) == "unstable on the model"
+    assert describe_tolerance(None) == "--"

@@ -234,26 +234,13 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode}
 
 
-def tolerance_text(t):
-    """'-6.7 % to +30.2 %' for a mode_shift_tolerance entry ('> +100 %': stable to the end of the scan)."""
-    if not t:
-        return "--"
-    if "error" in t:
-        return "unstable on the model"
-    lo, hi = t["scanned_mass_ratio"]
-    down = ("-%.1f %%" % t["f_shift_down_pct"] if t.get("f_shift_down_pct") is not None
-            else "< -%.0f %%" % (100.0 * (1.0 - 1.0 / math.sqrt(hi))))
-    up = ("+%.1f %%" % t["f_shift_up_pct"] if t.get("f_shift_up_pct") is not None
-          else "> +%.0f %%" % (100.0 * (1.0 / math.sqrt(lo) - 1.0)))
-    return "%s to %s" % (down, up)
-
-
 def _main_e(row):
     return row.get("e_rms_linear_um", row["e_rms_um"])
 
 
 def beyond_markdown(result):
     """The report's "Beyond the paper" section (markdown lines)."""
+    from piezo_feedback.loop_analysis import describe_tolerance
     lines = ["## Beyond the paper: stages the model does not describe, scans, learning control", "",
              "Mode `%s`. Each stage is identified through the graph (the order, notches and warnings come from the "
              "measurement); then every reference runs with each controller, and the periodic ones are learned by "
@@ -268,7 +255,8 @@ def beyond_markdown(result):
         lines.append("| %s | %.3f um | %d | %d | %.2f / %.2f Hz%s | %s | %s | %s |" % (
             s["name"], s["noise_std_um"], s["model_order"], s["notches"], s["first_mode_truth"]["f_n_hz"],
             s["first_mode_identified"]["f_n_hz"], " (a stale model: %s)" % other["why"] if other else "",
-            tolerance_text(tol.get("pi")), tolerance_text(tol.get("pi_tuned")), "; ".join(s["warnings"]) or "none"))
+            describe_tolerance(tol.get("pi")), describe_tolerance(tol.get("pi_tuned")),
+            "; ".join(s["warnings"]) or "none"))
     lines += ["", "First-mode shift tolerated: from the identified model, how far the first mode may move (as a "
               "payload's mass moves it) before the loop with that controller's PI and notches goes unstable.", "",
               "Repeatable error: the rms of the error averaged period by period (what learning can remove; "

@@ -28,7 +28,7 @@ from .notch import notch_sos, notch_tf
 DB3 = 10.0 ** (-3.0 / 20.0)
 
 __all__ = ["LoopDesign", "LoopAnalysis", "analyse_loop", "open_loop_response", "frequency_grid",
-           "first_mode_scaled", "is_stable", "mass_tolerance",
+           "first_mode_scaled", "is_stable", "mass_tolerance", "describe_tolerance",
            "pi_tf", "zoh_tf"]
 
 
@@ -294,3 +294,17 @@ def mass_tolerance(design, max_ratio=4.0, grid=48, iters=40):
             "f_shift_down_pct": 100.0 * (1.0 - f_low / f0) if f_low else None,
             "f_shift_up_pct": 100.0 * (f_high / f0 - 1.0) if f_high else None,
             "scanned_mass_ratio": [1.0 / max_ratio, max_ratio]}
+
+
+def describe_tolerance(t):
+    """'-6.7 % to +30.2 %' for what :func:`mass_tolerance` returns ('> +100 %': stable to the end of the scan)."""
+    if not t:
+        return "--"
+    if "error" in t:
+        return "unstable on the model"
+    lo, hi = t["scanned_mass_ratio"]
+    down = ("-%.1f %%" % t["f_shift_down_pct"] if t.get("f_shift_down_pct") is not None
+            else "< -%.0f %%" % (100.0 * (1.0 - 1.0 / math.sqrt(hi))))
+    up = ("+%.1f %%" % t["f_shift_up_pct"] if t.get("f_shift_up_pct") is not None
+          else "> +%.0f %%" % (100.0 * (1.0 / math.sqrt(lo) - 1.0)))
+    return "%s to %s" % (down, up)

@@ -17,6 +17,7 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
 from piezo_core.model_file import save_model
+from piezo_feedback.loop_analysis import describe_tolerance
 from piezo_ros.client import ActionCaller
 from piezo_ros.common import (ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, Param, ParameterSet,
                               as_numpy, to_array_d)
@@ -127,9 +128,15 @@ class IdentNode(Node):
                 goal_handle.abort()
                 return Identify.Result(success=False, message=str(exc))
             goal_handle.succeed()
-            self.get_logger().info("model v%d identified: fitness %.4f, f_n %.2f Hz, zeta %.4f -> %s"
+            idn = model.get("identification", {})
+            tol = idn.get("mode_shift_tolerance", {})
+            self.get_logger().info("model v%d identified: fitness %.4f, f_n %.2f Hz, zeta %.4f -> %s; the first mode "
+                                   "may shift %s (composite), %s (composite_tuned) before the loop goes unstable"
                                    % (model["model_version"], model["bouc_wen"]["fitness"],
-                                      model["linear"]["f_n_hz"], model["linear"]["zeta"], path))
+                                      model["linear"]["f_n_hz"], model["linear"]["zeta"], path,
+                                      describe_tolerance(tol.get("pi")), describe_tolerance(tol.get("pi_tuned"))))
+            for w in idn.get("warnings", []):
+                self.get_logger().warning("identification: %s" % w)
             return Identify.Result(success=True, message="ok", model=msg, model_path=os.path.abspath(path))
 
 
