@@ -178,3 +178,14 @@ def test_learn_a_raster_scan_example(tmp_path):
     reused = float(re.search(r"reused: e_rms_um=(\S+)", out).group(1))
     assert reused < errs[0] / 2
     assert re.search(r"correction lc-[0-9a-f]{16} -> \S+\.npz", out)
+
+
+def test_check_after_mounting_a_sample_example(tmp_path):
+    """3 g: every loop tolerates it (a detuned warning), all three controllers run; 6 g: composite_tuned's
+    loop does not, so it is skipped, the other two run."""
+    out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "3"], tmp_path)
+    assert re.search(r"with 3 g: first mode 93\.\d\d Hz \(-2\.[5-9]\d %\)", out), out
+    assert out.count("100 Hz sine e_rms_um=") == 3 and "NOT" not in out and "detuned" in out
+    out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "6"], tmp_path)
+    assert re.search(r"composite_tuned +tolerates .* NOT: skipped", out), out
+    assert out.count("100 Hz sine e_rms_um=") == 2 and "beyond what the loop of composite_tuned" in out

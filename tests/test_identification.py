@@ -237,3 +237,29 @@ def test_predicted_mode_shift_tolerance_holds_on_the_simulated_stage(tmp_path):
             outcome[frac] = str(exc)
     assert outcome[0.8] == "ran"
     assert "sensor fault" in outcome[1.35]
+
+
+def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still_hold(tmp_path):
+    """Identified bare, checked in open loop with 0, 3 and 6 g on: the measured shift against the
+    profiles' truth (read only here), the tolerance verdict per controller, the warnings."""
+    from piezo_core.stage import write_derived_profile
+    from piezo_ident.check import check_first_mode
+    bare = write_derived_profile("payload", str(tmp_path / "bare.yaml"), "bare", {"payload": {"payload_kg": 0.0}})
+    model, _ = identify(SimulatedRunner(bare), IdentificationSettings(**QUICK))
+    res = {}
+    for grams in (0, 3, 6):
+        prof = write_derived_profile("payload", str(tmp_path / ("p%d.yaml" % grams)), "p",
+                                     {"payload": {"payload_kg": grams / 1000.0}})
+        res[grams] = r = check_first_mode(SimulatedRunner(prof), model)
+        truth = load_stage_profile(prof).effective_modes[0].f_n_hz
+        assert r["f_measured_hz"] == pytest.approx(truth, rel=0.002)
+        assert r["shift_pct"] == pytest.approx(100 * (truth / load_stage_profile(bare).modes[0].f_n_hz - 1), abs=0.3)
+    assert res[0]["warnings"] == [] and all(c["within"] for c in res[0]["controllers"].values())
+    assert all(c["within"] for c in res[3]["controllers"].values())
+    assert len(res[3]["warnings"]) == 1 and "detuned" in res[3]["warnings"][0]
+    six = res[6]["controllers"]
+    assert six["composite"]["within"] and six["pi_notch"]["within"] and not six["composite_tuned"]["within"]
+    assert len(res[6]["warnings"]) == 1 and "composite_tuned (" in res[6]["warnings"][0]
+    assert "composite (" not in res[6]["warnings"][0]
+    with pytest.raises(ValueError, match="no resonance"):
+        check_first_mode(SimulatedRunner(bare), dict(model, linear=dict(model["linear"], den=[1.0, 3.0, 2.0])))

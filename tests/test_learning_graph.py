@@ -76,6 +76,9 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert st["first_mode_identified"]["f_n_hz"] == pytest.approx(bare, rel=0.005)
     assert st["first_mode_truth"]["f_n_hz"] < 0.98 * bare                  # the payload moved it
     assert st["mode_shift_tolerance"]["pi"]["mass_ratio_max"] > 1.0
+    chk = st["model_check"]                                                 # measured through the graph
+    assert chk["shift_pct"] == pytest.approx(100 * (st["first_mode_truth"]["f_n_hz"] / bare - 1), abs=0.3)
+    assert all(c["within"] for c in chk["controllers"].values()) and "detuned" in chk["warnings"][0]
     comp, = [r for r in res["beyond"] if r["controller"] == "composite"]
     ilc = [r for r in res["beyond"] if r["controller"] == "composite_ilc"]
     assert comp["status"] == "ok" and comp["e_rms_um"] > 10 * st["noise_std_um"]   # the stale model costs

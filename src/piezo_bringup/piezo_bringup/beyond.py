@@ -168,11 +168,12 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
             if model is None:
                 model = s.identify(os.path.join(base, "model.yaml"), **plan.get("identify", {}))
             else:
-                current = s.model["model_version"] if s.model is not None else 0
-                s.apply_model(dict(model, model_version=max(int(model["model_version"]), current + 1)))
+                model = s.apply_model(model, renumber=True)
             fs = model["sample_rate_hz"]
             settle = int(round(settle_s * fs))
             srow = _stage_row(profile, model, mounted)
+            if mounted:                     # what a lab would do first: has the first mode moved?
+                srow["model_check"] = s.check_model(model)
             stages.append(srow)
             say("%s: identified order %d, first mode %.2f Hz (truth %.2f Hz), %d notch(es)%s"
                 % (sname, srow["model_order"], srow["first_mode_identified"]["f_n_hz"],
@@ -252,11 +253,15 @@ def beyond_markdown(result):
     for s in result["stages"]:
         other = s.get("identified_in_another_state")
         tol = s.get("mode_shift_tolerance") or {}
+        chk = s.get("model_check")
+        if other and chk:
+            other = dict(other, why="%s; checked in open loop: %.2f Hz, %+.1f %%" % (
+                other["why"], chk["f_measured_hz"], chk["shift_pct"]))
         lines.append("| %s | %.3f um | %d | %d | %.2f / %.2f Hz%s | %s | %s | %s |" % (
             s["name"], s["noise_std_um"], s["model_order"], s["notches"], s["first_mode_truth"]["f_n_hz"],
             s["first_mode_identified"]["f_n_hz"], " (a stale model: %s)" % other["why"] if other else "",
             describe_tolerance(tol.get("pi")), describe_tolerance(tol.get("pi_tuned")),
-            "; ".join(s["warnings"]) or "none"))
+            "; ".join(s["warnings"] + ["model check: " + w for w in (chk or {}).get("warnings", [])]) or "none"))
     lines += ["", "First-mode shift tolerated: from the identified model, how far the first mode may move (as a "
               "payload's mass moves it) before the loop with that controller's PI and notches goes unstable.", "",
               "Repeatable error: the rms of the error averaged period by period (what learning can remove; "

@@ -272,6 +272,25 @@ class Session:
         self._wait_model(model["model_version"])
         return model
 
+    def check_model(self, model=None, timeout_s=600.0, **settings):
+        """Has the stage's first mode moved since ``model`` (default: the one the graph runs) was
+        identified?  One open-loop noise experiment through the loop node (safe whatever the loop
+        would do), fitted as identification fits; returns :func:`piezo_ident.check.check_first_mode`'s
+        dict (shift in %, which controllers' loops still tolerate it, warnings, each also printed).
+        ``settings``: fields of ``IdentificationSettings`` (default ``check_settings``: a 4 s record)."""
+        from piezo_ident.check import check_first_mode, check_settings
+        from piezo_ident.identify import IdentificationSettings
+        m = model if model is not None else self.model
+        if m is None:
+            raise SessionError("no model to check: identify first, or pass one")
+        s = IdentificationSettings(**dict(check_settings(m), **settings))
+        res = check_first_mode(_SessionRunner(self, timeout_s), m, s)
+        self._say("model check: first mode %.2f Hz, model %.2f Hz (%+.2f %%)"
+                  % (res["f_measured_hz"], res["f_model_hz"], res["shift_pct"]))
+        for w in res["warnings"]:
+            self._say("model check: " + w)
+        return res
+
     def learn(self, reference, controller="composite", trials=0, settle_s=0.0, bag_prefix=None, correction_path="",
               gain=0.0, q_cutoff_hz=0.0, timeout_s=1800.0, quiet=False):
         """Iterative learning for ``reference`` (a Signal or a spec dict) through the learning node
@@ -320,12 +339,16 @@ class Session:
         save_model(model, path)
         return path
 
-    def apply_model(self, model, timeout_s=10.0):
+    def apply_model(self, model, timeout_s=10.0, renumber=False):
         """Publish ``model`` on /piezo/model (latched): the loop and feed-forward nodes apply it from
-        their next experiment on.  Its ``model_version`` must exceed the one in use."""
+        their next experiment on.  Its ``model_version`` must exceed the one in use; ``renumber``:
+        raise it to the next version if it does not (a saved model applied to a new graph).
+        Returns the model as applied."""
         from piezo_core.model_file import validate_model
         from piezo_ros.conversions import model_to_msg
         m = validate_model(model)
+        if renumber and self.model is not None and m["model_version"] <= self.model["model_version"]:
+            m = dict(m, model_version=self.model["model_version"] + 1)
         if self.model is not None and m["model_version"] <= self.model["model_version"]:
             raise ValueError("model_version %d does not exceed the graph's model v%d"
                              % (m["model_version"], self.model["model_version"]))
@@ -400,6 +423,17 @@ class Session:
             self.progress(text)
         elif self.progress:
             print("session: %s" % text, file=sys.stderr, flush=True)
+
+
+class _SessionRunner:
+    """``piezo_ident.identify.ExperimentRunner`` over a session: open-loop experiments of the loop node."""
+
+    def __init__(self, session, timeout_s):
+        self.session, self.timeout_s = session, timeout_s
+
+    def run_voltage(self, v):
+        return self.session.run(np.asarray(v, dtype=float), "open_loop", timeout_s=self.timeout_s,
+                                quiet=True).position_um
 
 
 def _reference(reference):

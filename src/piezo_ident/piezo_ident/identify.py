@@ -41,7 +41,8 @@ from .levy import levy_fit, second_order_parameters
 
 __all__ = ["IdentificationSettings", "identify", "ExperimentRunner", "SimulatedRunner",
            "hysteresis_excitation", "frf_excitation", "holdout_excitation", "save_report", "load_report",
-           "find_resonances", "model_modes", "predict_position", "PAPER_NOTCH_RATIO"]
+           "find_resonances", "model_modes", "predict_position", "fit_dynamics", "mode_shift_tolerance",
+           "PAPER_NOTCH_RATIO"]
 
 PAPER_NOTCH_RATIO = 135.0 / 95.758          # the paper's f_d / f_n (Sect. 3.3.1)
 
@@ -177,7 +178,9 @@ def model_modes(den):
     return [(float(f), float(z)) for f, z in out]
 
 
-def _fit_dynamics(runner, s, bw):
+def fit_dynamics(runner, s, bw):
+    """The frequency response through H^-1 of ``bw`` (band-limited noise, ``s``'s excitation) and its
+    Levy fit of the order the measurement asks for: (frf, fitted band, fit, order report)."""
     fs = s.sample_rate_hz
     lead, noise = frf_excitation(s)
     w_lead = lead.evaluate()[0]
@@ -291,13 +294,13 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     say("bouc_wen_excitation", 0.0, math.nan)
     fit0, _, _ = _fit_hysteresis(runner, s, say, None, (0.02, 0.2))
     say("frf_excitation", 0.25, fit0.fitness)
-    _, _, lf0, _ = _fit_dynamics(runner, s, fit0.params)
+    _, _, lf0, _ = fit_dynamics(runner, s, fit0.params)
     say("bouc_wen_excitation", 0.4, fit0.fitness)
     fit, v, y = _fit_hysteresis(runner, s, say, lf0, (0.42, 0.6))
     bw = fit.params
     comp, comp_records = _compensation_check(runner, s, bw)
     say("frf_excitation", 0.65, fit.fitness)
-    frf, data, lf, order = _fit_dynamics(runner, s, bw)
+    frf, data, lf, order = fit_dynamics(runner, s, bw)
     f_n, zeta = second_order_parameters(lf.den)
     say("design", 0.85, fit.fitness)
     modes = model_modes(lf.den)
@@ -338,7 +341,7 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     if not pi_check["stable"]:
         warnings.append("the paper's PI (kp %g, ki %g) with the designed notches is unstable on this model: use "
                         "composite_tuned" % s.pi)
-    tolerance = {name: _mode_shift_tolerance(lf, notches, gains, fs, s.loop_delay_samples)
+    tolerance = {name: mode_shift_tolerance(lf.num, lf.den, notches, gains, fs, s.loop_delay_samples)
                  for name, gains in (("pi", s.pi), ("pi_tuned", (tuned.kp, tuned.ki)))}
     model["identification"] = {"order": order["order"], "resonances_hz": order["resonances_hz"],
                                "fit_band_hz": order["fit_band_hz"], "rel_error_by_order": order["rel_error_by_order"],
@@ -372,13 +375,13 @@ def _loop_check(lf, notches, pi, fs, delay):
     return {"stable": a.stable, "phase_margin_deg": a.phase_margin_deg, "gain_margin_db": a.gain_margin_db}
 
 
-def _mode_shift_tolerance(lf, notches, pi, fs, delay):
-    """How far the first mode may move (a payload mounted, a sample removed) before the loop with
-    these PI gains and notches goes unstable, on the model (loop_analysis.mass_tolerance); a dict of
-    plain floats (None: stable to the end of the scan), or ``{"error": why}``."""
+def mode_shift_tolerance(num, den, notches, pi, fs, delay):
+    """How far the first mode of G = num/den may move (a payload mounted, a sample removed) before
+    the loop with these PI gains (kp, ki) and notches goes unstable (loop_analysis.mass_tolerance);
+    a dict of plain floats (None: stable to the end of the scan), or ``{"error": why}``."""
     from piezo_feedback.loop_analysis import LoopDesign, mass_tolerance
     try:
-        t = mass_tolerance(LoopDesign(lf.num, lf.den, tuple(notches), pi[0], pi[1], fs, delay))
+        t = mass_tolerance(LoopDesign(num, den, tuple(notches), pi[0], pi[1], fs, delay))
     except PiezoValueError as exc:
         return {"error": str(exc)}
     return {k: (None if v is None else [float(x) for x in v] if isinstance(v, list) else float(v))

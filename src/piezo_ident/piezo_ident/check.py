@@ -1,0 +1,96 @@
+"""Check a model against the stage as it is now: has the first mode moved since identification?
+
+A sample mounted on the platform, a holder swapped, a stage re-clamped: the first mode moves and the
+notch and G^-1 of the model no longer sit on it.  The loop tolerates a little of that (see
+``identification.mode_shift_tolerance`` of the model, ``piezo_feedback.loop_analysis.mass_tolerance``)
+and goes unstable past it.  :func:`check_first_mode` measures the frequency response in **open
+loop** -- safe whatever the loop would do -- with identification's own noise excitation through the
+model's H^-1 (shorter by default: 4 s), fits it as identification does, and compares the first mode
+with the model's: how far it moved, and whether each controller's loop still tolerates that.
+
+Nothing here reads a stage profile: ``runner`` is any :class:`piezo_ident.identify.ExperimentRunner`
+(the simulated stage, the loop node through a session, hardware).
+"""
+import math
+
+from piezo_core.bouc_wen import BoucWenParams
+from piezo_core.validation import PiezoValueError
+from piezo_feedback.loop_analysis import describe_tolerance
+from piezo_feedback.notch import NotchParams
+
+from .identify import IdentificationSettings, fit_dynamics, mode_shift_tolerance, model_modes
+
+__all__ = ["check_first_mode", "check_settings", "DETUNED_PCT", "CONTROLLER_GAINS"]
+
+DETUNED_PCT = 1.0          # a shift beyond this is worth a warning even inside the tolerance
+SEED_OFFSET = 1000         # the check's noise is not identification's: an independent record
+CONTROLLER_GAINS = (("composite", "pi"), ("pi_notch", "pi"), ("composite_tuned", "pi_tuned"))
+
+
+def _settings(model, settings):
+    if settings is not None:
+        return settings
+    return IdentificationSettings(**check_settings(model))
+
+
+def check_settings(model):
+    """The check's default ``IdentificationSettings`` fields for ``model``: its rate and delay, a
+    4 s record, noise of another seed than identification's."""
+    return {"sample_rate_hz": float(model["sample_rate_hz"]), "loop_delay_samples": int(model["loop_delay_samples"]),
+            "noise_duration_s": 4.0, "nperseg": 16384, "seed": IdentificationSettings().seed + SEED_OFFSET}
+
+
+def _within(shift_pct, t):
+    if "error" in t:
+        return False
+    if shift_pct < 0:
+        lim = t.get("f_shift_down_pct")
+        return lim is None or -shift_pct < lim
+    lim = t.get("f_shift_up_pct")
+    return lim is None or shift_pct < lim
+
+
+def check_first_mode(runner, model, settings=None):
+    """Measure the first mode now and compare it with ``model``'s.
+
+    Returns a dict: ``f_model_hz``, ``f_measured_hz``, ``zeta_measured``, ``shift_pct`` (measured
+    over model, - 1, in %), ``order`` of the fit, ``controllers`` ({name: {"tolerance": text,
+    "within": bool}} for composite, pi_notch and composite_tuned) and ``warnings``: the mode moved
+    beyond what a controller's loop tolerates (do not close that loop: identify again), or by more
+    than ``DETUNED_PCT`` inside it (the notch and G^-1 are detuned: tracking near the mode suffers).
+    Raises PiezoValueError if the measurement finds no resonance."""
+    s = _settings(model, settings)
+    bw = model["bouc_wen"]
+    _, _, lf, order = fit_dynamics(runner, s, BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"]))
+    measured = model_modes(lf.den)
+    known = model_modes(model["linear"]["den"])
+    if not measured or not known:
+        raise PiezoValueError("no resonance in the %s: cannot compare first modes"
+                              % ("measured response" if not measured else "model"))
+    (f_now, z_now), (f_model, _) = measured[0], known[0]
+    shift = 100.0 * (f_now / f_model - 1.0)
+    if not math.isfinite(shift):
+        raise PiezoValueError("the first-mode comparison is not finite (%r Hz measured)" % f_now)
+    lin, fs, nd = model["linear"], float(model["sample_rate_hz"]), int(model["loop_delay_samples"])
+    notches = tuple(NotchParams(**n) for n in model["notches"])
+    stored = model.get("identification", {}).get("mode_shift_tolerance", {})
+    out = {"f_model_hz": f_model, "f_measured_hz": f_now, "zeta_measured": z_now, "shift_pct": shift,
+           "order": order["order"], "controllers": {}, "warnings": []}
+    beyond = []
+    for ctrl, key in CONTROLLER_GAINS:
+        if key not in model:
+            continue
+        t = stored.get(key) or mode_shift_tolerance(lin["num"], lin["den"], notches,
+                                                    (model[key]["kp"], model[key]["ki"]), fs, nd)
+        ok = _within(shift, t)
+        out["controllers"][ctrl] = {"tolerance": describe_tolerance(t), "within": ok}
+        if not ok:
+            beyond.append("%s (%s)" % (ctrl, describe_tolerance(t)))
+    moved = "the first mode moved %+.1f %% (%.2f -> %.2f Hz)" % (shift, f_model, f_now)
+    if beyond:
+        out["warnings"].append("%s, beyond what the loop of %s tolerates: do not close it on this model, identify "
+                               "again" % (moved, ", ".join(beyond)))
+    elif abs(shift) > DETUNED_PCT:
+        out["warnings"].append("%s: every loop still tolerates it, but the notch and G^-1 are detuned and tracking "
+                               "near the mode suffers: identify again, or learn the scan (ILC)" % moved)
+    return out
