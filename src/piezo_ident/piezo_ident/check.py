@@ -27,12 +27,6 @@ SEED_OFFSET = 1000         # the check's noise is not identification's: an indep
 CONTROLLER_GAINS = (("composite", "pi"), ("pi_notch", "pi"), ("composite_tuned", "pi_tuned"))
 
 
-def _settings(model, settings):
-    if settings is not None:
-        return settings
-    return IdentificationSettings(**check_settings(model))
-
-
 def check_settings(model):
     """The check's default ``IdentificationSettings`` fields for ``model``: its rate and delay, a
     4 s record, noise of another seed than identification's."""
@@ -58,8 +52,9 @@ def check_first_mode(runner, model, settings=None):
     "within": bool}} for composite, pi_notch and composite_tuned) and ``warnings``: the mode moved
     beyond what a controller's loop tolerates (do not close that loop: identify again), or by more
     than ``DETUNED_PCT`` inside it (the notch and G^-1 are detuned: tracking near the mode suffers).
+    ``settings``: ``IdentificationSettings`` of the record (default :func:`check_settings`).
     Raises PiezoValueError if the measurement finds no resonance."""
-    s = _settings(model, settings)
+    s = settings if settings is not None else IdentificationSettings(**check_settings(model))
     bw = model["bouc_wen"]
     _, _, lf, order = fit_dynamics(runner, s, BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"]))
     measured = model_modes(lf.den)
