@@ -60,7 +60,7 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
 def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ros, tmp_path):
     """The campaign's payload_stale entry through the graph: identification in one session on the bare
     stage, the experiments in another on the loaded one with that model applied; learning beats it."""
-    from piezo_bringup.beyond import beyond_markdown, run_beyond
+    from piezo_bringup.beyond import beyond_figures, beyond_markdown, run_beyond
     from piezo_bringup.campaign import load_campaign_config
     cfg = load_campaign_config()
     entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"] if isinstance(x, dict))
@@ -85,6 +85,8 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert [r["trial"] for r in ilc] == [0, 1, 2] and ilc[-1]["e_rms_um"] < comp["e_rms_um"] / 3
     assert any("identified as stage_identified.yaml" in ln for ln in lines)
     assert any(entry["name"] in ln and "a stale model" in ln for ln in beyond_markdown(res))
+    figs = beyond_figures(res, str(tmp_path), lambda fig, name: (fig.savefig(str(tmp_path / name)), name)[1])
+    assert (tmp_path / figs["figB3"]).stat().st_size > 10000              # the loop as the mode moves
 
 
 def _first_mode_hz(path):

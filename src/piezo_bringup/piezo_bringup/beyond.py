@@ -172,6 +172,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
             fs = model["sample_rate_hz"]
             settle = int(round(settle_s * fs))
             srow = _stage_row(profile, model, mounted)
+            srow["model_file"] = os.path.join("beyond", sname, "model.yaml")      # relative to the run's folder
             if mounted:                     # what a lab would do first: has the first mode moved?
                 srow["model_check"] = s.check_model(model)
             stages.append(srow)
@@ -377,7 +378,48 @@ def beyond_figures(result, out, save):
         ax.grid(True, alpha=0.3)
     fig.tight_layout()
     figs["figB2"] = save(fig, "figB2_last_trial_error.png")
+    fig = mode_shift_figure(result, out)
+    if fig is not None:
+        figs["figB3"] = save(fig, "figB3_mode_shift_robustness.png")
     return figs
+
+
+def mode_shift_figure(result, out, shifts_pct=np.linspace(-10.0, 10.0, 81)):
+    """figB3: each stage's loops (from its identified model) as the first mode moves -- the peak
+    sensitivity max |S| of the discrete loop, drawn while it stays stable; a stale stage's measured
+    shift marked.  None when no stage has a model file."""
+    import matplotlib.pyplot as plt
+    from piezo_core.model_file import load_model
+    from piezo_feedback.loop_analysis import analyse_loop, frequency_grid, model_design, with_mass_ratio
+    stages = [s for s in result["stages"] if s.get("model_file")
+              and os.path.isfile(os.path.join(out, s["model_file"]))]
+    if not stages:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+    f = frequency_grid(f_min_hz=1.0, n=3000)
+    ratios = (1.0 + shifts_pct / 100.0) ** -2.0           # the mass ratio that moves f_1 by that much
+    for ax, (ctrl, key) in zip(axes, (("composite (and pi_notch)", "pi"), ("composite_tuned", "pi_tuned"))):
+        for s in stages:
+            model = load_model(os.path.join(out, s["model_file"]))
+            base = model_design(model, key)
+            ms = []
+            for r in ratios:
+                a = analyse_loop(with_mass_ratio(base, r), discrete=True, f_hz=f, refine=False)
+                ms.append(a.peak_sensitivity_db if a.stable else np.nan)
+            line, = ax.plot(shifts_pct, ms, lw=1.2, label=s["name"])
+            chk = s.get("model_check")
+            if chk:
+                ax.axvline(chk["shift_pct"], color=line.get_color(), ls=":", lw=1.0)
+                ax.annotate("%s now (%+.1f %%)" % (s["name"], chk["shift_pct"]), (chk["shift_pct"], 0.02),
+                            xycoords=("data", "axes fraction"), rotation=90, fontsize=7, color=line.get_color())
+        ax.axvline(0.0, color="k", lw=0.6)
+        ax.set(title="%s: loop as the first mode moves" % ctrl, xlabel="first-mode shift from the model [%]",
+               ylabel="peak sensitivity max |S| [dB] (gap: unstable)")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("How far the first mode may move (a payload) before each loop goes unstable")
+    fig.tight_layout()
+    return fig
 
 
 def summary_rows(result):

@@ -23,19 +23,16 @@ def _finite(x):
 def analyse_design(model):
     """Loop analysis from the identified model and the design, continuous (as Eqs. 5, 8, 9 state
     it) and discrete (as implemented: 20 kHz, forward-Euler PI, Tustin notch, ZOH, loop delay)."""
-    from piezo_feedback.loop_analysis import LoopDesign, analyse_loop
-    from piezo_feedback.notch import NotchParams
+    from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, model_design
     lin = model["linear"]
-    notches = tuple(NotchParams(**n) for n in model["notches"])
-    fs, nd = model["sample_rate_hz"], model["loop_delay_samples"]
     designs = {
         "without_notch": LoopDesign(lin["num"], lin["den"], (), model["pi_without_notch"]["kp"],
-                                    model["pi_without_notch"]["ki"], fs, nd),
-        "with_notch": LoopDesign(lin["num"], lin["den"], notches, model["pi"]["kp"], model["pi"]["ki"], fs, nd),
+                                    model["pi_without_notch"]["ki"], model["sample_rate_hz"],
+                                    model["loop_delay_samples"]),
+        "with_notch": model_design(model, "pi"),
     }
     if "pi_tuned" in model:
-        designs["tuned"] = LoopDesign(lin["num"], lin["den"], notches, model["pi_tuned"]["kp"], model["pi_tuned"]["ki"],
-                                      fs, nd)
+        designs["tuned"] = model_design(model, "pi_tuned")
     out = {"designs": designs, "continuous": {}, "discrete": {}}
     for name, d in designs.items():
         for kind, disc in (("continuous", False), ("discrete", True)):

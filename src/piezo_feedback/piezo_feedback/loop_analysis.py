@@ -28,7 +28,8 @@ from .notch import notch_sos, notch_tf
 DB3 = 10.0 ** (-3.0 / 20.0)
 
 __all__ = ["LoopDesign", "LoopAnalysis", "analyse_loop", "open_loop_response", "frequency_grid",
-           "first_mode_scaled", "is_stable", "mass_tolerance", "describe_tolerance",
+           "first_mode_scaled", "with_mass_ratio", "model_design", "is_stable", "mass_tolerance",
+           "describe_tolerance",
            "pi_tf", "zoh_tf"]
 
 
@@ -244,6 +245,22 @@ def first_mode_scaled(num, den, mass_ratio):
     return np.asarray(num, float) / r, den_new
 
 
+def with_mass_ratio(design, mass_ratio):
+    """``design`` with its plant's first mode moved as :func:`first_mode_scaled` moves it."""
+    n, d = first_mode_scaled(design.num, design.den, mass_ratio)
+    return LoopDesign(n, d, design.notches, design.kp, design.ki, design.sample_rate_hz, design.delay_samples)
+
+
+def model_design(model, gains="pi"):
+    """The loop of a model dict (``piezo_core.model_file``) with its notches and the PI gains under
+    ``gains`` (``pi``: composite and pi_notch; ``pi_tuned``: composite_tuned)."""
+    from .notch import NotchParams
+    lin = model["linear"]
+    return LoopDesign(lin["num"], lin["den"], tuple(NotchParams(**n) for n in model["notches"]),
+                      model[gains]["kp"], model[gains]["ki"], float(model["sample_rate_hz"]),
+                      int(model["loop_delay_samples"]))
+
+
 def is_stable(design):
     """Whether the loop as implemented (discrete, with its delay) is stable."""
     return bool(np.all(np.abs(_characteristic_roots(design, True)) < 1.0))
@@ -265,9 +282,7 @@ def mass_tolerance(design, max_ratio=4.0, grid=48, iters=40):
     omega, _, _ = _first_pair(design.den)
 
     def stable(r):
-        n, d = first_mode_scaled(design.num, design.den, r)
-        return is_stable(LoopDesign(n, d, design.notches, design.kp, design.ki, design.sample_rate_hz,
-                                    design.delay_samples))
+        return is_stable(with_mass_ratio(design, r))
 
     if not stable(1.0):
         raise PiezoValueError("the loop is unstable on the model itself: no tolerance to report")

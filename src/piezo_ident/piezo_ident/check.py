@@ -15,8 +15,7 @@ import math
 
 from piezo_core.bouc_wen import BoucWenParams
 from piezo_core.validation import PiezoValueError
-from piezo_feedback.loop_analysis import describe_tolerance
-from piezo_feedback.notch import NotchParams
+from piezo_feedback.loop_analysis import describe_tolerance, model_design
 
 from .identify import IdentificationSettings, fit_dynamics, mode_shift_tolerance, model_modes
 
@@ -66,8 +65,6 @@ def check_first_mode(runner, model, settings=None):
     shift = 100.0 * (f_now / f_model - 1.0)
     if not math.isfinite(shift):
         raise PiezoValueError("the first-mode comparison is not finite (%r Hz measured)" % f_now)
-    lin, fs, nd = model["linear"], float(model["sample_rate_hz"]), int(model["loop_delay_samples"])
-    notches = tuple(NotchParams(**n) for n in model["notches"])
     stored = model.get("identification", {}).get("mode_shift_tolerance", {})
     out = {"f_model_hz": f_model, "f_measured_hz": f_now, "zeta_measured": z_now, "shift_pct": shift,
            "order": order["order"], "controllers": {}, "warnings": []}
@@ -75,8 +72,7 @@ def check_first_mode(runner, model, settings=None):
     for ctrl, key in CONTROLLER_GAINS:
         if key not in model:
             continue
-        t = stored.get(key) or mode_shift_tolerance(lin["num"], lin["den"], notches,
-                                                    (model[key]["kp"], model[key]["ki"]), fs, nd)
+        t = stored.get(key) or mode_shift_tolerance(model_design(model, key))
         ok = _within(shift, t)
         out["controllers"][ctrl] = {"tolerance": describe_tolerance(t), "within": ok}
         if not ok:

@@ -32,6 +32,7 @@ from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from piezo_core.signals import BandLimitedNoise, Multisine, Sine
 from piezo_core.sos import zoh_sos
 from piezo_core.validation import PiezoValueError, require_in_range, require_positive
+from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, mass_tolerance
 from piezo_feedforward.hysteresis import DirectInverseCompensator
 
 from .bouc_wen_fit import DEFAULT_BOUNDS, fit_bouc_wen
@@ -341,7 +342,8 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     if not pi_check["stable"]:
         warnings.append("the paper's PI (kp %g, ki %g) with the designed notches is unstable on this model: use "
                         "composite_tuned" % s.pi)
-    tolerance = {name: mode_shift_tolerance(lf.num, lf.den, notches, gains, fs, s.loop_delay_samples)
+    tolerance = {name: mode_shift_tolerance(LoopDesign(lf.num, lf.den, tuple(notches), gains[0], gains[1], fs,
+                                                       s.loop_delay_samples))
                  for name, gains in (("pi", s.pi), ("pi_tuned", (tuned.kp, tuned.ki)))}
     model["identification"] = {"order": order["order"], "resonances_hz": order["resonances_hz"],
                                "fit_band_hz": order["fit_band_hz"], "rel_error_by_order": order["rel_error_by_order"],
@@ -369,19 +371,17 @@ def _inverse_settings(lf, s):
 
 
 def _loop_check(lf, notches, pi, fs, delay):
-    from piezo_feedback.loop_analysis import LoopDesign, analyse_loop
     a = analyse_loop(LoopDesign(lf.num, lf.den, tuple(notches), pi[0], pi[1], fs, delay), discrete=True,
                      refine=False)
     return {"stable": a.stable, "phase_margin_deg": a.phase_margin_deg, "gain_margin_db": a.gain_margin_db}
 
 
-def mode_shift_tolerance(num, den, notches, pi, fs, delay):
-    """How far the first mode of G = num/den may move (a payload mounted, a sample removed) before
-    the loop with these PI gains (kp, ki) and notches goes unstable (loop_analysis.mass_tolerance);
-    a dict of plain floats (None: stable to the end of the scan), or ``{"error": why}``."""
-    from piezo_feedback.loop_analysis import LoopDesign, mass_tolerance
+def mode_shift_tolerance(design):
+    """How far the first mode of ``design``'s plant may move (a payload mounted, a sample removed)
+    before its loop goes unstable (loop_analysis.mass_tolerance), as stored in a model: a dict of
+    plain floats (None: stable to the end of the scan), or ``{"error": why}``."""
     try:
-        t = mass_tolerance(LoopDesign(num, den, tuple(notches), pi[0], pi[1], fs, delay))
+        t = mass_tolerance(design)
     except PiezoValueError as exc:
         return {"error": str(exc)}
     return {k: (None if v is None else [float(x) for x in v] if isinstance(v, list) else float(v))
