@@ -261,5 +261,8 @@ def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still
     assert six["composite"]["within"] and six["pi_notch"]["within"] and not six["composite_tuned"]["within"]
     assert len(res[6]["warnings"]) == 1 and "composite_tuned (" in res[6]["warnings"][0]
     assert "composite (" not in res[6]["warnings"][0]
+    # a model without a stored tolerance (an older file, the default model) gets it computed: same verdicts
+    again = check_first_mode(SimulatedRunner(str(tmp_path / "p6.yaml")), dict(model, identification={}))
+    assert again["controllers"] == six and again["warnings"] == res[6]["warnings"]
     with pytest.raises(ValueError, match="no resonance"):
         check_first_mode(SimulatedRunner(bare), dict(model, linear=dict(model["linear"], den=[1.0, 3.0, 2.0])))
