@@ -60,8 +60,15 @@ def test_every_message_type_of_the_graph_has_every_field_with_a_value_set(ros, t
         cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
         fb = []
         try:
-            res = cli.call(RunExperiment.Goal(experiment_id="fields", controller="composite", settle_s=0.5,
-                                              reference_json=json.dumps(SINE)), 120, feedback=fb.append)
+            # feedback is a topic the server's writer must first match to our fresh reader; on a busy
+            # machine a short first goal can be over before it has (seen once in CI): a second goal
+            # then has it.  Fields are checked on whatever arrived, the result on the last goal.
+            for attempt in range(2):
+                res = cli.call(RunExperiment.Goal(experiment_id="fields-%d" % attempt, controller="composite",
+                                                  settle_s=0.5, reference_json=json.dumps(SINE)), 120,
+                               feedback=fb.append)
+                if fb:
+                    break
         finally:
             cli.close()
         assert res.success, res.message
