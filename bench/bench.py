@@ -318,8 +318,8 @@ def bench_shutdowns(tmp, n):
     import threading
     from piezo_bringup.launcher import Launcher
     from piezo_msgs.action import RunExperiment
-    from piezo_ros.client import ActionCaller
-    bad, unanswered = 0, 0
+    from piezo_ros.client import PROBE_EVERY_S, ActionCaller
+    bad, unanswered, asked_again = 0, 0, {}
     # 600 s of stage time: never over before the SIGINT
     ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 600.0}
     for i in range(n):
@@ -344,16 +344,22 @@ def bench_shutdowns(tmp, n):
         codes = la.stop(check=False)
         th.join(30)
         caller.close()
+        asked_again = {k: asked_again.get(k, 0) + v for k, v in caller.asked_again.items()}
         bad += any(c != 0 for c in codes.values())
         r = out.get("r")
         answered = hasattr(r, "success")
         unanswered += not answered
-        print("bench: shutdown %d/%d: exit codes %s; goal: %s" % (i + 1, n, codes, getattr(r, "message", repr(r))),
-              flush=True)
+        print("bench: shutdown %d/%d: exit codes %s; asked again %s; goal: %s"
+              % (i + 1, n, codes, caller.asked_again, getattr(r, "message", repr(r))), flush=True)
     return [row("graph_sigint_unclean_exits", float(bad), "graphs with a process exiting non-zero (of %d)" % n,
                 None, None, None),
             row("graph_sigint_unanswered_goals", float(unanswered), "goals left without a result (of %d)" % n,
-                None, None, None)]
+                None, None, None),
+            row("graph_sigint_result_probes_sent_again", float(asked_again.get("probe", 0)),
+                "result probes not answered in %.1f s, sent again (%d fresh clients)" % (PROBE_EVERY_S, n),
+                None, None, None),
+            row("graph_sigint_results_asked_again", float(asked_again.get("result", 0)),
+                "results asked again: the goal was over, its result had not come (of %d)" % n, None, None, None)]
 
 
 def bench_ilc(tmp, trials=10):

@@ -5,6 +5,14 @@ the goal response can be processed before ``send_goal_async`` has registered its
 is then dropped -- the caller waits forever (seen here under load).  :class:`ActionCaller`
 therefore owns a private node that nothing else spins, and spins it itself, in the calling
 thread, only while a call is in progress.
+
+``wait_for_server`` only says that this client has discovered the server's endpoints, not that the
+server has discovered this client's: a result request sent before the server's reader has matched
+the client's writer is lost, and the caller then waits for a result that nobody will send (seen
+about once in 50 fresh clients on a busy machine, as "the action server is gone" when the graph was
+stopped meanwhile).  :meth:`ActionCaller.call` therefore first asks the server for the result of a
+goal nobody sent, through the client's own endpoints, until it answers; and asks again for the
+result of a goal that the status topic says is over but whose result has not come.
 """
 import itertools
 import os
@@ -14,6 +22,8 @@ import time
 __all__ = ["ActionCaller", "call_service", "SpunNode"]
 
 _ids = itertools.count()
+PROBE_EVERY_S = 0.3          # a result probe not answered by then is sent again
+RESULT_AGAIN_S = 1.0         # a goal over for this long without its result: the result is asked again
 
 
 class ActionCaller:
@@ -26,25 +36,29 @@ class ActionCaller:
         if not rclpy.ok():
             rclpy.init()
         self.node = rclpy.create_node("%s_%d_%d" % (node_name, os.getpid(), next(_ids)))
+        self.action_type = action_type
         self.client = ActionClient(self.node, action_type, action_name)
         self.feedback_topic = action_name.rstrip("/") + "/_action/feedback"
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
         self.handle = None             # the goal in progress
+        self.asked_again = {"probe": 0, "result": 0}    # requests sent again because no answer came
 
-    def _spin_until(self, future, timeout_s, what, gone_after_s=2.0):
+    def _spin_until(self, future, timeout_s, what, gone_after_s=2.0, on_wait=None, step_s=0.25):
         """Spin until ``future`` is done; a server that disappears (its node died) is an error
-        after ``gone_after_s``, not a wait for the whole timeout."""
+        after ``gone_after_s``, not a wait for the whole timeout.  ``on_wait()`` runs between spins."""
         end = time.monotonic() + timeout_s
         gone = None
         while not future.done():
             left = end - time.monotonic()
             if left <= 0:
                 raise TimeoutError("%s: no answer within %.0f s" % (what, timeout_s))
-            self.executor.spin_until_future_complete(future, timeout_sec=min(left, 0.25))
+            self.executor.spin_until_future_complete(future, timeout_sec=min(left, step_s))
             if future.done():
                 break
+            if on_wait is not None:
+                on_wait()
             if self.client.server_is_ready():
                 gone = None
             else:
@@ -52,6 +66,66 @@ class ActionCaller:
                 if time.monotonic() - gone > gone_after_s:
                     raise RuntimeError("%s: the action server is gone (its node died?)" % what)
         return future.result()
+
+    def _first_of(self, send, again, kind):
+        """A future done with the first answer among requests ``send()`` makes: one now, and one more
+        each time ``again()`` is true (a lost request is sent again, a late answer still counts)."""
+        from rclpy.task import Future
+        done = Future()
+
+        def ask():
+            f = send()
+            f.add_done_callback(lambda f: done.done() or done.set_result(f.result()))
+
+        def ask_again():
+            if again():
+                self.asked_again[kind] += 1
+                ask()
+        ask()
+        return done, ask_again
+
+    def _confirm_result_service(self, timeout_s=10.0):
+        """Ask the server for the result of a goal nobody sent (it answers "unknown") through this
+        client's own result endpoints, again every ``PROBE_EVERY_S`` until it answers: then the server
+        has matched them, and the real goal's result request cannot be lost to discovery."""
+        from rclpy.action.client import ClientGoalHandle
+        from unique_identifier_msgs.msg import UUID
+        response = self.action_type.Impl.SendGoalService.Response()
+        last = [time.monotonic()]
+
+        def probe():
+            last[0] = time.monotonic()
+            return ClientGoalHandle(self.client, UUID(uuid=list(os.urandom(16))), response).get_result_async()
+
+        def due():
+            return time.monotonic() - last[0] > PROBE_EVERY_S
+        done, on_wait = self._first_of(probe, due, "probe")
+        self._spin_until(done, timeout_s, "result service", on_wait=on_wait, step_s=0.05)
+
+    def _result(self, handle, timeout_s, what="result"):
+        """The goal's result; asked again if the status topic says the goal is over and the answer has
+        not come within ``RESULT_AGAIN_S`` (the server keeps a finished goal's result)."""
+        from action_msgs.msg import GoalStatus
+        over = {GoalStatus.STATUS_SUCCEEDED: "succeeded", GoalStatus.STATUS_CANCELED: "canceled",
+                GoalStatus.STATUS_ABORTED: "aborted"}
+        since = [None]
+
+        def due():
+            if handle.status not in over:
+                return False
+            since[0] = since[0] or time.monotonic()
+            if time.monotonic() - since[0] < RESULT_AGAIN_S:
+                return False
+            since[0] = time.monotonic()
+            return True
+        done, on_wait = self._first_of(handle.get_result_async, due, "result")
+        try:
+            return self._spin_until(done, timeout_s, what, on_wait=on_wait)
+        except RuntimeError as exc:
+            if handle.status in over:     # say what is known: the goal ended, its answer was lost
+                raise RuntimeError("%s (the goal had ended, %s, but its result never arrived)"
+                                   % (exc, over[handle.status])) from None
+            raise
 
     def call(self, goal, timeout_s=120.0, feedback=None):
         """Send ``goal``; the result message.  Feedback callbacks run in this thread."""
@@ -64,12 +138,13 @@ class ActionCaller:
                 end = time.monotonic() + 10.0
                 while self.node.count_publishers(self.feedback_topic) < 1 and time.monotonic() < end:
                     self.executor.spin_once(timeout_sec=0.02)
+            self._confirm_result_service()
             handle = self._spin_until(self.client.send_goal_async(goal, feedback_callback=feedback), timeout_s,
                                       "goal")
             if not handle.accepted:
                 raise RuntimeError("goal rejected")
             self.handle = handle              # kept if the wait is interrupted: cancel() needs it
-            res = self._spin_until(handle.get_result_async(), timeout_s, "result").result
+            res = self._result(handle, timeout_s).result
             self.handle = None
             if feedback is not None:          # feedback sent just before the result may come just after it
                 end = time.monotonic() + 0.2
@@ -84,7 +159,7 @@ class ActionCaller:
             return
         try:
             self._spin_until(handle.cancel_goal_async(), timeout_s, "cancel")
-            self._spin_until(handle.get_result_async(), timeout_s, "result after cancel")
+            self._result(handle, timeout_s, "result after cancel")
         except (TimeoutError, RuntimeError):
             pass
 

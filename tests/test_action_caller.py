@@ -1,0 +1,97 @@
+"""ActionCaller against a real loop node process (real DDS): a result request lost on the way (what
+discovery does to a request sent before the server has matched the client's endpoints) does not
+leave the caller waiting.  The loss is made on the client's side: the chosen requests are never sent.
+"""
+import json
+import threading
+
+import pytest
+
+from conftest import ActionCaller, wait_for
+
+pytestmark = pytest.mark.ros
+
+SINE = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 0.5,
+        "ramp_s": 0.1, "fade_s": 0.05}
+
+
+class LosesResultRequests:
+    """Wraps the action client's result request: the calls numbered in ``lose`` (0-based) send
+    nothing and return a future that never completes; every call's goal id is kept."""
+
+    def __init__(self, client, lose):
+        from rclpy.task import Future
+        self.real, self.lose, self.asked, self.Future = client._get_result_async, set(lose), [], Future
+        client._get_result_async = self
+
+    def __call__(self, goal_handle):
+        self.asked.append(bytes(goal_handle.goal_id.uuid))
+        if len(self.asked) - 1 in self.lose:
+            return self.Future()
+        return self.real(goal_handle)
+
+
+@pytest.fixture
+def loop(tmp_path):
+    """One loop node process of this test's own (a second node of the same name would answer too)."""
+    from piezo_bringup.launcher import Launcher
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start("loop_node", {})
+        la.wait_ready(60)
+        yield la
+    finally:
+        la.stop(check=False)
+
+
+def _goal(exp_id):
+    from piezo_msgs.action import RunExperiment
+    return RunExperiment.Goal(experiment_id=exp_id, controller="composite", reference_json=json.dumps(SINE),
+                              settle_s=0.2)
+
+
+def test_a_lost_probe_is_sent_again_and_a_lost_result_request_is_asked_again(ros, loop):
+    from piezo_msgs.action import RunExperiment
+    cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
+    try:
+        # request 0: the first probe (lost), 1: the second probe, 2: the goal's result (lost), 3: asked again
+        spy = LosesResultRequests(cli.client, lose={0, 2})
+        res = cli.call(_goal("lost-result"), 60)
+        assert res.success, res.message
+        assert len(spy.asked) == 4, spy.asked
+        assert spy.asked[0] != spy.asked[1]            # probes: goal ids nobody sent, a new one each time
+        assert spy.asked[2] == spy.asked[3] not in spy.asked[:2]      # the real goal, asked twice
+        assert cli.asked_again == {"probe": 1, "result": 1}
+        # nothing lost: one probe, one result request, on the same client
+        n = len(spy.asked)
+        spy.lose = set()
+        assert cli.call(_goal("nothing-lost"), 60).success
+        assert len(spy.asked) == n + 2
+        assert cli.asked_again == {"probe": 1, "result": 1}
+    finally:
+        cli.close()
+
+
+def test_the_goal_ended_but_its_result_never_came_says_so_when_the_server_is_gone(ros, loop):
+    from piezo_msgs.action import RunExperiment
+    cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
+    try:
+        LosesResultRequests(cli.client, lose=set(range(1, 1000)))    # the probe passes; every result is lost
+        out = {}
+
+        def go():
+            try:
+                out["r"] = cli.call(_goal("never-answered"), 60)
+            except Exception as exc:          # noqa: BLE001 -- handed to the test
+                out["r"] = exc
+        th = threading.Thread(target=go, daemon=True)
+        th.start()
+        assert wait_for(lambda: cli.handle is not None and cli.handle.status == 4, 30)    # SUCCEEDED
+        codes = loop.stop()
+        th.join(30)
+        assert codes == {"loop_node": 0}
+        err = out.get("r")
+        assert isinstance(err, RuntimeError), err
+        assert "the action server is gone" in str(err) and "the goal had ended, succeeded," in str(err), err
+    finally:
+        cli.close()
