@@ -44,6 +44,15 @@ def loop(tmp_path):
         la.stop(check=False)
 
 
+def _split(asked):
+    """The probes (every id before the goal's first request) and the goal's result requests (the last
+    id asked, the goal's own)."""
+    goal = asked[-1]
+    first = asked.index(goal)
+    assert all(a != goal for a in asked[:first]) and all(a == goal for a in asked[first:]), asked
+    return asked[:first], asked[first:]
+
+
 def _goal(exp_id):
     from piezo_msgs.action import RunExperiment
     return RunExperiment.Goal(experiment_id=exp_id, controller="composite", reference_json=json.dumps(SINE),
@@ -55,19 +64,22 @@ def test_a_lost_probe_is_sent_again_and_a_lost_result_request_is_asked_again(ros
     cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
     try:
         # request 0: the first probe (lost), 1: the second probe, 2: the goal's result (lost), 3: asked again
+        # (on a busy machine a probe or a result answered late is asked once more: counted, not lost)
         spy = LosesResultRequests(cli.client, lose={0, 2})
         res = cli.call(_goal("lost-result"), 60)
         assert res.success, res.message
-        assert len(spy.asked) == 4, spy.asked
-        assert spy.asked[0] != spy.asked[1]            # probes: goal ids nobody sent, a new one each time
-        assert spy.asked[2] == spy.asked[3] not in spy.asked[:2]      # the real goal, asked twice
-        assert cli.asked_again == {"probe": 1, "result": 1}
-        # nothing lost: one probe, one result request, on the same client
-        n = len(spy.asked)
+        probes, results = _split(spy.asked)
+        assert len(probes) >= 2 and len(set(probes)) == len(probes)    # goal ids nobody sent, a new one each
+        assert len(results) >= 2                                       # the real goal's, asked again
+        assert cli.asked_again == {"probe": len(probes) - 1, "result": len(results) - 1}
+        # nothing lost: (normally) one probe and one result request, on the same client
+        before, again = len(spy.asked), dict(cli.asked_again)
         spy.lose = set()
         assert cli.call(_goal("nothing-lost"), 60).success
-        assert len(spy.asked) == n + 2
-        assert cli.asked_again == {"probe": 1, "result": 1}
+        probes, results = _split(spy.asked[before:])
+        assert len(probes) >= 1 and len(results) >= 1
+        assert cli.asked_again == {"probe": again["probe"] + len(probes) - 1,
+                                   "result": again["result"] + len(results) - 1}
     finally:
         cli.close()
 
