@@ -184,7 +184,13 @@ def call_service(client, req, timeout_s=30.0):
 
 class SpunNode:
     """rclpy initialised, one node, a background multi-threaded executor; a context manager.
-    rclpy is shut down at :meth:`close` only if this object initialised it."""
+    rclpy is shut down at :meth:`close` only if this object initialised it.
+
+    The caller may create and destroy publishers, subscriptions and clients on :attr:`node` while it
+    spins.  rclpy's executor can then meet an entity whose destruction was requested while it builds
+    its wait set, and raises InvalidHandle out of ``spin()``, which ended the spinning thread for good
+    (seen once in CI: every later subscription of the test session stayed silent).  The thread here
+    spins again instead: the next wait set no longer holds the destroyed entity."""
 
     def __init__(self, name="piezo_client"):
         import rclpy
@@ -195,11 +201,27 @@ class SpunNode:
         self.node = rclpy.create_node("%s_%d" % (name, os.getpid()))
         self.executor = MultiThreadedExecutor(num_threads=4)
         self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.entities_gone = 0         # wait sets rebuilt because an entity was destroyed meanwhile
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
+
+    def _spin(self):
+        from rclpy.exceptions import InvalidHandle
+        from rclpy.executors import ExternalShutdownException, ShutdownException
+        while not self._stop.is_set() and self.executor.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.1)
+            except InvalidHandle:
+                if self._stop.is_set():
+                    break
+                self.entities_gone += 1
+            except (ExternalShutdownException, ShutdownException):
+                break
 
     def close(self):
         import rclpy
+        self._stop.set()
         self.executor.shutdown()
         self.thread.join(5.0)          # the spinning thread is done before the node and the context go
         self.node.destroy_node()

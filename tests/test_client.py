@@ -1,6 +1,11 @@
-"""ActionCaller against a real loop node process (real DDS): a result request lost on the way (what
-discovery does to a request sent before the server has matched the client's endpoints) does not
-leave the caller waiting.  The loss is made on the client's side: the chosen requests are never sent.
+"""piezo_ros.client over real DDS.
+
+ActionCaller against a real loop node process: a result request lost on the way (what discovery
+does to a request sent before the server has matched the client's endpoints) does not leave the
+caller waiting.  The loss is made on the client's side: the chosen requests are never sent.
+
+SpunNode: an entity destroyed while the executor builds its wait set (rclpy raises InvalidHandle out
+of the spin) does not end the spinning thread.
 """
 import json
 import threading
@@ -107,3 +112,31 @@ def test_the_goal_ended_but_its_result_never_came_says_so_when_the_server_is_gon
         assert "the action server is gone" in str(err) and "the goal had ended, succeeded," in str(err), err
     finally:
         cli.close()
+
+
+def test_spun_node_goes_on_spinning_after_an_entity_destroyed_under_its_wait_set():
+    from rclpy.exceptions import InvalidHandle
+    from std_msgs.msg import String
+    from piezo_ros.client import SpunNode
+    spun = SpunNode("piezo_test_spun")
+    try:
+        real, raised = spun.executor.spin_once, []
+
+        def once_invalid(*a, **kw):         # what rclpy raises when it meets a destroyed entity
+            if not raised:
+                raised.append(1)
+                raise InvalidHandle("cannot use Destroyable because destruction was requested")
+            return real(*a, **kw)
+        spun.executor.spin_once = once_invalid
+        assert wait_for(lambda: spun.entities_gone == 1, 10)
+        got = []
+        sub = spun.node.create_subscription(String, "/piezo_test/spun_check", got.append, 10)
+        pub = spun.node.create_publisher(String, "/piezo_test/spun_check", 10)
+        assert wait_for(lambda: pub.get_subscription_count() > 0, 10)
+        assert wait_for(lambda: pub.publish(String(data="still spinning")) or got, 10, 0.05)
+        assert got[0].data == "still spinning" and spun.thread.is_alive()
+        spun.node.destroy_publisher(pub)
+        spun.node.destroy_subscription(sub)
+    finally:
+        spun.close()
+    assert not spun.thread.is_alive()
