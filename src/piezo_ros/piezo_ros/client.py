@@ -8,11 +8,12 @@ thread, only while a call is in progress.
 
 ``wait_for_server`` only says that this client has discovered the server's endpoints, not that the
 server has discovered this client's: a result request sent before the server's reader has matched
-the client's writer is lost, and the caller then waits for a result that nobody will send (seen
-about once in 50 fresh clients on a busy machine, as "the action server is gone" when the graph was
-stopped meanwhile).  :meth:`ActionCaller.call` therefore first asks the server for the result of a
-goal nobody sent, through the client's own endpoints, until it answers; and asks again for the
-result of a goal that the status topic says is over but whose result has not come.
+the client's writer is lost, and the caller then waits for a result that nobody will send (the race
+rmw_fastrtps documents for services).  :meth:`ActionCaller.call` therefore first asks the server for
+the result of a goal nobody sent, through the client's own endpoints, until it answers; and asks
+again for the result of a goal that the status topic says is over but whose result has not come.
+(The rare goal left unanswered when the whole graph is stopped by SIGINT is not this: there the
+goal's final status is lost too; see the README's reliability table.)
 """
 import itertools
 import os
