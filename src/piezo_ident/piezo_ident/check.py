@@ -14,16 +14,18 @@ Nothing here reads a stage profile: ``runner`` is any :class:`piezo_ident.identi
 import math
 
 from piezo_core.bouc_wen import BoucWenParams
+from piezo_core.controller_table import CONTROLLERS
 from piezo_core.validation import PiezoValueError
 from piezo_feedback.loop_analysis import describe_tolerance, model_design
 
 from .identify import IdentificationSettings, fit_dynamics, mode_shift_tolerance, model_modes
 
-__all__ = ["check_first_mode", "check_settings", "DETUNED_PCT", "CONTROLLER_GAINS"]
+__all__ = ["check_first_mode", "check_settings", "DETUNED_PCT"]
 
 DETUNED_PCT = 1.0          # a shift beyond this is worth a warning even inside the tolerance
 SEED_OFFSET = 1000         # the check's noise is not identification's: an independent record
-CONTROLLER_GAINS = (("composite", "pi"), ("pi_notch", "pi"), ("composite_tuned", "pi_tuned"))
+# the closed loops with the model's notches (their tolerance is the model's): pi_notch, composite, composite_tuned
+_CHECKED = [(k.name, k.gains) for k in CONTROLLERS.values() if k.feedback and k.notch]
 
 
 def check_settings(model):
@@ -69,7 +71,7 @@ def check_first_mode(runner, model, settings=None):
     out = {"f_model_hz": f_model, "f_measured_hz": f_now, "zeta_measured": z_now, "shift_pct": shift,
            "order": order["order"], "controllers": {}, "warnings": []}
     beyond = []
-    for ctrl, key in CONTROLLER_GAINS:
+    for ctrl, key in _CHECKED:
         if key not in model:
             continue
         t = stored.get(key) or mode_shift_tolerance(model_design(model, key))
