@@ -80,7 +80,7 @@ def _param(ros, node, name):
     from conftest import call_service
     cli = ros.create_client(GetParameters, "/%s/get_parameters" % node)
     try:
-        res = call_service(cli, GetParameters.Request(names=[name]), 20)
+        res = call_service(cli, GetParameters.Request(names=[name]), 20, again_s=2.0)   # a query: may be asked again
         return parameter_value_to_python(res.values[0]) if res.values else None
     finally:
         ros.destroy_client(cli)

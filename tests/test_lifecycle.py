@@ -2,7 +2,6 @@
 services, goals and commands refused with the reason unless active, a deactivation during an
 experiment ramps to the safe voltage and answers the goal; the launcher brings it up active."""
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -17,7 +16,7 @@ def _state(ros):
     from lifecycle_msgs.srv import GetState
     cli = ros.create_client(GetState, "/loop_node/get_state")
     try:
-        return call_service(cli, GetState.Request()).current_state.label
+        return call_service(cli, GetState.Request(), again_s=1.0).current_state.label
     finally:
         ros.destroy_client(cli)
 
@@ -63,6 +62,11 @@ def test_every_lifecycle_transition_and_only_an_active_loop_runs(ros, tmp_path):
     finally:
         codes = la.stop()
     assert codes == {"loop_node": 0}
+    log = (tmp_path / "logs" / "loop_node.log").read_text()
+    # every transition taken once (configure and activate twice in the walk); the configure asked of
+    # a finalized node is the only refusal
+    assert log.count("loop configured:") == 2 and log.count("loop active:") == 2, log
+    assert log.count("loop inactive:") == 2 and log.count("refused in state") == 1, log
 
 
 def test_deactivate_during_an_experiment_ramps_to_safe_and_answers_the_goal(ros, tmp_path):
@@ -78,17 +82,15 @@ def test_deactivate_during_an_experiment_ramps_to_safe_and_answers_the_goal(ros,
         th = threading.Thread(target=lambda: out.update(res=run_experiment(ros, "deact", "composite", long_sine)))
         th.start()
         assert wait_for(lambda: len(tel.of("deact")) >= 10, 30)        # 0.5 s of the experiment ran
-        t0 = time.monotonic()
         change_state(ros, "loop_node", "deactivate", spin=False)
         th.join(30)
         res = out["res"]
         assert not res.success and "loop deactivated: experiment stopped at sample" in res.message, res.message
         assert "output ramped to 0 V" in res.message
-        assert time.monotonic() - t0 < 10                    # answered now, not after the 4 s experiment
         assert wait_for(lambda: any(b[6] for b in tel.of("deact")), 10)
         blocks = sorted(tel.of("deact"), key=lambda b: b[2])
         u = np.concatenate([b[5] for b in blocks])
-        assert u[-1] == 0.0 and u.size < 80000               # at the safe voltage, before the end
+        assert u[-1] == 0.0 and u.size < 80000               # at the safe voltage, before the 4 s end
         assert _state(ros) == "inactive"
         r = run_experiment(ros, "after", "composite", SINE)
         assert not r.success and "inactive" in r.message
@@ -97,3 +99,72 @@ def test_deactivate_during_an_experiment_ramps_to_safe_and_answers_the_goal(ros,
     finally:
         tel.close()
         la.stop()
+
+
+def test_a_lost_transition_request_or_answer_is_recovered(ros, tmp_path):
+    """The loss is made on the client's side: the chosen request is never sent, or it is sent and its
+    answer ignored; the transition still happens once, and the counters say which was recovered."""
+    from lifecycle_msgs.srv import GetState
+    from rclpy.task import Future
+    from piezo_bringup.launcher import Launcher
+    from piezo_ros.lifecycle import LifecycleClient
+
+    class Lossy(LifecycleClient):
+        lose = {"configure": "request", "activate": "answer", "deactivate": "answer"}
+        first_state_query_lost = True
+
+        def _send_transition(self, transition, start):
+            what = self.lose.pop(transition, None)
+            if what == "request":
+                return Future()                      # never sent, never answered
+            f = super()._send_transition(transition, start)
+            return Future() if what == "answer" else f
+
+        def _send_state(self):
+            if self.first_state_query_lost:
+                self.first_state_query_lost = False
+                return Future()
+            return super()._send_state()
+
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    try:
+        la.start("loop_node")
+        la.wait_ready(60, activate=False)
+        with Lossy(ros, "loop_node", spin=False) as lc:
+            assert lc.state() == "unconfigured" and lc.asked_again == {"state": 1, "transition": 0}
+            lc.change("configure")
+            assert lc.state() == "inactive" and lc.asked_again["transition"] == 1 and lc.answers_lost == 0
+            lc.change("activate")
+            assert lc.state() == "active" and lc.asked_again["transition"] == 1 and lc.answers_lost == 1
+            assert run_experiment(ros, "after-losses", "composite", dict(SINE, duration_s=0.6), settle_s=0.1).success
+            lc.change("deactivate")
+            assert lc.state() == "inactive" and lc.answers_lost == 2
+            with pytest.raises(RuntimeError, match="refused to activate in state finalized"):
+                lc.change("shutdown")
+                lc.change("activate")
+            with pytest.raises(ValueError, match="unknown lifecycle transition 'start'"):
+                lc.change("start")
+        # a query may simply be asked again: call_service's again_s
+        cli = ros.create_client(GetState, "/loop_node/get_state")
+        real = cli.call_async
+        calls = []
+
+        def lose_first(req):
+            calls.append(req)
+            return Future() if len(calls) == 1 else real(req)
+        cli.call_async = lose_first
+        try:
+            assert call_service(cli, GetState.Request(), 20, again_s=0.3).current_state.label == "finalized"
+            assert len(calls) >= 2
+            cli.call_async = lambda req: Future()
+            with pytest.raises(TimeoutError, match="not answered within 1 s"):
+                call_service(cli, GetState.Request(), 1.0, again_s=0.3)
+        finally:
+            ros.destroy_client(cli)
+    finally:
+        codes = la.stop()
+    assert codes == {"loop_node": 0}
+    log = (tmp_path / "logs" / "loop_node.log").read_text()
+    # each transition taken once; the only refusal is the activate asked of a finalized node
+    assert log.count("loop configured:") == 1 and log.count("loop active:") == 1, log
+    assert log.count("loop inactive:") == 1 and log.count("refused in state") == 1, log

@@ -63,32 +63,13 @@ def default_params_file():
 
 def change_state(node, name, transition, timeout_s=30.0, spin=True):
     """Trigger lifecycle ``transition`` ("configure", "activate", "deactivate", "cleanup", "shutdown")
-    of node ``name`` through its ``change_state`` service, from ``node`` (spun here unless ``spin``
-    is False: a node an executor spins elsewhere); raises RuntimeError if the node refuses it,
-    TimeoutError if it does not answer."""
-    import rclpy
-    from lifecycle_msgs.msg import Transition
-    from lifecycle_msgs.srv import ChangeState
-    ids = {"configure": Transition.TRANSITION_CONFIGURE, "activate": Transition.TRANSITION_ACTIVATE,
-           "deactivate": Transition.TRANSITION_DEACTIVATE, "cleanup": Transition.TRANSITION_CLEANUP,
-           "shutdown": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN}
-    cli = node.create_client(ChangeState, "/%s/change_state" % name)
-    try:
-        if not cli.wait_for_service(timeout_sec=timeout_s):
-            raise TimeoutError("%s: no lifecycle change_state service" % name)
-        fut = cli.call_async(ChangeState.Request(transition=Transition(id=ids[transition])))
-        end = time.monotonic() + timeout_s
-        while not fut.done() and time.monotonic() < end:
-            if spin:
-                rclpy.spin_once(node, timeout_sec=0.05)
-            else:
-                time.sleep(0.01)
-        if not fut.done():
-            raise TimeoutError("%s: %s not answered within %.0f s" % (name, transition, timeout_s))
-        if not fut.result().success:
-            raise RuntimeError("%s refused to %s (its log says why)" % (name, transition))
-    finally:
-        node.destroy_client(cli)
+    of node ``name`` through its lifecycle services, from ``node`` (spun here unless ``spin`` is
+    False: a node an executor spins elsewhere); raises RuntimeError if the node refuses it,
+    TimeoutError if it does not answer.  A lost request or answer is recovered
+    (:class:`piezo_ros.lifecycle.LifecycleClient`)."""
+    from piezo_ros.lifecycle import LifecycleClient
+    with LifecycleClient(node, name, spin=spin) as lc:
+        lc.change(transition, timeout_s)
 
 
 def _fmt(v):

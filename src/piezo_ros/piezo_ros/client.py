@@ -170,17 +170,26 @@ class ActionCaller:
         self.node.destroy_node()
 
 
-def call_service(client, req, timeout_s=30.0):
+def call_service(client, req, timeout_s=30.0, again_s=None):
     """Call a service of a node spun elsewhere (rclpy's service client registers its future
-    under a lock, so unlike actions this is safe)."""
+    under a lock, so unlike actions this is safe).  ``again_s``: send the request again each time
+    that long passes without an answer, for a request that may be repeated (a query, setting a value):
+    the first exchange of a fresh client can be lost while the server has not yet matched it."""
     if not client.wait_for_service(timeout_sec=30.0):
         raise TimeoutError("service not available")
     ev = threading.Event()
-    fut = client.call_async(req)
-    fut.add_done_callback(lambda f: ev.set())
-    if not ev.wait(timeout_s):
-        raise TimeoutError("service not answered within %.0f s" % timeout_s)
-    return fut.result()
+    answered = []
+
+    def ask():
+        f = client.call_async(req)
+        f.add_done_callback(lambda f: (answered.append(f), ev.set()))
+    ask()
+    end = time.monotonic() + timeout_s
+    while not ev.wait(max(min(end - time.monotonic(), again_s or timeout_s), 0.0)):
+        if time.monotonic() >= end:
+            raise TimeoutError("service not answered within %.0f s" % timeout_s)
+        ask()
+    return answered[0].result()
 
 
 class SpunNode:
