@@ -13,6 +13,12 @@
     node and the loop node rely on that to name a node that is gone and to stop safely.  A 2 s
     lease was tried: under full load a busy recorder was now and then declared gone by mistake,
     unmatched and matched again, and the telemetry of one experiment never reached its bag.
+  * Writers announce what they have sent (a heartbeat) every 0.1 s instead of every 3 s.  Reliable
+    data whose datagrams are lost is repaired only as heartbeats let the reader ask for it again.  A
+    node stopped by SIGINT answers its goal and spins for 1 s more before it exits; repairs that need
+    a 3 s heartbeat never happen in that second.  tests/test_dds_profile.py: a reader stalled
+    during a burst, the writer gone 1 s after its last sample -- with 3 s the last sample never
+    arrives, with 0.1 s it does (the repair the rare goal left unanswered at a graph's SIGINT needs).
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -36,4 +42,9 @@
       </builtin>
     </rtps>
   </participant>
+  <data_writer profile_name="piezo_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>

@@ -1,0 +1,68 @@
+"""The project's Fast DDS profile repairs reliable data lost in the last second before its writer exits.
+
+A reader process is stopped (SIGSTOP) while a writer process sends a burst of 2000 samples of 60 kB
+(history 1000) and then a last small one; the reader is resumed and the writer exits 1 s after its
+last sample, as a node stopped by SIGINT answers its goal and spins 1 s before it goes.  With the
+project's heartbeat period of 0.1 s every sample still in the writer's history reaches the reader,
+the last one included; with Fast DDS's default 3 s (the same profile without its writer section)
+the last one never does (3 of 3 runs each way, and in smaller bursts both periods repair in time).
+Whether the rare goal left unanswered at a graph's SIGINT was this could not be shown here (1 in 470
+shutdowns, and this kernel cannot drop packets on purpose); this is the repair it needs.
+"""
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+PROFILE = os.path.join(HERE, "..", "src", "piezo_bringup", "config", "fastdds_profile.xml")
+
+
+def _burst(env, depth, n, linger_s=1.0):
+    """What the stalled reader printed after the writer had gone."""
+    script = os.path.join(HERE, "dds_burst.py")
+    rd = subprocess.Popen([sys.executable, script, "reader", str(depth)], stdout=subprocess.PIPE, text=True, env=env)
+    wr = None
+    try:
+        assert rd.stdout.readline().strip() == "up"
+        wr = subprocess.Popen([sys.executable, script, "writer", str(depth), str(n), str(linger_s)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env)
+        assert wr.stdout.readline().strip() == "ready"
+        os.kill(rd.pid, signal.SIGSTOP)
+        try:
+            wr.stdin.write("go\n")
+            wr.stdin.flush()
+            assert wr.stdout.readline().strip() == "sent"
+        finally:
+            os.kill(rd.pid, signal.SIGCONT)
+        assert wr.wait(30) == 0
+        # the writer is gone: whatever the reader will get, it has in its own history by now
+        rd.send_signal(signal.SIGINT)
+        out = rd.communicate(timeout=30)[0]
+    finally:
+        for p in (rd, wr):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    return out
+
+
+def test_a_sample_lost_in_the_last_second_of_its_writer_is_repaired(tmp_path):
+    env = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=os.path.abspath(PROFILE))
+    out = _burst(env, 1000, 2000)
+    m = re.search(r"last after (\d+)", out)
+    assert m, "the last sample never arrived: %r" % out
+    assert int(m.group(1)) >= 999              # and every big one the writer's history still held
+
+    # the contrast: the same profile with Fast DDS's default heartbeat period (3 s)
+    xml = open(PROFILE).read()
+    default_hb = re.sub(r"\s*<data_writer .*?</data_writer>", "", xml, flags=re.S)
+    assert default_hb != xml and "heartbeatPeriod" not in default_hb
+    (tmp_path / "default_hb.xml").write_text(default_hb)
+    out = _burst(dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=str(tmp_path / "default_hb.xml")), 1000, 2000)
+    assert "last after" not in out, "with a 3 s heartbeat the last sample arrived too: the test shows nothing"
