@@ -30,8 +30,8 @@ def _burst(env, depth, n, linger_s=1.0):
     wr = None
     try:
         assert rd.stdout.readline().strip() == "up"
-        wr = subprocess.Popen([sys.executable, script, "writer", str(depth), str(n), str(linger_s)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True, env=env)
+        wr = subprocess.Popen([sys.executable, script, "writer", str(depth), str(n), str(linger_s)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         assert wr.stdout.readline().strip() == "ready"
         os.kill(rd.pid, signal.SIGSTOP)
         try:
