@@ -30,6 +30,14 @@ def _servo(ros, on):
         ros.destroy_client(cli)
 
 
+def _taken(tmp_path):
+    """How often the loop node's log says it took each transition, and refused one."""
+    log = (tmp_path / "logs" / "loop_node.log").read_text()
+    lines = {"configured": "loop configured:", "active": "loop active:", "inactive": "loop inactive:",
+             "refused": "refused in state"}
+    return {k: log.count(line) for k, line in lines.items()}
+
+
 def test_every_lifecycle_transition_and_only_an_active_loop_runs(ros, tmp_path):
     from piezo_bringup.launcher import Launcher, change_state
     la = Launcher(log_dir=str(tmp_path / "logs"))
@@ -62,11 +70,9 @@ def test_every_lifecycle_transition_and_only_an_active_loop_runs(ros, tmp_path):
     finally:
         codes = la.stop()
     assert codes == {"loop_node": 0}
-    log = (tmp_path / "logs" / "loop_node.log").read_text()
     # every transition taken once (configure and activate twice in the walk); the configure asked of
     # a finalized node is the only refusal
-    assert log.count("loop configured:") == 2 and log.count("loop active:") == 2, log
-    assert log.count("loop inactive:") == 2 and log.count("refused in state") == 1, log
+    assert _taken(tmp_path) == {"configured": 2, "active": 2, "inactive": 2, "refused": 1}
 
 
 def test_deactivate_during_an_experiment_ramps_to_safe_and_answers_the_goal(ros, tmp_path):
@@ -164,7 +170,5 @@ def test_a_lost_transition_request_or_answer_is_recovered(ros, tmp_path):
     finally:
         codes = la.stop()
     assert codes == {"loop_node": 0}
-    log = (tmp_path / "logs" / "loop_node.log").read_text()
     # each transition taken once; the only refusal is the activate asked of a finalized node
-    assert log.count("loop configured:") == 1 and log.count("loop active:") == 1, log
-    assert log.count("loop inactive:") == 1 and log.count("refused in state") == 1, log
+    assert _taken(tmp_path) == {"configured": 1, "active": 1, "inactive": 1, "refused": 1}
