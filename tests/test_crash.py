@@ -4,6 +4,7 @@ What must hold: the loop goes to its safe state, the monitor names the node that
 nothing recorded so far is lost (a killed recorder's bag recovers all but its last second).
 """
 import os
+import re
 import signal
 import threading
 import time
@@ -172,6 +173,34 @@ def test_crash_sigint_mid_experiment_every_node_exits_0_and_the_loop_ramps(ros, 
         assert "action server is gone" in str(out.get("error")), out
     u = np.concatenate([b[5] for b in blocks])
     assert blocks[-1][6] and u[-1] == 0.0                               # the last block: at the safe voltage
+
+
+def test_crash_a_node_hung_at_sigint_is_killed_with_its_stacks_in_its_log(tmp_path):
+    """A node that does not exit after SIGINT (here: stopped, SIGSTOP) is escalated by the launcher:
+    its Python stacks asked for (SIGUSR1), its native stacks taken with gdb where installed, then
+    SIGTERM, then SIGKILL; the exit code says so."""
+    import shutil
+    from piezo_bringup.launcher import Launcher
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    p = la.start("reference_node")
+    try:
+        la.wait_ready(60, activate=False)
+        os.kill(p.pid, signal.SIGSTOP)
+        codes = la.stop(timeout_s=2.0, check=False)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert codes == {"reference_node": -signal.SIGKILL}
+    log = (tmp_path / "logs" / "reference_node.log").read_text()
+    if shutil.which("gdb"):
+        assert "reference_node hung at SIGINT: native stacks (gdb)" in log
+        assert re.search(r"Thread \d+ .*\n#0 ", log), log[-3000:]
+    with pytest.raises(RuntimeError, match="nodes exited uncleanly"):
+        la2 = Launcher(log_dir=str(tmp_path / "logs2"))
+        q = la2.start("reference_node")
+        os.kill(q.pid, signal.SIGSTOP)
+        la2.stop(timeout_s=1.0)
 
 
 def test_crash_monitor_killed_the_loop_says_nobody_watches(ros, tmp_path):

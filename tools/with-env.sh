@@ -16,8 +16,9 @@ export VIRTUAL_ENV="$VENV"
 # DDS never leaves loopback (workplace rule; also the only setting under which processes here
 # discover each other, see README).
 export ROS_LOCALHOST_ONLY=1
-# UDP on loopback only (no shared memory), a 6 s participant lease (instead of 20 s): a killed
-# process leaves the graph in about 6 s.
+# A 6 s participant lease (instead of 20 s: a killed process leaves the graph in about 6 s) and
+# writer heartbeats every 0.1 s (instead of 3 s).  Its UDP-only transport has no effect under
+# ROS_LOCALHOST_ONLY=1: rmw_fastrtps then uses shared memory plus UDP on loopback (see the README).
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$ROOT/src/piezo_bringup/config/fastdds_profile.xml}"
 export PIEZO_NUMBA_CACHE="$ROOT/build/numba-cache"
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"

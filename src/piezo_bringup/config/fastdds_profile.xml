@@ -3,11 +3,12 @@
   Fast DDS profile of every process the project starts (tools/with-env.sh exports it as
   FASTRTPS_DEFAULT_PROFILES_FILE).
 
-  * Transport: UDPv4 on the loopback interface only, no shared-memory transport.  Traffic never
-    leaves the machine (as with ROS_LOCALHOST_ONLY, which stays set too), and a process killed
-    with SIGKILL cannot leave a shared-memory port behind that breaks the next process which
-    reuses its participant id (Fast DDS 2.14 issues #5053, #5469; seen here: a graph started
-    after a crash test lost its messages).
+  * Transport: UDPv4 on the loopback interface only, no shared-memory transport.  NOTE: under
+    ROS_LOCALHOST_ONLY=1 (which tools/with-env.sh sets, and discovery on the project's machine
+    needs) rmw_fastrtps replaces these transports with its own, shared memory plus UDPv4 on
+    loopback: this section then has no effect (found 2026-12-16 from the dds.shm.* threads of every
+    process; see the README).  Traffic stays on the machine either way.  It takes effect with
+    ROS_LOCALHOST_ONLY unset, on a machine where discovery then works.
   * Participant lease 6 s (announced every 0.5 s) instead of 20 s (every 3 s): a killed process
     leaves the ROS graph (node names, publisher and subscriber counts) after about 6 s; the monitor
     node and the loop node rely on that to name a node that is gone and to stop safely.  A 2 s

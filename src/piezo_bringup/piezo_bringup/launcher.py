@@ -189,6 +189,7 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 p.send_signal(signal.SIGUSR1)        # its threads' stacks into its log, to see where it hung
                 time.sleep(0.5)
+                self._native_stacks(name, p.pid)
                 p.terminate()
                 try:
                     codes[name] = p.wait(3.0)
@@ -207,6 +208,21 @@ class Launcher:
         if check and bad:
             raise RuntimeError("nodes exited uncleanly: %s" % bad)
         return codes
+
+    def _native_stacks(self, name, pid):
+        """A hung process's native stacks, every thread's (gdb, where installed), appended to its log:
+        Python's own dump (SIGUSR1) stops at the first C call, e.g. inside DDS."""
+        import shutil
+        gdb = shutil.which("gdb")
+        if not (gdb and self.log_dir):
+            return
+        try:
+            out = subprocess.run([gdb, "-p", str(pid), "-batch", "-nx", "-ex", "thread apply all bt"],
+                                 capture_output=True, text=True, timeout=60).stdout
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            out = "gdb failed: %s" % exc
+        with open(os.path.join(self.log_dir, name + ".log"), "a") as f:
+            f.write("\n--- %s hung at SIGINT: native stacks (gdb) ---\n%s" % (name, out))
 
     def __enter__(self):
         return self
