@@ -5,8 +5,10 @@ A reader process is stopped (SIGSTOP) while a writer process sends a burst of 20
 last sample, as a node stopped by SIGINT answers its goal and spins 1 s before it goes.  With the
 project's heartbeat period of 0.1 s every sample still in the writer's history reaches the reader,
 the last one included; with Fast DDS's default 3 s (the same profile without its writer section)
-the last one never does (3 of 3 runs each way, and in smaller bursts both periods repair in time).
-Whether the rare goal left unanswered at a graph's SIGINT was this could not be shown here (1 in 470
+the last one never does (10 of 10 runs each way; in smaller bursts both periods repair in time).
+This is over the transports the project's processes use (shared memory and UDP on loopback, under
+ROS_LOCALHOST_ONLY=1); over the profile's UDP-only transport both periods repaired this burst in time.
+Whether the rare goal left unanswered at a graph's SIGINT was this could not be shown here (1 in 390
 shutdowns, and this kernel cannot drop packets on purpose); this is the repair it needs.
 """
 import os
@@ -50,6 +52,17 @@ def _burst(env, depth, n, linger_s=1.0):
                 p.kill()
                 p.wait()
     return out
+
+
+def test_the_profile_is_well_formed_and_sets_the_lease_and_the_heartbeat():
+    """Fast DDS's own parser is lenient (it read a comment holding "--"); a strict one must read it too."""
+    import xml.etree.ElementTree as ET
+    ns = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    root = ET.parse(PROFILE).getroot()
+    lease = root.find(".//p:participant/p:rtps/p:builtin/p:discovery_config/p:leaseDuration", ns)
+    hb = root.find(".//p:data_writer[@is_default_profile='true']/p:times/p:heartbeatPeriod", ns)
+    assert (lease.find("p:sec", ns).text, lease.find("p:nanosec", ns).text) == ("6", "0")
+    assert (hb.find("p:sec", ns).text, hb.find("p:nanosec", ns).text) == ("0", "100000000")
 
 
 def test_a_sample_lost_in_the_last_second_of_its_writer_is_repaired(tmp_path):

@@ -13,8 +13,7 @@ unset COLCON_PREFIX_PATH
 source "$ROOT/install/local_setup.bash"
 export PATH="$VENV/bin:$PATH"
 export VIRTUAL_ENV="$VENV"
-# DDS never leaves loopback (workplace rule; also the only setting under which processes here
-# discover each other, see README).
+# DDS never leaves loopback (workplace rule).
 export ROS_LOCALHOST_ONLY=1
 # A 6 s participant lease (instead of 20 s: a killed process leaves the graph in about 6 s) and
 # writer heartbeats every 0.1 s (instead of 3 s).  Its UDP-only transport has no effect under

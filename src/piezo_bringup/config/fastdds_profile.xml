@@ -4,11 +4,12 @@
   FASTRTPS_DEFAULT_PROFILES_FILE).
 
   * Transport: UDPv4 on the loopback interface only, no shared-memory transport.  NOTE: under
-    ROS_LOCALHOST_ONLY=1 (which tools/with-env.sh sets, and discovery on the project's machine
-    needs) rmw_fastrtps replaces these transports with its own, shared memory plus UDPv4 on
-    loopback: this section then has no effect (found 2026-12-16 from the dds.shm.* threads of every
-    process; see the README).  Traffic stays on the machine either way.  It takes effect with
-    ROS_LOCALHOST_ONLY unset, on a machine where discovery then works.
+    ROS_LOCALHOST_ONLY=1 (which tools/with-env.sh sets) rmw_fastrtps replaces these transports with
+    its own, shared memory plus UDPv4 on loopback: this section then has no effect (found
+    2026-12-16 from the dds.shm.* threads of every process; see the README).  Traffic stays on the
+    machine either way.  With ROS_LOCALHOST_ONLY=0 it takes effect: processes still discover each
+    other, every socket is on 127.0.0.1 (or the discovery multicast group), and the graph is as
+    fast (measured; the README has the numbers).
   * Participant lease 6 s (announced every 0.5 s) instead of 20 s (every 3 s): a killed process
     leaves the ROS graph (node names, publisher and subscriber counts) after about 6 s; the monitor
     node and the loop node rely on that to name a node that is gone and to stop safely.  A 2 s
@@ -18,7 +19,7 @@
     data whose datagrams are lost is repaired only as heartbeats let the reader ask for it again.  A
     node stopped by SIGINT answers its goal and spins for 1 s more before it exits; repairs that need
     a 3 s heartbeat never happen in that second.  tests/test_dds_profile.py: a reader stalled
-    during a burst, the writer gone 1 s after its last sample -- with 3 s the last sample never
+    during a burst, the writer gone 1 s after its last sample: with 3 s the last sample never
     arrives, with 0.1 s it does (the repair the rare goal left unanswered at a graph's SIGINT needs).
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
