@@ -20,7 +20,7 @@ import os
 import threading
 import time
 
-__all__ = ["ActionCaller", "call_service", "SpunNode"]
+__all__ = ["ActionCaller", "call_service", "first_answer", "SpunNode"]
 
 _ids = itertools.count()
 PROBE_EVERY_S = 0.3          # a result probe not answered by then is sent again
@@ -69,20 +69,14 @@ class ActionCaller:
         return future.result()
 
     def _first_of(self, send, again, kind):
-        """A future done with the first answer among requests ``send()`` makes: one now, and one more
-        each time ``again()`` is true (a lost request is sent again, a late answer still counts)."""
-        from rclpy.task import Future
-        done = Future()
-
-        def ask():
-            f = send()
-            f.add_done_callback(lambda f: done.done() or done.set_result(f.result()))
+        """:func:`first_answer` of ``send``, asked again (and counted under ``kind``) each time
+        ``again()`` is true."""
+        done, ask = first_answer(send)
 
         def ask_again():
             if again():
                 self.asked_again[kind] += 1
                 ask()
-        ask()
         return done, ask_again
 
     def _confirm_result_service(self, timeout_s=10.0):
@@ -170,6 +164,19 @@ class ActionCaller:
         self.node.destroy_node()
 
 
+def first_answer(send):
+    """A future done with the first answer among the requests ``send()`` makes (it returns the
+    request's future): one now, and one more at each call of the ``again`` returned with it.  A late
+    answer to an earlier request counts as well as the answer to the latest."""
+    from rclpy.task import Future
+    done = Future()
+
+    def again():
+        send().add_done_callback(lambda f: done.done() or done.set_result(f.result()))
+    again()
+    return done, again
+
+
 def call_service(client, req, timeout_s=30.0, again_s=None):
     """Call a service of a node spun elsewhere (rclpy's service client registers its future
     under a lock, so unlike actions this is safe).  ``again_s``: send the request again each time
@@ -178,18 +185,14 @@ def call_service(client, req, timeout_s=30.0, again_s=None):
     if not client.wait_for_service(timeout_sec=30.0):
         raise TimeoutError("service not available")
     ev = threading.Event()
-    answered = []
-
-    def ask():
-        f = client.call_async(req)
-        f.add_done_callback(lambda f: (answered.append(f), ev.set()))
-    ask()
+    done, again = first_answer(lambda: client.call_async(req))
+    done.add_done_callback(lambda f: ev.set())
     end = time.monotonic() + timeout_s
     while not ev.wait(max(min(end - time.monotonic(), again_s or timeout_s), 0.0)):
         if time.monotonic() >= end:
             raise TimeoutError("service not answered within %.0f s" % timeout_s)
-        ask()
-    return answered[0].result()
+        again()
+    return done.result()
 
 
 class SpunNode:

@@ -12,6 +12,8 @@ import time
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
+from .client import first_answer
+
 __all__ = ["guard_change_state", "LifecycleClient", "DESTINATION", "ANSWER_AGAIN_S"]
 
 # the primary state each transition leads to, from the one state that has it
@@ -98,16 +100,15 @@ class LifecycleClient:
         """The node's primary or transition state label ("unconfigured", "configuring", ...)."""
         self._ready(timeout_s)
         end = time.monotonic() + timeout_s
-        asked = [self._send_state()]
+        done, again = first_answer(self._send_state)
         while True:
-            self._wait(asked, min(end, time.monotonic() + ANSWER_AGAIN_S))
-            done = [f for f in asked if f.done()]
-            if done:
-                return done[0].result().current_state.label
+            self._wait([done], min(end, time.monotonic() + ANSWER_AGAIN_S))
+            if done.done():
+                return done.result().current_state.label
             if time.monotonic() >= end:
                 raise TimeoutError("%s: its state not answered within %.0f s" % (self.name, timeout_s))
             self.asked_again["state"] += 1
-            asked.append(self._send_state())
+            again()
 
     def change(self, transition, timeout_s=30.0):
         """Trigger ``transition`` ("configure", "activate", "deactivate", "cleanup", "shutdown");
