@@ -6,9 +6,19 @@ import time
 
 import pytest
 
-os.environ.setdefault("ROS_LOCALHOST_ONLY", "1")
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", os.path.join(os.path.dirname(__file__), "..", "src",
-                                                                     "piezo_bringup", "config", "fastdds_profile.xml"))
+# the rule of tools/with-env.sh: the project's Fast DDS profile (UDP on 127.0.0.1 only) with
+# ROS_LOCALHOST_ONLY unset, which would override its transports; with any other profile or RMW,
+# ROS_LOCALHOST_ONLY=1
+PROFILE = os.path.realpath(os.path.join(os.path.dirname(__file__), "..", "src", "piezo_bringup", "config",
+                                        "fastdds_profile.xml"))
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", PROFILE)
+if (os.environ["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp"
+        and os.path.realpath(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]) == PROFILE):
+    for _v in ("ROS_LOCALHOST_ONLY", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_STATIC_PEERS"):
+        os.environ.pop(_v, None)
+else:
+    os.environ["ROS_LOCALHOST_ONLY"] = "1"
 if "ROS_DOMAIN_ID" not in os.environ:
     for _id in range(100, 200):
         _f = open("/tmp/piezo-ros-domain-%d.lock" % _id, "w")
@@ -70,3 +80,32 @@ def unset_fields(msg, allowed=(), prefix=""):
         elif v == 0 or (isinstance(v, float) and math.isnan(v)):
             out.append(full)
     return out
+
+
+def off_loopback(pid):
+    """What of process ``pid`` is not confined to loopback: every UDP or TCP socket bound to an
+    address other than 127.0.0.1 or the DDS discovery multicast group 239.255.0.1 (read from
+    /proc: ``"udp 0.0.0.0:35872"``), and every shared-memory segment of Fast DDS it maps."""
+    import socket
+    import struct
+    inodes = set()
+    for fd in os.listdir("/proc/%d/fd" % pid):
+        try:
+            link = os.readlink("/proc/%d/fd/%s" % (pid, fd))
+        except OSError:                 # closed meanwhile
+            continue
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    found = []
+    for proto in ("udp", "tcp", "udp6", "tcp6"):
+        for line in open("/proc/%d/net/%s" % (pid, proto)).read().splitlines()[1:]:
+            f = line.split()
+            if f[9] not in inodes:
+                continue
+            ip, port = f[1].split(":")
+            addr = socket.inet_ntoa(struct.pack("<I", int(ip, 16))) if len(ip) == 8 else "[%s]" % ip
+            if addr not in ("127.0.0.1", "239.255.0.1"):
+                found.append("%s %s:%d" % (proto, addr, int(port, 16)))
+    with open("/proc/%d/maps" % pid) as maps:
+        found += sorted({line.split()[-1] for line in maps if "/dev/shm/fastrtps" in line})
+    return found

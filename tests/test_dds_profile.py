@@ -1,15 +1,20 @@
-"""The project's Fast DDS profile repairs reliable data lost in the last second before its writer exits.
+"""The project's Fast DDS profile: UDP on loopback only, and reliable data lost in the last second
+before its writer exits is still repaired.
 
 A reader process is stopped (SIGSTOP) while a writer process sends a burst of 2000 samples of 60 kB
 (history 1000) and then a last small one; the reader is resumed and the writer exits 1 s after its
-last sample, as a node stopped by SIGINT answers its goal and spins 1 s before it goes.  With the
-project's heartbeat period of 0.1 s every sample still in the writer's history reaches the reader,
-the last one included; with Fast DDS's default 3 s (the same profile without its writer section)
-the last one never does (10 of 10 runs each way; in smaller bursts both periods repair in time).
-This is over the transports the project's processes use (shared memory and UDP on loopback, under
-ROS_LOCALHOST_ONLY=1); over the profile's UDP-only transport both periods repaired this burst in time.
-Whether the rare goal left unanswered at a graph's SIGINT was this could not be shown here (1 in 390
-shutdowns, and this kernel cannot drop packets on purpose); this is the repair it needs.
+last sample, as a node stopped by SIGINT answers its goal and spins 1 s before it goes.
+
+* Over the profile's own transport (UDPv4 on 127.0.0.1, what every process of the project uses)
+  every sample still in the writer's history reaches the reader, the last one included.
+* Over shared memory (what rmw_fastrtps uses instead under ROS_LOCALHOST_ONLY=1, which a user may
+  well set) the heartbeat period decides: with the profile's 0.1 s the last sample arrives, with
+  Fast DDS's default 3 s (the same profile without its writer section) it never does (10 of 10
+  runs each way).  Over UDP both periods repaired this burst in time, so the contrast is shown
+  where it exists.
+Whether the rare goal left unanswered at a graph's SIGINT (seen under shared memory) was this could
+not be shown here (1 in 390 shutdowns, and this kernel cannot drop packets on purpose); this is the
+repair it needs.
 """
 import os
 import re
@@ -18,6 +23,8 @@ import subprocess
 import sys
 
 import pytest
+
+from conftest import off_loopback
 
 pytestmark = pytest.mark.ros
 
@@ -65,17 +72,49 @@ def test_the_profile_is_well_formed_and_sets_the_lease_and_the_heartbeat():
     assert (hb.find("p:sec", ns).text, hb.find("p:nanosec", ns).text) == ("0", "100000000")
 
 
-def test_a_sample_lost_in_the_last_second_of_its_writer_is_repaired(tmp_path):
-    env = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=os.path.abspath(PROFILE))
-    out = _burst(env, 1000, 2000)
+def _project_env(**extra):
+    """The environment of tools/with-env.sh: the project's profile, ROS_LOCALHOST_ONLY unset."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("ROS_LOCALHOST_ONLY", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_STATIC_PEERS")}
+    return dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=os.path.abspath(PROFILE), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
+                **extra)
+
+
+def _last_arrived(out):
     m = re.search(r"last after (\d+)", out)
     assert m, "the last sample never arrived: %r" % out
     assert int(m.group(1)) >= 999              # and every big one the writer's history still held
 
-    # the contrast: the same profile with Fast DDS's default heartbeat period (3 s)
+
+def test_a_node_under_the_profile_stays_on_loopback_udp():
+    """Sockets on 127.0.0.1 (and the discovery multicast group) only, no shared memory; under
+    ROS_LOCALHOST_ONLY=1 the same node has both (the profile's transports are overridden)."""
+    code = ("import rclpy, sys; rclpy.init(); n = rclpy.create_node('loopback_probe'); print('up', flush=True); "
+            "sys.stdin.read()")
+    for env, confined in ((_project_env(), True), (_project_env(ROS_LOCALHOST_ONLY="1"), False)):
+        p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                             env=env)
+        try:
+            assert p.stdout.readline().strip() == "up"
+            found = off_loopback(p.pid)
+        finally:
+            p.stdin.close()
+            assert p.wait(30) == 0
+        if confined:
+            assert found == []
+        else:
+            assert any(f.startswith("/dev/shm/fastrtps") for f in found), found
+
+
+def test_a_sample_lost_in_the_last_second_of_its_writer_is_repaired(tmp_path):
+    _last_arrived(_burst(_project_env(), 1000, 2000))                      # UDP on loopback
+
+    # over shared memory: with the profile's 0.1 s heartbeat, and with Fast DDS's default 3 s
+    shm = _project_env(ROS_LOCALHOST_ONLY="1")
+    _last_arrived(_burst(shm, 1000, 2000))
     xml = open(PROFILE).read()
     default_hb = re.sub(r"\s*<data_writer .*?</data_writer>", "", xml, flags=re.S)
     assert default_hb != xml and "heartbeatPeriod" not in default_hb
     (tmp_path / "default_hb.xml").write_text(default_hb)
-    out = _burst(dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=str(tmp_path / "default_hb.xml")), 1000, 2000)
+    out = _burst(dict(shm, FASTRTPS_DEFAULT_PROFILES_FILE=str(tmp_path / "default_hb.xml")), 1000, 2000)
     assert "last after" not in out, "with a 3 s heartbeat the last sample arrived too: the test shows nothing"

@@ -1,11 +1,12 @@
 """The node graph over real DDS between separate processes (loopback, this session's domain)."""
 import json
+import os
 import threading
 
 import numpy as np
 import pytest
 
-from conftest import unset_fields, ActionCaller, wait_for
+from conftest import off_loopback, unset_fields, ActionCaller, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -85,6 +86,10 @@ def collect(ros, tmp_path, graph, exp_id, **kw):
                         any(m.experiment_id == exp_id for m in tel.metrics), 30)
         blocks = tel.of(exp_id)
         monitor = [m for m in tel.metrics if m.experiment_id == exp_id][0]
+        # DDS stayed on loopback: UDP on 127.0.0.1 only, no shared memory (the project's profile)
+        for n, p in la.procs.items():
+            assert off_loopback(p.pid) == [], n
+        assert off_loopback(os.getpid()) == []
     finally:
         tel.close()
         codes = la.stop()

@@ -13,14 +13,24 @@ unset COLCON_PREFIX_PATH
 source "$ROOT/install/local_setup.bash"
 export PATH="$VENV/bin:$PATH"
 export VIRTUAL_ENV="$VENV"
-# DDS never leaves loopback (workplace rule).
-export ROS_LOCALHOST_ONLY=1
-# A 6 s participant lease (instead of 20 s: a killed process leaves the graph in about 6 s) and
-# writer heartbeats every 0.1 s (instead of 3 s).  Its UDP-only transport has no effect under
-# ROS_LOCALHOST_ONLY=1: rmw_fastrtps then uses shared memory plus UDP on loopback (see the README).
-export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$ROOT/src/piezo_bringup/config/fastdds_profile.xml}"
-export PIEZO_NUMBA_CACHE="$ROOT/build/numba-cache"
+# DDS never leaves loopback (workplace rule).  The project's Fast DDS profile does it: UDPv4 on
+# 127.0.0.1 only, no shared memory (discovery over the multicast group, on loopback), a 6 s
+# participant lease and writer heartbeats every 0.1 s.  ROS_LOCALHOST_ONLY (and its successor
+# ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) must then be unset: under it rmw_fastrtps replaces the
+# profile's transports with its own (shared memory plus UDP; see the README).  With a profile of
+# the caller's own, which this script cannot vouch for, or another RMW than Fast DDS,
+# ROS_LOCALHOST_ONLY=1 confines DDS instead.
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+PROFILE="$ROOT/src/piezo_bringup/config/fastdds_profile.xml"
+[ -r "$PROFILE" ] || { echo "with-env: $PROFILE is missing" >&2; exit 2; }
+if [ "$RMW_IMPLEMENTATION" = rmw_fastrtps_cpp ] \
+   && { [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] || [ "$FASTRTPS_DEFAULT_PROFILES_FILE" -ef "$PROFILE" ]; }; then
+  export FASTRTPS_DEFAULT_PROFILES_FILE="$PROFILE"
+  unset ROS_LOCALHOST_ONLY ROS_AUTOMATIC_DISCOVERY_RANGE ROS_STATIC_PEERS
+else
+  export ROS_LOCALHOST_ONLY=1
+fi
+export PIEZO_NUMBA_CACHE="$ROOT/build/numba-cache"
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   for id in $(seq 10 99 | shuf --random-source=<(yes "$$")); do
     exec {lockfd}>"/tmp/piezo-ros-domain-$id.lock"

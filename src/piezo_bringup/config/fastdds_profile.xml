@@ -3,13 +3,12 @@
   Fast DDS profile of every process the project starts (tools/with-env.sh exports it as
   FASTRTPS_DEFAULT_PROFILES_FILE).
 
-  * Transport: UDPv4 on the loopback interface only, no shared-memory transport.  NOTE: under
-    ROS_LOCALHOST_ONLY=1 (which tools/with-env.sh sets) rmw_fastrtps replaces these transports with
-    its own, shared memory plus UDPv4 on loopback: this section then has no effect (found
-    2026-12-16 from the dds.shm.* threads of every process; see the README).  Traffic stays on the
-    machine either way.  With ROS_LOCALHOST_ONLY=0 it takes effect: processes still discover each
-    other, every socket is on 127.0.0.1 (or the discovery multicast group), and the graph is as
-    fast (measured; the README has the numbers).
+  * Transport: UDPv4 on the loopback interface only, no shared memory: every socket of a process
+    is bound to 127.0.0.1 (discovery: the multicast group 239.255.0.1, joined on loopback).
+    ROS_LOCALHOST_ONLY (or ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) must be unset, as
+    tools/with-env.sh does: under it rmw_fastrtps replaces these transports with its own, shared
+    memory plus UDPv4 (with sockets also bound to 0.0.0.0 and the machine's address).
+    tests/test_dds_profile.py and tests/test_graph.py check the sockets of running processes.
   * Participant lease 6 s (announced every 0.5 s) instead of 20 s (every 3 s): a killed process
     leaves the ROS graph (node names, publisher and subscriber counts) after about 6 s; the monitor
     node and the loop node rely on that to name a node that is gone and to stop safely.  A 2 s
@@ -20,7 +19,8 @@
     node stopped by SIGINT answers its goal and spins for 1 s more before it exits; repairs that need
     a 3 s heartbeat never happen in that second.  tests/test_dds_profile.py: a reader stalled
     during a burst, the writer gone 1 s after its last sample: with 3 s the last sample never
-    arrives, with 0.1 s it does (the repair the rare goal left unanswered at a graph's SIGINT needs).
+    arrives, with 0.1 s it does, over shared memory (the repair the rare goal left unanswered at a
+    graph's SIGINT needs); over this UDP transport both periods repair that burst in time.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
