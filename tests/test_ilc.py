@@ -362,18 +362,30 @@ def test_coherent_band_ends_where_coherence_is_lost_not_at_a_lucky_point():
 def test_a_reference_the_stage_cannot_follow_is_reported_not_learned_faster():
     """payload (first mode 71.4 Hz), 150 Hz sine of 2 um: beyond the amplifier's slew, the stage
     moves far less than the model predicts for each learned change. The harmonic estimate does not
-    believe those pairs (L is not raised), and the result says where the stage did not respond."""
+    believe those pairs (L is not raised), the result says where the stage did not respond, and
+    learning stops once it is found saturated and ``saturation_patience`` trials bring no new best
+    (with 0 it runs every trial)."""
     from piezo_ident.identify import IdentificationSettings, SimulatedRunner, identify
     quick = IdentificationSettings(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
     model, _ = identify(SimulatedRunner("payload"), quick)
     ref = json.dumps({"kind": "sine", "frequency_hz": 150, "amplitude": 2, "offset": 6, "duration_s": 1.3,
                       "ramp_s": 0.2, "fade_s": 0.1})
-    res = IterativeLearning(model, "composite", ref, settle_s=0.5, settings=IlcSettings(trials=6)).run(
-        LoopTrialRunner(LoopRunner(SimulatedPlant("payload"), model)))
+    runs = {}
+    for patience in (0, 2):
+        runs[patience] = IterativeLearning(model, "composite", ref, settle_s=0.5,
+                                           settings=IlcSettings(trials=6, saturation_patience=patience)).run(
+            LoopTrialRunner(LoopRunner(SimulatedPlant("payload"), model)))
+    res, stops = runs[0], runs[2]
     errs = [t.e_rms_um for t in res.trials]
-    assert min(errs) > 0.8 * errs[0] and not res.stopped, errs       # nothing to learn, nothing blown up
+    assert len(errs) == 7 and min(errs) > 0.8 * errs[0] and not res.stopped, errs  # nothing to learn, nothing blown up
     assert 150.0 in res.harmonic["unresponsive_hz"]
     assert res.warnings and "150 Hz" in res.warnings[0] and "saturated" in res.warnings[0]
+    # the same trials until it stops (the simulation is seeded), the stop at the first trial allowed
+    n = len(stops.trials)
+    assert [t.e_rms_um for t in stops.trials] == errs[:n] and n < 7, stops.stopped
+    assert "saturated at 150 Hz" in stops.stopped and "best correction kept" in stops.stopped
+    assert n - 1 - stops.best_trial >= 2 and stops.best_trial == int(np.argmin(errs[:n]))
+    assert 150.0 in stops.harmonic["unresponsive_hz"]
     ok = IterativeLearning(model, "composite", ref.replace("150", "100"), settle_s=0.5,
                            settings=IlcSettings(trials=3)).run(LoopTrialRunner(LoopRunner(SimulatedPlant("payload"),
                                                                                           model)))

@@ -88,6 +88,9 @@ class IlcSettings:
     #                                   [1/this, this] in magnitude; L is divided by at most this
     harmonic_forgetting: float = 0.5  # weight of the earlier trial pairs in the estimate
     harmonic_max_phase_deg: float = 60.0  # a trial pair more than this from the model in phase is not used
+    saturation_patience: int = 2      # with the stage found saturated at a harmonic (the warning of
+    #                                   HarmonicEstimate), learning stops after this many trials without a
+    #                                   new best (0: never stops for it)
 
     def __post_init__(self):
         require_int_in_range("ILC trials", self.trials, 1, 1000)
@@ -104,6 +107,7 @@ class IlcSettings:
         require_in_range("ILC harmonic_snr", self.harmonic_snr, 1.0, 1e6)
         require_in_range("ILC harmonic_max_ratio", self.harmonic_max_ratio, 1.0, 100.0)
         require_in_range("ILC harmonic_forgetting", self.harmonic_forgetting, 0.0, 1.0)
+        require_int_in_range("ILC saturation_patience", self.saturation_patience, 0, 1000)
         require_in_range("ILC harmonic_max_phase_deg [deg]", self.harmonic_max_phase_deg, 0.0, 180.0)
 
 
@@ -735,6 +739,12 @@ class IterativeLearning:
                 break
             if self.harmonic is not None and prev is not None:
                 self.harmonic.update(prev, rec)
+                sat = self.harmonic.unresponsive_hz()
+                if sat and s.saturation_patience and k - best[2] >= s.saturation_patience:
+                    stopped = ("trial %d: the stage is saturated at %s Hz and %d trials brought no better one than "
+                               "trial %d (e_rms %.4g um): learning stopped, the best correction kept"
+                               % (k, ", ".join("%.0f" % f for f in sat), k - best[2], best[2], best[0]))
+                    break
             prev = rec
             base = np.zeros(n) if corr is None else np.asarray(corr.samples)
             corr = self.next_correction(base, rec, k + 1)

@@ -80,6 +80,8 @@ class LearningNode(Node):
                                 validator=lambda v: None if v else "must not be empty"),
             "margin": Param(0.2, "convergence margin demanded of the learning bandwidth", (0.0, 0.99)),
             "divergence_factor": Param(1.5, "a trial this much worse than the best stops learning", (1.0, 100.0)),
+            "saturation_patience": Param(2, "with the stage found saturated, trials without a new best before "
+                                         "learning stops (0: never)", (0, 1000)),
             "trial_timeout_s": Param(600.0, "longest wait for one trial, s", (1.0, 1e6)),
         })
         self.cb = ReentrantCallbackGroup()
@@ -120,7 +122,8 @@ class LearningNode(Node):
                 model = self.model
                 s = IlcSettings(trials=int(g.trials) or self.params["trials"], gain=float(g.gain) or 1.0,
                                 q_cutoff_hz=float(g.q_cutoff_hz) or None, margin=self.params["margin"],
-                                divergence_factor=self.params["divergence_factor"])
+                                divergence_factor=self.params["divergence_factor"],
+                                saturation_patience=self.params["saturation_patience"])
                 controller = g.controller or self.params["controller"]
                 ilc = IterativeLearning(model, controller, g.reference_json, float(g.settle_s), s)
                 rep = ilc.report
