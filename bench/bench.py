@@ -312,6 +312,14 @@ def bench_graph(tmp, repeat=3):
     return rows
 
 
+def udp_receive_buffer_errors():
+    """The machine's count of UDP datagrams dropped because a socket's receive buffer was full
+    (/proc/net/snmp ``Udp: RcvbufErrors``; every process on the machine counts)."""
+    with open("/proc/net/snmp") as f:
+        udp = [line.split() for line in f if line.startswith("Udp:")]
+    return int(udp[1][udp[0].index("RcvbufErrors")])
+
+
 def bench_shutdowns(tmp, n):
     """SIGINT to the whole multi-process graph in the middle of an experiment, ``n`` times (what
     Ctrl-C on a launch does under load): every process must exit 0 and the goal must be answered."""
@@ -322,6 +330,7 @@ def bench_shutdowns(tmp, n):
     bad, unanswered, asked_again = 0, 0, {}
     # 600 s of stage time: never over before the SIGINT
     ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 600.0}
+    drops = udp_receive_buffer_errors()
     for i in range(n):
         la = Launcher(log_dir=os.path.join(tmp, "shutdown-%d" % i))
         la.start_graph("multi", {})
@@ -349,8 +358,10 @@ def bench_shutdowns(tmp, n):
         r = out.get("r")
         answered = hasattr(r, "success")
         unanswered += not answered
-        print("bench: shutdown %d/%d: exit codes %s; asked again %s; goal: %s"
-              % (i + 1, n, codes, caller.asked_again, getattr(r, "message", repr(r))), flush=True)
+        print("bench: shutdown %d/%d: exit codes %s; asked again %s; UDP receive-buffer drops so far %d; goal: %s"
+              % (i + 1, n, codes, caller.asked_again, udp_receive_buffer_errors() - drops,
+                 getattr(r, "message", repr(r))), flush=True)
+    drops = udp_receive_buffer_errors() - drops
     return [row("graph_sigint_unclean_exits", float(bad), "graphs with a process exiting non-zero (of %d)" % n,
                 None, None, None),
             row("graph_sigint_unanswered_goals", float(unanswered), "goals left without a result (of %d)" % n,
@@ -359,7 +370,10 @@ def bench_shutdowns(tmp, n):
                 "result probes not answered in %.1f s, sent again (%d fresh clients)" % (PROBE_EVERY_S, n),
                 None, None, None),
             row("graph_sigint_results_asked_again", float(asked_again.get("result", 0)),
-                "results asked again: the goal was over, its result had not come (of %d)" % n, None, None, None)]
+                "results asked again: the goal was over, its result had not come (of %d)" % n, None, None, None),
+            row("graph_sigint_udp_receive_buffer_drops", float(drops),
+                "UDP datagrams dropped at a full receive buffer meanwhile (the machine's RcvbufErrors; DDS runs over "
+                "UDP on loopback)", None, None, None)]
 
 
 def bench_ilc(tmp, trials=10):

@@ -169,7 +169,7 @@ def test_crash_sigint_mid_experiment_every_node_exits_0_and_the_loop_ramps(ros, 
     if "result" in out:                  # the answer reached the client before the server was gone ...
         res = out["result"]
         assert not res.success and "shutting down" in res.message and "ramped to 0 V" in res.message, res.message
-    else:                                # ... or not (about 1 in 10 here, see README): told so, never left waiting
+    else:                                # ... or not (rare, see the README): told so, never left waiting
         assert "action server is gone" in str(out.get("error")), out
     u = np.concatenate([b[5] for b in blocks])
     assert blocks[-1][6] and u[-1] == 0.0                               # the last block: at the safe voltage
