@@ -17,11 +17,11 @@ SINE = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "
 class Telemetry:
     def __init__(self, ros):
         from piezo_msgs.msg import ExperimentSpec, TelemetryBlock, TrackingMetrics
-        from piezo_ros.common import BLOCK_QOS, SPEC_QOS
+        from piezo_ros.common import BLOCK_QOS, METRICS_QOS, SPEC_QOS
         self.blocks, self.metrics, self.specs = [], [], []
         self.lock = threading.Lock()
         self.subs = [ros.create_subscription(TelemetryBlock, "/piezo/telemetry", self._tel, BLOCK_QOS),
-                     ros.create_subscription(TrackingMetrics, "/piezo/metrics", self.metrics.append, 10),
+                     ros.create_subscription(TrackingMetrics, "/piezo/metrics", self.metrics.append, METRICS_QOS),
                      ros.create_subscription(ExperimentSpec, "/piezo/experiment", self.specs.append, SPEC_QOS)]
         self.ros = ros
 
@@ -234,3 +234,60 @@ def test_four_processes_in_lockstep_give_the_kernels_samples(ros, tmp_path):
     rec = bare_kernel(ref)
     assert pos.size == 2000
     assert np.array_equal(pos, rec.position_um) and np.array_equal(u, rec.u_v)
+
+
+def test_an_id_run_again_after_a_loop_restart_is_a_new_experiment_to_every_node(ros, tmp_path):
+    """A loop node refuses an experiment id it has run; once it is restarted, the id is new to it but
+    not to the nodes that stayed up, which tell the runs apart by their start (sample 0's time). The
+    second run gets its reference and feed-forward blocks, the monitor measures it (and does not
+    take its blocks for the first run's), and a recorder started after the first run records only
+    the second run's spec, telemetry and metrics -- not the first run's latched metrics."""
+    import signal
+    from rosbags.highlevel import AnyReader
+    from piezo_bringup.bags import read_telemetry
+    from piezo_bringup.launcher import GRAPHS, Launcher
+    from piezo_msgs.msg import TrackingMetrics
+    from piezo_ros.common import METRICS_QOS
+    metrics = []
+    sub = ros.create_subscription(TrackingMetrics, "/piezo/metrics", metrics.append, METRICS_QOS)
+    la = Launcher(log_dir=str(tmp_path / "logs"))
+    names = ("loop_node", "reference_node", "feedforward_node", "monitor_node", "recorder_node")
+    params = {n: GRAPHS["multi"][n] for n in names}
+    params["loop_node"] = dict(params["loop_node"], min_telemetry_subscribers=2)        # monitor, recorder
+
+    def restart(name):
+        old = la.procs.pop(name)
+        old.send_signal(signal.SIGINT)
+        assert old.wait(30) == 0, name
+        la.start(name, params[name])
+    try:
+        for n, p in params.items():
+            la.start(n, p)
+        la.wait_ready(60)
+        first = run_experiment(ros, "same-id", bag_path=str(tmp_path / "first"))
+        assert first.success, first.message
+        assert wait_for(lambda: (tmp_path / "first" / "metadata.yaml").exists(), 30), "bag not closed"
+        again = run_experiment(ros, "same-id")
+        assert not again.success and "used before" in again.message, again.message
+        restart("loop_node")
+        restart("recorder_node")
+        la.wait_ready(60)
+        second = run_experiment(ros, "same-id", bag_path=str(tmp_path / "second"))
+        assert second.success, second.message
+        assert wait_for(lambda: (tmp_path / "second" / "metadata.yaml").exists(), 30), "bag not closed"
+        assert wait_for(lambda: len([m for m in metrics if m.experiment_id == "same-id"]) == 2, 30), metrics
+    finally:
+        ros.destroy_subscription(sub)
+        codes = la.stop(check=False)
+    assert all(c == 0 for c in codes.values()), codes               # the monitor too
+    got = [m for m in metrics if m.experiment_id == "same-id"]
+    for m, res in zip(got, (first, second)):
+        assert m.complete and m.lost_blocks == 0 and m.samples_received == res.n_samples
+        assert m.e_rms_um == pytest.approx(res.metrics.e_rms_um, abs=1e-12)
+    with AnyReader([tmp_path / "second"]) as reader:
+        specs = [t for c, t, _ in reader.messages() if c.topic == "/piezo/experiment"]
+        stamps = [t for c, t, _ in reader.messages() if c.topic == "/piezo/metrics"]
+    assert len(specs) == 1 and len(stamps) == 1 and stamps[0] > specs[0], (specs, stamps)
+    t1, t2 = read_telemetry(tmp_path / "first"), read_telemetry(tmp_path / "second")
+    assert t2["complete"] and t2["position_um"].size == second.n_samples
+    assert np.array_equal(t1["reference_um"], t2["reference_um"])

@@ -37,11 +37,11 @@ def test_every_message_type_of_the_graph_has_every_field_with_a_value_set(ros, t
     from piezo_msgs.action import RunExperiment
     from piezo_msgs.msg import ExperimentSpec, FeedForwardBlock, PiezoModel, ReferenceBlock, BlockAck, \
         TelemetryBlock, TrackingMetrics
-    from piezo_ros.common import ACK_QOS, BLOCK_QOS, LATCHED_QOS, SPEC_QOS
+    from piezo_ros.common import ACK_QOS, BLOCK_QOS, LATCHED_QOS, METRICS_QOS, SPEC_QOS
     got = {}
     topics = [(ExperimentSpec, "/piezo/experiment", SPEC_QOS), (ReferenceBlock, "/piezo/reference", BLOCK_QOS),
               (FeedForwardBlock, "/piezo/feedforward", BLOCK_QOS), (TelemetryBlock, "/piezo/telemetry", BLOCK_QOS),
-              (TrackingMetrics, "/piezo/metrics", 10), (PiezoModel, "/piezo/model", LATCHED_QOS),
+              (TrackingMetrics, "/piezo/metrics", METRICS_QOS), (PiezoModel, "/piezo/model", LATCHED_QOS),
               (BlockAck, "/piezo/block_ack", ACK_QOS)]
 
     def keep(m):

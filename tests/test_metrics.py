@@ -176,3 +176,21 @@ def test_repeatable_error_against_its_closed_form():
     assert repeatable_error(e[:700], 0, P) is None
     with pytest.raises(ValueError):
         repeatable_error(e, 0, P, np.zeros(n, dtype=bool))
+
+
+def test_the_monitors_tally_counts_a_block_behind_as_a_gap_and_measures_on():
+    """A block that comes again or belongs to another run is not measured (the accumulator refuses
+    samples out of order); the tally says so and the node goes on (a monitor exited on it once)."""
+    from piezo_bringup.monitor_node import ExperimentTally
+    rng = np.random.default_rng(3)
+    e = rng.normal(0.0, 0.01, 3000)
+    flags = np.zeros(1000, np.uint32)
+    t, ref = ExperimentTally("x", 3000, 0), ExperimentTally("ref", 3000, 0)
+    for seq in range(3):
+        ref.add(seq, 1000 * seq, e[1000 * seq:1000 * (seq + 1)], flags, seq == 2)
+    t.add(0, 0, e[:1000], flags, False)
+    t.add(1, 1000, e[1000:2000], flags, False)
+    assert t.add(0, 0, e[:1000], flags, False) is not None              # again: a gap, not an exception
+    t.add(2, 2000, e[2000:], flags, True)
+    assert t.lost_blocks >= 1 and not t.complete
+    assert t.metrics() == ref.metrics() and ref.complete

@@ -149,6 +149,21 @@ def test_cancel_and_shutdown_ramp_to_safe_and_say_where(canceled):
     assert np.array_equal(u[:3000], _kernel("composite").u_v[:3000])
 
 
+def test_an_experiment_id_used_before_is_refused_and_an_empty_one_is_made_unique():
+    """An id names one experiment's telemetry, metrics and bag everywhere in the graph."""
+    runner = _runner()
+    assert runner.run(_request(experiment_id="once")).success
+    io = Recording()
+    res = runner.run(_request("pi_notch", experiment_id="once"), io)
+    assert res.status == "refused" and "'once' was used before" in res.message, res.message
+    assert not io.blocks and not io.specs
+    bad = runner.run(_request("magic", experiment_id="fresh"))          # refused for what it is ...
+    assert bad.status == "refused" and "unknown controller" in bad.message
+    assert runner.run(_request(experiment_id="fresh")).success           # ... and the id is still free
+    ids = [runner.run(_request()).experiment_id for _ in range(2)]
+    assert ids[0] and ids[1] and ids[0] != ids[1]
+
+
 def test_servo_off_refuses_feedback_but_not_open_loop():
     runner = _runner()
     runner.set_servo(False)

@@ -18,9 +18,9 @@ from rclpy.node import Node
 
 from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
-from piezo_ros.common import (BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY, EarlyMessages,
-                              Param, ParameterSet, as_numpy, block_acker)
-from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
+from piezo_ros.common import (BLOCK_QOS, METRICS_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY,
+                              EarlyMessages, Param, ParameterSet, as_numpy, block_acker)
+from piezo_ros.conversions import run_start_ns, sample_time_ns, spec_from_msg, time_msg
 
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
 
@@ -46,13 +46,18 @@ class ExperimentTally:
         self.done = False
 
     def add(self, seq, first, error, flags, last):
-        """Returns a gap description when blocks are missing before this one, else None."""
+        """Returns a gap description when blocks are missing before this one, else None.  A block
+        behind the ones before it (it came again, or belongs to something else) is counted as a
+        gap and not measured."""
         gap = None
+        behind = first < self.next_sample
         if seq != self.next_seq or first != self.next_sample:
             missing = max(seq - self.next_seq, 1)
             self.lost_blocks += missing
             gap = "expected block %d (sample %d), got block %d (sample %d)" % (self.next_seq, self.next_sample, seq,
                                                                                first)
+        if behind:
+            return gap
         self.next_seq = seq + 1
         self.next_sample = first + error.size
         self.received += error.size
@@ -90,7 +95,7 @@ class MonitorNode(Node):
         self.watch = [n.strip() for n in self.params["watch_nodes"].split(",") if n.strip()]
         self.seen_nodes = set()
         self.gone_nodes = set()
-        self.pub_metrics = self.create_publisher(TrackingMetrics, TOPIC_METRICS, 10)
+        self.pub_metrics = self.create_publisher(TrackingMetrics, TOPIC_METRICS, METRICS_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
         self.create_subscription(TelemetryBlock, TOPIC_TELEMETRY, self._on_telemetry, BLOCK_QOS)
@@ -104,6 +109,12 @@ class MonitorNode(Node):
         self.create_timer(0.5, self._unannounced)
 
     def _on_spec(self, msg):
+        t0 = (self.specs.get(msg.experiment_id) or {}).get("t0_ns")
+        if t0 is not None:
+            if t0 >= run_start_ns(msg):
+                return              # announced again (latched), or an earlier run of the id
+            self.specs.pop(msg.experiment_id)      # a new run of the id (a restarted loop node)
+            self.tallies.pop(msg.experiment_id, None)
         if msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies:
             self.acker.announce(msg.experiment_id)
         self.specs[msg.experiment_id] = spec_from_msg(msg)
@@ -115,13 +126,20 @@ class MonitorNode(Node):
     def _unannounced(self, grace_s=10.0):
         """Telemetry whose announcement never came: tallied without a settle window, after a grace."""
         for exp_id in self.early.waiting_longer_than(grace_s):
-            self.specs.setdefault(exp_id, {})
+            if self.specs.get(exp_id):          # the announcement of an earlier run: not this one's
+                self.tallies.pop(exp_id, None)
+            self.specs[exp_id] = {}
             self.get_logger().warning("experiment %s was never announced: metrics over all its samples" % exp_id)
             for m in self.early.release(exp_id):
                 self._on_telemetry(m)
 
     def _on_telemetry(self, msg):
-        if msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies:
+        spec = self.specs.get(msg.experiment_id)
+        t0 = spec.get("t0_ns") if spec else None
+        if t0 is not None and run_start_ns(msg) < t0:
+            return                                      # an earlier run of the id: over
+        if (msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies) or \
+                (t0 is not None and run_start_ns(msg) > t0):
             self.early.hold(msg.experiment_id, msg)     # the announcement is on another topic: any order
             return
         t = self.tallies.get(msg.experiment_id)

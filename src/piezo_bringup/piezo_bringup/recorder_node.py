@@ -26,15 +26,15 @@ import importlib
 
 from rclpy.node import Node
 
-from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param,
+from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, METRICS_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param,
                               ParameterSet, block_acker)
-from piezo_ros.conversions import decimation, loop_samples_cdr, stamp_ns
+from piezo_ros.conversions import decimation, loop_samples_cdr, run_start_ns, stamp_ns
 
 from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore
 
 __all__ = ["RecorderNode", "main"]
 
-QOS = {"/piezo/model": LATCHED_QOS, "/piezo/experiment": SPEC_QOS}
+QOS = {"/piezo/model": LATCHED_QOS, "/piezo/experiment": SPEC_QOS, "/piezo/metrics": METRICS_QOS}
 
 
 TAGGED = ("/piezo/reference", "/piezo/feedforward", "/piezo/telemetry", "/piezo/metrics", "/piezo/experiment")
@@ -69,7 +69,8 @@ class RecorderNode(Node):
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
         self.bags = {}          # experiment_id -> _ExperimentBag
         self.early = EarlyMessages(self.params["max_early_messages"])   # (topic, t, data) before the spec
-        self.unrecorded = {}     # experiments announced without a bag_path, or whose bag is closed (the newest)
+        self.unrecorded = {}     # experiments announced without a bag_path, or whose bag is closed (the newest):
+        #                          experiment id -> the start of its run, ns
         self.latest_model = None
         self.acker = block_acker(self, "/piezo/telemetry")      # flow control: a simulation waits for what was recorded
         for topic, ty in RECORDED_TOPICS.items():
@@ -94,18 +95,42 @@ class RecorderNode(Node):
             for b in self.bags.values():
                 b.writer.write(topic, now, data)
             return
-        msg = self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic])
+        self._route(topic, now, data, self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic]))
+
+    def _run_start(self, exp_id):
+        """The start of the run of ``exp_id`` this recorder knows (ns), or None."""
+        bag = self.bags.get(exp_id)
+        return bag.t0_ns if bag is not None else self.unrecorded.get(exp_id)
+
+    def _route(self, topic, now, data, msg):
         exp_id = msg.experiment_id
+        known = self._run_start(exp_id)
         if topic == "/piezo/experiment":
-            if exp_id in self.bags or exp_id in self.unrecorded:
-                return                   # announced again (a latched spec re-delivered): nothing new
+            if known is not None:
+                if known >= now:
+                    return               # announced again (a latched spec re-delivered), or an earlier run
+                if exp_id in self.bags:  # a new run of the id (a restarted loop node) while its bag is open
+                    self.get_logger().warning("experiment %s announced again, with a later start: bag %s closed, "
+                                              "a new run begins" % (exp_id, self.bags[exp_id].writer.path))
+                    self._close(exp_id)
+                self.unrecorded.pop(exp_id, None)
             self.acker.announce(exp_id)
             if msg.bag_path:
                 self._open(exp_id, msg.bag_path, now, data, msg)
             else:
-                self._unrecorded(exp_id)
+                self._unrecorded(exp_id, now)
                 self.early.discard(exp_id)
             return
+        if known is not None:
+            # metrics are stamped at their run's end, blocks carry its start: a latched message of an
+            # earlier run of the id (a recorder started later) is not this run's; a block of a later one
+            # waits for its announcement
+            start = now if topic == "/piezo/metrics" else run_start_ns(msg)
+            if start < known:
+                return
+            if start > known and topic != "/piezo/metrics":
+                self.early.hold(exp_id, (topic, now, data))
+                return
         bag = self.bags.get(exp_id)
         if bag is None:
             if exp_id not in self.unrecorded:
@@ -138,19 +163,18 @@ class RecorderNode(Node):
             w = BagWriter(path, self.ts)
         except (OSError, FileExistsError) as exc:
             self.get_logger().error("experiment %s not recorded: %s" % (exp_id, exc))
-            self._unrecorded(exp_id)
+            self._unrecorded(exp_id, stamp_ns(spec.header.stamp))
             return
         every = decimation(1.0 / spec.sample_period_s, self.params["sample_topic_rate_hz"])
-        bag = self.bags[exp_id] = _ExperimentBag(w, stamp_ns(spec.header.stamp), every)
+        self.bags[exp_id] = _ExperimentBag(w, stamp_ns(spec.header.stamp), every)
         if self.latest_model is not None:
             w.write("/piezo/model", *self.latest_model)
         w.write("/piezo/experiment", now, spec_data)
         for topic, t, data in self.early.release(exp_id):
-            if exp_id in self.bags:
-                self._write(exp_id, bag, topic, t, data, self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic]))
+            self._route(topic, t, data, self.ts.deserialize_cdr(data, RECORDED_TOPICS[topic]))
 
-    def _unrecorded(self, exp_id, keep=4096):
-        self.unrecorded[exp_id] = True
+    def _unrecorded(self, exp_id, t0_ns, keep=4096):
+        self.unrecorded[exp_id] = int(t0_ns)
         while len(self.unrecorded) > keep:          # bounded, however many experiments run
             self.unrecorded.pop(next(iter(self.unrecorded)))
 
@@ -172,8 +196,8 @@ class RecorderNode(Node):
 
     def _close(self, exp_id):
         bag = self.bags.pop(exp_id, None)
-        self._unrecorded(exp_id)      # what comes after the close is not held for a bag that will not reopen
-        if bag is not None:
+        if bag is not None:           # what comes after the close is not held for a bag that will not reopen
+            self._unrecorded(exp_id, bag.t0_ns)
             bag.writer.close()
             self.get_logger().info("bag %s closed (%d messages)" % (bag.writer.path, bag.writer.count))
 

@@ -718,6 +718,8 @@ class LoopRunner:
         Sensor guard and safe state (default :meth:`GuardParams.for_stage` of the plant's stage).
     """
 
+    USED_IDS_KEPT = 100000     # a reused id among this many is refused (about 10 MB at most)
+
     def __init__(self, plant, model, guard=None):
         if not isinstance(plant, Plant):
             raise PiezoValueError("plant must be a Plant (SimulatedPlant, BridgePlant), got %r" % type(plant).__name__)
@@ -730,6 +732,7 @@ class LoopRunner:
         self._pending = None                 # a model handed over by another thread
         self._pending_lock = threading.Lock()
         self._counter = itertools.count(1)
+        self._used_ids = collections.OrderedDict()   # experiment ids run so far (the newest USED_IDS_KEPT)
         self.corrections = CorrectionStore()   # learned corrections experiments may name
 
     @property
@@ -886,9 +889,16 @@ class LoopRunner:
                     raise PiezoValueError("servo is off: controller %r needs feedback" % request.controller)
                 if source is not None and self.plant.kind == "bridge":
                     raise PiezoValueError("a bridge streams the feed-forward computed in process")
+                if exp.experiment_id in self._used_ids:
+                    raise PiezoValueError("experiment id %r was used before by this loop: an id names one "
+                                          "experiment's telemetry, metrics and bag, so give each its own"
+                                          % exp.experiment_id)
             except Exception as exc:            # whatever is behind it, the answer says what is wrong
                 return ExperimentResult("refused", str(exc) or "%s (no message)" % type(exc).__name__,
                                         experiment_id=request.experiment_id, controller=request.controller)
+            self._used_ids[exp.experiment_id] = True
+            while len(self._used_ids) > self.USED_IDS_KEPT:
+                self._used_ids.popitem(last=False)
             return self._run(exp, io, source, options)
         finally:
             self.busy.release()

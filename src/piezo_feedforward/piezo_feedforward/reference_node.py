@@ -13,7 +13,7 @@ from rclpy.node import Node
 from piezo_ros.common import (ACK_QOS, BLOCK_QOS, SPEC_QOS, TOPIC_BLOCK_ACK, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD,
                               TOPIC_REFERENCE, Param, ParameterSet, to_array_d)
 from piezo_ros.flow import ACK_EVERY, WINDOW_BLOCKS, ConsumerWindow
-from piezo_ros.conversions import sample_time_ns, spec_from_msg, time_msg
+from piezo_ros.conversions import run_start_ns, sample_time_ns, spec_from_msg, time_msg
 
 from .experiment import reference_blocks, signal_from_spec
 
@@ -37,14 +37,16 @@ class ReferenceNode(Node):
         self.create_subscription(BlockAck, TOPIC_BLOCK_ACK, self._on_ack, ACK_QOS)
         self.pub = self.create_publisher(ReferenceBlock, TOPIC_REFERENCE, BLOCK_QOS)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
-        self._seen = {}             # experiments announced (the newest 4096: bounded)
+        self._seen = {}             # experiment id -> start of its run, ns (the newest 4096: bounded)
         self._queue = []            # generators of pending experiments
         self.create_timer(0.01, self._tick)
 
     def _on_spec(self, msg):
-        if msg.experiment_id in self._seen:
-            return
-        self._seen[msg.experiment_id] = True
+        t0 = run_start_ns(msg)
+        if self._seen.get(msg.experiment_id, t0 - 1) >= t0:
+            return                  # announced again (latched), or an earlier run of the id
+        self._seen.pop(msg.experiment_id, None)
+        self._seen[msg.experiment_id] = t0       # a new run of a known id too (a restarted loop node)
         while len(self._seen) > 4096:
             self._seen.pop(next(iter(self._seen)))
         spec = spec_from_msg(msg)

@@ -90,6 +90,7 @@ class LearningNode(Node):
         self.pub = self.create_publisher(LearnedCorrection, TOPIC_CORRECTION, CORRECTION_QOS)
         self.busy = threading.Lock()
         self.count = 0
+        self.token = "%x" % (time.time_ns() // 1_000_000)   # this process's: trial ids never repeat a restart's
         self.worker = Worker(self, "learning")
         ActionServer(self, LearnReference, ACTION_LEARN, execute_callback=self._execute, callback_group=self.cb,
                      goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() or self.worker.stopping.is_set()
@@ -115,7 +116,7 @@ class LearningNode(Node):
     def _execute_blocking(self, goal_handle):
         g = goal_handle.request
         with self.busy:
-            self.count += 1                     # trial ids: learn<count>-<reference digest>-trial<k>
+            self.count += 1                     # trial ids: learn<token>.<count>-<reference digest>-trial<k>
             try:
                 if self.model is None:
                     raise ValueError("no model on %s yet" % TOPIC_MODEL)
@@ -148,7 +149,7 @@ class LearningNode(Node):
                 try:
                     res = ilc.run(GraphTrialRunner(caller, self._publish, model, self.params["trial_timeout_s"]),
                                   progress=progress, bag_path=(lambda k: "%s_trial%02d" % (prefix, k)) if prefix
-                                  else None, id_prefix="learn%d-%s" % (self.count, hashlib.sha256(
+                                  else None, id_prefix="learn%s.%d-%s" % (self.token, self.count, hashlib.sha256(
                                       ilc.reference_json.encode()).hexdigest()[:8]))
                 finally:
                     caller.close()

@@ -50,6 +50,12 @@ ACK_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPoli
 # Experiment announcements: latched too, a few kept.
 SPEC_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=16,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Tracking metrics, one message per experiment: latched, a few kept.  The monitor publishes them
+# once, at the experiment's end, and nothing makes its writer wait for a reader that is still being
+# matched (a recorder or a client that joined with the experiment): volatile, such a reader could
+# miss them; latched, they reach it once matched.
+METRICS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=16,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Learned corrections: latched, the last few reach a loop node that starts later.
 CORRECTION_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=8,
                             durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -15,7 +15,8 @@ from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from .common import as_numpy, to_array_d, to_array_u32
 
 __all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg", "experiment_result_msg",
-           "time_msg", "stamp_ns", "sample_time_ns", "decimation", "loop_sample_msgs", "loop_samples_cdr"]
+           "time_msg", "stamp_ns", "sample_time_ns", "run_start_ns", "decimation", "loop_sample_msgs",
+           "loop_samples_cdr"]
 
 
 def _pi_msg(m, key):
@@ -211,6 +212,18 @@ def stamp_ns(stamp):
 def sample_time_ns(t0_ns, k, period_s):
     """Time of sample ``k`` of an experiment that started at ``t0_ns``."""
     return int(t0_ns) + int(round(int(k) * float(period_s) * 1e9))
+
+
+def run_start_ns(msg):
+    """When sample 0 of the run ``msg`` belongs to was taken, ns: an ExperimentSpec's stamp, or a
+    block's (reference, feed-forward, telemetry) stamp less its first sample's offset.
+
+    Experiment ids are unique among the experiments of one loop node's lifetime (it refuses one used
+    before); after a restart of the loop node an id may come again, and this tells the runs apart."""
+    ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    if not hasattr(msg, "first_sample"):
+        return ns
+    return ns - sample_time_ns(0, msg.first_sample, msg.sample_period_s)
 
 
 def decimation(sample_rate_hz, rate_hz):
