@@ -20,7 +20,7 @@ from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
 from piezo_ros.common import (BLOCK_QOS, METRICS_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY,
                               EarlyMessages, Param, ParameterSet, as_numpy, block_acker)
-from piezo_ros.conversions import run_start_ns, sample_time_ns, spec_from_msg, time_msg
+from piezo_ros.conversions import EARLIER, LATER, SAME, run_order, sample_time_ns, spec_from_msg, time_msg
 
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
 
@@ -109,11 +109,11 @@ class MonitorNode(Node):
         self.create_timer(0.5, self._unannounced)
 
     def _on_spec(self, msg):
-        t0 = (self.specs.get(msg.experiment_id) or {}).get("t0_ns")
-        if t0 is not None:
-            if t0 >= run_start_ns(msg):
-                return              # announced again (latched), or an earlier run of the id
-            self.specs.pop(msg.experiment_id)      # a new run of the id (a restarted loop node)
+        order = run_order(self._start(msg.experiment_id), msg)
+        if order in (EARLIER, SAME):
+            return                  # an earlier run of the id, or announced again (latched)
+        if order == LATER:          # a new run of the id (a restarted loop node)
+            self.specs.pop(msg.experiment_id)
             self.tallies.pop(msg.experiment_id, None)
         if msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies:
             self.acker.announce(msg.experiment_id)
@@ -133,13 +133,15 @@ class MonitorNode(Node):
             for m in self.early.release(exp_id):
                 self._on_telemetry(m)
 
+    def _start(self, experiment_id):
+        """The start of the announced run of ``experiment_id`` (ns), or None."""
+        return (self.specs.get(experiment_id) or {}).get("t0_ns")
+
     def _on_telemetry(self, msg):
-        spec = self.specs.get(msg.experiment_id)
-        t0 = spec.get("t0_ns") if spec else None
-        if t0 is not None and run_start_ns(msg) < t0:
+        order = run_order(self._start(msg.experiment_id), msg)
+        if order == EARLIER:
             return                                      # an earlier run of the id: over
-        if (msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies) or \
-                (t0 is not None and run_start_ns(msg) > t0):
+        if (msg.experiment_id not in self.specs and msg.experiment_id not in self.tallies) or order == LATER:
             self.early.hold(msg.experiment_id, msg)     # the announcement is on another topic: any order
             return
         t = self.tallies.get(msg.experiment_id)

@@ -28,7 +28,7 @@ from rclpy.node import Node
 
 from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, METRICS_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param,
                               ParameterSet, block_acker)
-from piezo_ros.conversions import decimation, loop_samples_cdr, run_start_ns, stamp_ns
+from piezo_ros.conversions import EARLIER, LATER, SAME, decimation, loop_samples_cdr, run_order, stamp_ns
 
 from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore
 
@@ -106,9 +106,10 @@ class RecorderNode(Node):
         exp_id = msg.experiment_id
         known = self._run_start(exp_id)
         if topic == "/piezo/experiment":
-            if known is not None:
-                if known >= now:
-                    return               # announced again (a latched spec re-delivered), or an earlier run
+            order = run_order(known, msg)
+            if order in (EARLIER, SAME):
+                return                   # an earlier run of the id, or announced again (a latched spec)
+            if order == LATER:
                 if exp_id in self.bags:  # a new run of the id (a restarted loop node) while its bag is open
                     self.get_logger().warning("experiment %s announced again, with a later start: bag %s closed, "
                                               "a new run begins" % (exp_id, self.bags[exp_id].writer.path))
@@ -121,14 +122,16 @@ class RecorderNode(Node):
                 self._unrecorded(exp_id, now)
                 self.early.discard(exp_id)
             return
-        if known is not None:
-            # metrics are stamped at their run's end, blocks carry its start: a latched message of an
-            # earlier run of the id (a recorder started later) is not this run's; a block of a later one
-            # waits for its announcement
-            start = now if topic == "/piezo/metrics" else run_start_ns(msg)
-            if start < known:
+        if topic == "/piezo/metrics":
+            # stamped at its run's end: a latched one of an earlier run of the id (a recorder started
+            # later) is older than the run it would be filed with
+            if known is not None and now < known:
                 return
-            if start > known and topic != "/piezo/metrics":
+        else:
+            order = run_order(known, msg)
+            if order == EARLIER:
+                return                   # a block of an earlier run of the id: over
+            if order == LATER:           # a block of a later run: it waits for its announcement
                 self.early.hold(exp_id, (topic, now, data))
                 return
         bag = self.bags.get(exp_id)

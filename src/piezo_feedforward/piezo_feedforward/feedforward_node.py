@@ -14,7 +14,7 @@ from rclpy.node import Node
 from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, MODEL_PARAMS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD,
                               TOPIC_MODEL, TOPIC_REFERENCE, EarlyMessages, Outbox, ParameterSet, as_numpy,
                               model_from_params, to_array_d)
-from piezo_ros.conversions import msg_to_model, run_start_ns, spec_from_msg
+from piezo_ros.conversions import EARLIER, SAME, msg_to_model, run_order, spec_from_msg
 
 from .experiment import ExperimentFeedForward, warm_up
 
@@ -44,9 +44,8 @@ class FeedForwardNode(Node):
             self.get_logger().error("rejected model message: %s" % exc)
 
     def _on_spec(self, msg):
-        known = self.experiments.get(msg.experiment_id)
-        if known is not None and known.spec["t0_ns"] >= run_start_ns(msg):
-            return                  # announced again (latched), or an earlier run of the id
+        if run_order(self._start(msg.experiment_id), msg) in (EARLIER, SAME):
+            return                  # an earlier run of the id, or announced again (latched)
         self.experiments.pop(msg.experiment_id, None)     # a new run of a known id (a restarted loop node)
         if self.pending_model is not None:
             self.model, self.pending_model = self.pending_model, None
@@ -59,12 +58,15 @@ class FeedForwardNode(Node):
         for m in self.early.release(msg.experiment_id):
             self._on_reference(m)
 
+    def _start(self, experiment_id):
+        exp = self.experiments.get(experiment_id)
+        return exp.spec["t0_ns"] if exp is not None else None
+
     def _on_reference(self, msg):
-        exp = self.experiments.get(msg.experiment_id)
-        if exp is not None and run_start_ns(msg) != exp.spec["t0_ns"]:
-            if run_start_ns(msg) < exp.spec["t0_ns"]:
-                return          # an earlier run of the id: over
-            exp = None          # a new run of the id, announced after its first blocks
+        order = run_order(self._start(msg.experiment_id), msg)
+        if order == EARLIER:
+            return              # an earlier run of the id: over
+        exp = self.experiments.get(msg.experiment_id) if order == SAME else None
         if exp is None:         # its announcement is still on the way (another publisher, another order)
             if not self.early.hold(msg.experiment_id, msg):
                 self.get_logger().error("reference blocks of unannounced experiment %s: too many, dropped"

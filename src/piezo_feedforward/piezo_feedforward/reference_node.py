@@ -13,7 +13,7 @@ from rclpy.node import Node
 from piezo_ros.common import (ACK_QOS, BLOCK_QOS, SPEC_QOS, TOPIC_BLOCK_ACK, TOPIC_EXPERIMENT, TOPIC_FEEDFORWARD,
                               TOPIC_REFERENCE, Param, ParameterSet, to_array_d)
 from piezo_ros.flow import ACK_EVERY, WINDOW_BLOCKS, ConsumerWindow
-from piezo_ros.conversions import run_start_ns, sample_time_ns, spec_from_msg, time_msg
+from piezo_ros.conversions import EARLIER, SAME, run_order, run_start_ns, sample_time_ns, spec_from_msg, time_msg
 
 from .experiment import reference_blocks, signal_from_spec
 
@@ -42,11 +42,10 @@ class ReferenceNode(Node):
         self.create_timer(0.01, self._tick)
 
     def _on_spec(self, msg):
-        t0 = run_start_ns(msg)
-        if self._seen.get(msg.experiment_id, t0 - 1) >= t0:
-            return                  # announced again (latched), or an earlier run of the id
+        if run_order(self._seen.get(msg.experiment_id), msg) in (EARLIER, SAME):
+            return                  # an earlier run of the id, or announced again (latched)
         self._seen.pop(msg.experiment_id, None)
-        self._seen[msg.experiment_id] = t0       # a new run of a known id too (a restarted loop node)
+        self._seen[msg.experiment_id] = run_start_ns(msg)    # a new run of a known id too (a restarted loop node)
         while len(self._seen) > 4096:
             self._seen.pop(next(iter(self._seen)))
         spec = spec_from_msg(msg)

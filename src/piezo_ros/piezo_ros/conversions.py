@@ -15,7 +15,7 @@ from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from .common import as_numpy, to_array_d, to_array_u32
 
 __all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg", "experiment_result_msg",
-           "time_msg", "stamp_ns", "sample_time_ns", "run_start_ns", "decimation", "loop_sample_msgs",
+           "time_msg", "stamp_ns", "sample_time_ns", "run_start_ns", "run_order", "decimation", "loop_sample_msgs",
            "loop_samples_cdr"]
 
 
@@ -220,10 +220,23 @@ def run_start_ns(msg):
 
     Experiment ids are unique among the experiments of one loop node's lifetime (it refuses one used
     before); after a restart of the loop node an id may come again, and this tells the runs apart."""
-    ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    ns = stamp_ns(msg.header.stamp)
     if not hasattr(msg, "first_sample"):
         return ns
     return ns - sample_time_ns(0, msg.first_sample, msg.sample_period_s)
+
+
+EARLIER, SAME, LATER = -1, 0, 1
+
+
+def run_order(known_start_ns, msg):
+    """Where the run of ``msg`` stands against the run of its id a node knows (started at
+    ``known_start_ns``; None: none known): EARLIER (over: drop it), SAME, or LATER (a new run of the
+    id: an announcement takes it on, a block waits for its announcement).  None when nothing is known."""
+    if known_start_ns is None:
+        return None
+    d = run_start_ns(msg) - int(known_start_ns)
+    return EARLIER if d < 0 else LATER if d > 0 else SAME
 
 
 def decimation(sample_rate_hz, rate_hz):
