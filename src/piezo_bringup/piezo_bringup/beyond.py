@@ -307,6 +307,10 @@ def beyond_markdown(result):
     if warned:
         lines += ["", "ILC warnings:", ""]
         lines += ["- %s, %s: %s" % (x["stage"], x["reference"], "; ".join(x["warnings"])) for x in warned]
+    stopped = [x for x in result["learning"] if "q_cutoff_hz" in x and x.get("status", "ok") != "ok"]
+    if stopped:
+        lines += ["", "ILC stopped early, the best trial's correction kept (\"ILC last\" is the last trial run):", ""]
+        lines += ["- %s, %s: %s" % (x["stage"], x["reference"], x["status"]) for x in stopped]
     if steps:
         def ms(x):
             return "not settled" if x is None or not math.isfinite(x) else "%.1f ms" % (1e3 * x)
