@@ -330,7 +330,7 @@ def bench_shutdowns(tmp, n):
     bad, unanswered, asked_again = 0, 0, {}
     # 600 s of stage time: never over before the SIGINT
     ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 600.0}
-    drops = udp_receive_buffer_errors()
+    drops_before = udp_receive_buffer_errors()
     for i in range(n):
         la = Launcher(log_dir=os.path.join(tmp, "shutdown-%d" % i))
         la.start_graph("multi", {})
@@ -359,9 +359,9 @@ def bench_shutdowns(tmp, n):
         answered = hasattr(r, "success")
         unanswered += not answered
         print("bench: shutdown %d/%d: exit codes %s; asked again %s; UDP receive-buffer drops so far %d; goal: %s"
-              % (i + 1, n, codes, caller.asked_again, udp_receive_buffer_errors() - drops,
+              % (i + 1, n, codes, caller.asked_again, udp_receive_buffer_errors() - drops_before,
                  getattr(r, "message", repr(r))), flush=True)
-    drops = udp_receive_buffer_errors() - drops
+    drops = udp_receive_buffer_errors() - drops_before
     return [row("graph_sigint_unclean_exits", float(bad), "graphs with a process exiting non-zero (of %d)" % n,
                 None, None, None),
             row("graph_sigint_unanswered_goals", float(unanswered), "goals left without a result (of %d)" % n,

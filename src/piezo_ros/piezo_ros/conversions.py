@@ -230,9 +230,9 @@ EARLIER, SAME, LATER = -1, 0, 1
 
 
 def run_order(known_start_ns, msg):
-    """Where the run of ``msg`` stands against the run of its id a node knows (started at
-    ``known_start_ns``; None: none known): EARLIER (over: drop it), SAME, or LATER (a new run of the
-    id: an announcement takes it on, a block waits for its announcement).  None when nothing is known."""
+    """Where the run of ``msg`` stands against the run of its id a node knows, started at
+    ``known_start_ns``: EARLIER (over: drop it), SAME, or LATER (a new run of the id: an announcement
+    takes it on, a block waits for its announcement).  None when the node knows none."""
     if known_start_ns is None:
         return None
     d = run_start_ns(msg) - int(known_start_ns)
