@@ -327,7 +327,7 @@ def bench_shutdowns(tmp, n):
     from piezo_bringup.launcher import Launcher
     from piezo_msgs.action import RunExperiment
     from piezo_ros.client import PROBE_EVERY_S, ActionCaller
-    bad, unanswered, asked_again = 0, 0, {}
+    bad, unanswered, asked_again, hung = 0, 0, {}, 0
     # 600 s of stage time: never over before the SIGINT
     ref = {"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 600.0}
     drops_before = udp_receive_buffer_errors()
@@ -355,14 +355,19 @@ def bench_shutdowns(tmp, n):
         caller.close()
         asked_again = {k: asked_again.get(k, 0) + v for k, v in caller.asked_again.items()}
         bad += any(c != 0 for c in codes.values())
+        hung += len(la.teardown_hung)
         r = out.get("r")
         answered = hasattr(r, "success")
         unanswered += not answered
-        print("bench: shutdown %d/%d: exit codes %s; asked again %s; UDP receive-buffer drops so far %d; goal: %s"
-              % (i + 1, n, codes, caller.asked_again, udp_receive_buffer_errors() - drops_before,
-                 getattr(r, "message", repr(r))), flush=True)
+        print("bench: shutdown %d/%d: exit codes %s; DDS teardowns hung %s; asked again %s; UDP receive-buffer "
+              "drops so far %d; goal: %s" % (i + 1, n, codes, la.teardown_hung or "none", caller.asked_again,
+                                             udp_receive_buffer_errors() - drops_before,
+                                             getattr(r, "message", repr(r))), flush=True)
     drops = udp_receive_buffer_errors() - drops_before
     return [row("graph_sigint_unclean_exits", float(bad), "graphs with a process exiting non-zero (of %d)" % n,
+                None, None, None),
+            row("graph_sigint_teardown_hangs", float(hung),
+                "processes whose DDS teardown hung and that exited by their guard (of %d graphs of 7)" % n,
                 None, None, None),
             row("graph_sigint_unanswered_goals", float(unanswered), "goals left without a result (of %d)" % n,
                 None, None, None),

@@ -223,3 +223,56 @@ def test_crash_monitor_killed_the_loop_says_nobody_watches(ros, tmp_path):
         codes = la.stop(check=False)
     assert codes["monitor_node"] == -signal.SIGKILL and codes["loop_node"] == 0
     assert "monitor gone: monitor_node" in open(tmp_path / "logs" / "loop_node.log").read()
+
+
+GUARDED_NODE = r'''
+import sys, threading
+from rclpy.node import Node
+from piezo_ros.node_main import run_nodes
+
+class Stuck(Node):
+    def __init__(self):
+        super().__init__("teardown_guard_probe")
+        open(sys.argv[1] + ".up", "w").close()
+
+    def close(self):                       # the node's own resources: closed before the guard is armed
+        with open(sys.argv[1] + ".closed", "w") as f:
+            f.write("closed")
+
+    def destroy_node(self):
+        if sys.argv[2] == "hang":          # as Fast DDS's participant destruction hangs, now and then
+            threading.Event().wait()
+        super().destroy_node()
+
+sys.exit(run_nodes([Stuck], teardown_timeout_s=1.0))
+'''
+
+
+@pytest.mark.parametrize("mode", ["hang", "clean"])
+def test_crash_a_teardown_that_hangs_ends_by_its_guard_after_the_node_closed(tmp_path, mode):
+    """A node whose DDS teardown never returns (the Fast DDS deadlock seen at SIGINT) still exits,
+    with its code, after its files were closed, and says why on stderr with its stacks; a
+    teardown that returns says nothing."""
+    import subprocess
+    import sys
+    from piezo_ros.node_main import TEARDOWN_HUNG
+    script = tmp_path / "guarded.py"
+    script.write_text(GUARDED_NODE)
+    mark = str(tmp_path / "node")
+    p = subprocess.Popen([sys.executable, str(script), mark, mode], stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_for(lambda: os.path.exists(mark + ".up") or p.poll() is not None, 60), "node not up"
+        assert p.poll() is None, p.stderr.read()
+        p.send_signal(signal.SIGINT)
+        err = p.communicate(timeout=120)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, err
+    assert open(mark + ".closed").read() == "closed"
+    if mode == "hang":
+        assert TEARDOWN_HUNG in err and "within 1.0 s" in err, err
+        assert "in destroy_node" in err, err                 # the Python stack of the hung main thread
+    else:
+        assert TEARDOWN_HUNG not in err, err

@@ -83,7 +83,9 @@ def collect(ros, tmp_path, graph, exp_id, **kw):
         res = run_experiment(ros, exp_id, **kw)
         assert res.success, res.message
         assert wait_for(lambda: any(b[6] for b in tel.of(exp_id)) and
-                        any(m.experiment_id == exp_id for m in tel.metrics), 30)
+                        any(m.experiment_id == exp_id for m in tel.metrics), 30), \
+            "last block %s, %d blocks, metrics of %s" % (any(b[6] for b in tel.of(exp_id)), len(tel.of(exp_id)),
+                                                         [m.experiment_id for m in tel.metrics])
         blocks = tel.of(exp_id)
         monitor = [m for m in tel.metrics if m.experiment_id == exp_id][0]
         # DDS stayed on loopback: UDP on 127.0.0.1 only, no shared memory (the project's profile)
@@ -276,10 +278,20 @@ def test_an_id_run_again_after_a_loop_restart_is_a_new_experiment_to_every_node(
         assert second.success, second.message
         assert wait_for(lambda: (tmp_path / "second" / "metadata.yaml").exists(), 30), "bag not closed"
         assert wait_for(lambda: len([m for m in metrics if m.experiment_id == "same-id"]) == 2, 30), metrics
+        # a recorder started while the loop stays up gets the latched announcement of the run before
+        # it, whose bag exists: not an error; a new run asking for an existing bag is one
+        restart("recorder_node")
+        la.wait_ready(60, activate=False)                   # the loop node stayed active
+        clash = run_experiment(ros, "clash", bag_path=str(tmp_path / "first"))
+        assert clash.success, clash.message                              # not recorded, but run
     finally:
         ros.destroy_subscription(sub)
         codes = la.stop(check=False)
     assert all(c == 0 for c in codes.values()), codes               # the monitor too
+    log = (tmp_path / "logs" / "recorder_node.log").read_text()
+    assert "experiment same-id began before this recorder started and has its bag already" in log, log
+    assert "experiment clash not recorded: bag %s exists; refusing to overwrite it" % (tmp_path / "first") in log, log
+    assert "same-id not recorded" not in log, log
     got = [m for m in metrics if m.experiment_id == "same-id"]
     for m, res in zip(got, (first, second)):
         assert m.complete and m.lost_blocks == 0 and m.samples_received == res.n_samples

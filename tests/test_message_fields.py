@@ -60,19 +60,22 @@ def test_every_message_type_of_the_graph_has_every_field_with_a_value_set(ros, t
         cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
         fb = []
         try:
-            # feedback is a topic the server's writer must first match to our fresh reader; on a busy
-            # machine a short first goal can be over before it has (seen once in CI): a second goal
-            # then has it.  Fields are checked on whatever arrived, the result on the last goal.
-            for attempt in range(2):
+            # Our readers see the writers above, but a writer may not yet have matched our reader
+            # (discovery goes both ways; a volatile writer sends nothing to a reader it has not
+            # matched): a block of the first experiment can then never reach us (seen once).  The
+            # same holds for the action's feedback, whose reader is fresh: on a busy machine a short
+            # first goal can be over before it is matched (seen once in CI).  Another goal then has
+            # them; fields are checked on whatever arrived, the result on the last goal.
+            for attempt in range(3):
                 res = cli.call(RunExperiment.Goal(experiment_id="fields-%d" % attempt, controller="composite",
                                                   settle_s=0.5, reference_json=json.dumps(SINE)), 120,
                                feedback=fb.append)
-                if fb:
+                assert res.success, res.message
+                if fb and wait_for(lambda: len(got) == len(topics), 10):
                     break
         finally:
             cli.close()
-        assert res.success, res.message
-        assert wait_for(lambda: len(got) == len(topics), 30), sorted(got)
+        assert fb and wait_for(lambda: len(got) == len(topics), 30), sorted(got)
     finally:
         for s in subs:
             ros.destroy_subscription(s)

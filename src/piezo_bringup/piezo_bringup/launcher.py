@@ -97,6 +97,9 @@ class Launcher:
         self.procs = {}
         self._logs = []
         self._key_dir = None
+        #: the nodes whose DDS teardown hung at the last :meth:`stop` (they exited by their guard,
+        #: ``piezo_ros.node_main``; known from their logs, so only with ``log_dir``)
+        self.teardown_hung = []
 
     def bridge_key_file(self):
         """A bridge key made for this launcher's emulator graph: a new random key in a private
@@ -199,6 +202,11 @@ class Launcher:
         for f in self._logs:
             f.close()
         self._logs = []
+        from piezo_ros.node_main import TEARDOWN_HUNG
+        self.teardown_hung = sorted(n for n in self.procs if self._log_says(n, TEARDOWN_HUNG))
+        for n in self.teardown_hung:
+            print("launcher: %s's DDS teardown hung; it exited by its guard (stacks in %s)"
+                  % (n, os.path.join(self.log_dir, n + ".log")), file=sys.stderr)
         self.procs = {}
         if self._key_dir is not None:
             import shutil
@@ -209,18 +217,21 @@ class Launcher:
             raise RuntimeError("nodes exited uncleanly: %s" % bad)
         return codes
 
-    def _native_stacks(self, name, pid):
-        """A hung process's native stacks, every thread's (gdb, where installed), appended to its log:
-        Python's own dump (SIGUSR1) stops at the first C call, e.g. inside DDS."""
-        import shutil
-        gdb = shutil.which("gdb")
-        if not (gdb and self.log_dir):
-            return
+    def _log_says(self, name, text):
+        if not self.log_dir:
+            return False
         try:
-            out = subprocess.run([gdb, "-p", str(pid), "-batch", "-nx", "-ex", "thread apply all bt"],
-                                 capture_output=True, text=True, timeout=60).stdout
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            out = "gdb failed: %s" % exc
+            with open(os.path.join(self.log_dir, name + ".log"), errors="replace") as f:
+                return any(line.startswith(text) for line in f)
+        except OSError:
+            return False
+
+    def _native_stacks(self, name, pid):
+        """A hung process's native stacks, every thread's, appended to its log."""
+        if not self.log_dir:
+            return
+        from piezo_ros.node_main import native_stacks
+        out = native_stacks(pid)
         with open(os.path.join(self.log_dir, name + ".log"), "a") as f:
             f.write("\n--- %s hung at SIGINT: native stacks (gdb) ---\n%s" % (name, out))
 

@@ -66,6 +66,7 @@ class RecorderNode(Node):
                                                                 "bags, Hz (as the loop node's; 0: none)", (0.0, 1e6)),
         })
         self.ts = piezo_typestore()
+        self.started_ns = self.get_clock().now().nanoseconds     # the clock the loop stamps its runs by
         self.run_bag = BagWriter(self.params["bag_path"], self.ts) if self.params["bag_path"] else None
         self.bags = {}          # experiment_id -> _ExperimentBag
         self.early = EarlyMessages(self.params["max_early_messages"])   # (topic, t, data) before the spec
@@ -165,7 +166,12 @@ class RecorderNode(Node):
         try:
             w = BagWriter(path, self.ts)
         except (OSError, FileExistsError) as exc:
-            self.get_logger().error("experiment %s not recorded: %s" % (exp_id, exc))
+            if isinstance(exc, FileExistsError) and stamp_ns(spec.header.stamp) < self.started_ns:
+                # a latched announcement of a run from before this recorder, recorded then
+                self.get_logger().info("experiment %s began before this recorder started and has its bag "
+                                       "already: %s" % (exp_id, path))
+            else:
+                self.get_logger().error("experiment %s not recorded: %s" % (exp_id, exc))
             self._unrecorded(exp_id, stamp_ns(spec.header.stamp))
             return
         every = decimation(1.0 / spec.sample_period_s, self.params["sample_topic_rate_hz"])

@@ -12,9 +12,20 @@ sent, and only then destroys the nodes and the context.  (rclpy's own SIGINT han
 KeyboardInterrupt wherever the main thread happens to be -- inside message conversion, say --
 and shuts the context down under callbacks still running in other threads: the occasional
 SIGSEGV and hang seen with the MultiThreadedExecutor.)
+
+The DDS teardown itself is guarded: once every node's own work has ended and its files are
+closed, destroying the nodes and the context must finish within ``teardown_timeout_s``.  Fast DDS
+2.14 can deadlock there when the other processes of a graph leave at the same moment (the main
+thread waits in ``DomainParticipant::set_listener`` for a discovery callback that waits for a
+lock; seen about once in a few hundred shutdowns).  The process then says so on stderr, with every
+thread's Python and native stacks, and exits with its code: nothing of the node's is lost by then,
+and Ctrl-C never leaves a process behind.
 """
 import faulthandler
+import os
+import shutil
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -24,7 +35,10 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-__all__ = ["run_nodes", "Worker", "StopRequested"]
+__all__ = ["run_nodes", "Worker", "StopRequested", "native_stacks", "TEARDOWN_HUNG"]
+
+#: the first words of the line a process writes to stderr when its DDS teardown hung
+TEARDOWN_HUNG = "warning: DDS teardown hung"
 
 
 class StopRequested(RuntimeError):
@@ -85,11 +99,44 @@ def _workers(node):
     return [w for w in vars(node).values() if isinstance(w, Worker)]
 
 
-def run_nodes(factories, args=None, stop_timeout_s=10.0):
+def native_stacks(pid, timeout_s=60.0):
+    """Every thread's native stack of process ``pid`` (gdb's ``thread apply all bt``), or why not:
+    Python's own dump stops at the first C call, e.g. inside DDS."""
+    gdb = shutil.which("gdb")
+    if not gdb:
+        return "no gdb installed: no native stacks"
+    try:
+        return subprocess.run([gdb, "-p", str(pid), "-batch", "-nx", "-ex", "thread apply all bt"],
+                              capture_output=True, text=True, timeout=timeout_s).stdout
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return "gdb failed: %s" % exc
+
+
+def _teardown_guard(timeout_s, code):
+    """Arm the guard of the DDS teardown: after ``timeout_s`` the process reports the hang with its
+    stacks and exits with ``code``.  Returns the timer (cancel it once the teardown is done)."""
+    def fire():
+        sys.stderr.write("%s: destroying the nodes and the DDS participant did not finish within %.1f s "
+                         "(the nodes' work had ended, their files were closed); exiting with code %d "
+                         "without it. Python stacks, then native stacks:\n" % (TEARDOWN_HUNG, timeout_s, code))
+        sys.stderr.flush()
+        faulthandler.dump_traceback(all_threads=True)
+        sys.stderr.write(native_stacks(os.getpid(), timeout_s=6.0) + "\n")
+        sys.stderr.flush()
+        os._exit(code)
+    t = threading.Timer(timeout_s, fire)
+    t.daemon = True
+    t.start()
+    return t
+
+
+def run_nodes(factories, args=None, stop_timeout_s=10.0, teardown_timeout_s=5.0):
     """Create the nodes from ``factories`` (callables) in one executor and spin until SIGINT/SIGTERM.
 
     Returns the process exit code: 0 after a clean stop, 2 on bad parameters (``ValueError``,
-    message on stderr), 1 if a callback raised.
+    message on stderr), 1 if a callback raised.  If destroying the nodes and the context takes
+    longer than ``teardown_timeout_s`` (see the module's docstring), the process exits with that
+    code from a guard thread, after saying so on stderr.
     """
     faulthandler.enable()          # a crash in a C extension prints the Python stack to stderr
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # a hung process: the launcher asks for the stacks
@@ -142,8 +189,11 @@ def run_nodes(factories, args=None, stop_timeout_s=10.0):
             close = getattr(n, "close", None)
             if close:
                 close()
+        guard = _teardown_guard(teardown_timeout_s, code)     # the nodes' own work is done and closed
+        for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown()
+        guard.cancel()
         for s, h in old.items():
             signal.signal(s, h)
     return code
