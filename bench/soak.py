@@ -6,6 +6,8 @@ Three runs, each on a freshly launched graph, every node process watched once a 
 * ``bridge_10min``: the bridge graph (target emulator, loop node, monitor, recorder) in real time,
   one recorded composite experiment of ``--bridge-s`` (600 s) at 20 kHz: lost telemetry frames,
   late samples (the target's underruns) and frames dropped must all be 0.
+* ``bridge_long`` (only when asked for, ``--only bridge_long``): the same for ``--bridge-long-s``
+  (7200 s: two hours of an authenticated bridge in real time).
 * ``sim_1h``: the simulated graph, one recorded composite experiment of ``--hour-s`` (3600 s) of
   stage time: every telemetry block in the bag, the metrics complete, and each node's peak memory
   within ``PEAK_BOUND_MB`` of its idle memory (measured after a warm-up experiment).
@@ -252,9 +254,10 @@ def soak_many(run, count, tmp, rows, failures):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--only", action="append", choices=("bridge_10min", "sim_1h", "sim_1000"),
-                    help="run only these (repeatable; default all)")
+    ap.add_argument("--only", action="append", choices=("bridge_10min", "bridge_long", "sim_1h", "sim_1000"),
+                    help="run only these (repeatable; default bridge_10min, sim_1h and sim_1000)")
     ap.add_argument("--bridge-s", type=float, default=600.0)
+    ap.add_argument("--bridge-long-s", type=float, default=7200.0)
     ap.add_argument("--hour-s", type=float, default=3600.0)
     ap.add_argument("--experiments", type=int, default=1000)
     ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench"))
@@ -265,11 +268,13 @@ def main(argv=None):
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)     # Ctrl-C: KeyboardInterrupt, graphs stopped
     rows, failures = [], []
     with tempfile.TemporaryDirectory(prefix="piezo-soak-") as tmp:
-        if "bridge_10min" in which:
-            print("soak: bridge graph, %g s real time at 20 kHz, recorded" % a.bridge_s, file=sys.stderr, flush=True)
-            over = {"loop_node": {"max_experiment_s": a.bridge_s + 10, "bridge_port": 47988},
-                    "target_emulator": {"port": 47988}}
-            soak_long("bridge_10min", "bridge", over, a.bridge_s, tmp, rows, failures)
+        for run, seconds, port in (("bridge_10min", a.bridge_s, 47988), ("bridge_long", a.bridge_long_s, 47987)):
+            if run in which:
+                print("soak: %s: bridge graph, %g s real time at 20 kHz, recorded" % (run, seconds), file=sys.stderr,
+                      flush=True)
+                over = {"loop_node": {"max_experiment_s": seconds + 10, "bridge_port": port},
+                        "target_emulator": {"port": port}}
+                soak_long(run, "bridge", over, seconds, tmp, rows, failures)
         if "sim_1h" in which:
             print("soak: simulated graph, one %g s experiment, recorded" % a.hour_s, file=sys.stderr, flush=True)
             soak_long("sim_1h", "sim", {"loop_node": {"max_experiment_s": a.hour_s + 10}}, a.hour_s, tmp, rows,
