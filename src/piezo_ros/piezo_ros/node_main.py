@@ -17,7 +17,7 @@ The DDS teardown itself is guarded: once every node's own work has ended and its
 closed, destroying the nodes and the context must finish within ``teardown_timeout_s``.  Fast DDS
 2.14 can deadlock there when the other processes of a graph leave at the same moment (the main
 thread waits in ``DomainParticipant::set_listener`` for a discovery callback that waits for a
-lock; seen about once in a few hundred shutdowns).  The process then says so on stderr, with every
+lock; seen twice, in full test-suite runs).  The process then says so on stderr, with every
 thread's Python and native stacks, and exits with its code: nothing of the node's is lost by then,
 and Ctrl-C never leaves a process behind.
 """
