@@ -17,13 +17,15 @@ Three runs, each on a freshly launched graph, every node process watched once a 
 For each run and node: growth of resident memory (the maximum over each tenth), descriptors and
 threads (the minimum over each tenth: what stays open between experiments, an open bag or a running
 experiment's thread is not a leak) from the first tenth of the run to the last, each against its
-stated bound.  Exit code 1
-if a bound is exceeded or an experiment failed.
+stated bound; a descriptor or thread bound exceeded names what was opened (thread names, descriptor
+targets, taken whenever a count changes) and when.  ``--logs DIR`` keeps the nodes' logs.  Exit
+code 1 if a bound is exceeded or an experiment failed.
 """
 import argparse
 import datetime
 import json
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -47,6 +49,37 @@ def row(name, value, unit, bound, n_samples=None):
             "baseline_value": bound, "ratio": ratio, "n_samples": n_samples}
 
 
+def proc_names(pid):
+    """(thread names, descriptor targets) of process ``pid``, each a sorted list, or None once it is gone:
+    what a changed count was (Fast DDS names its threads ``dds.*``; Python threads carry the
+    process's name)."""
+    threads, fds = [], []
+    try:
+        for tid in os.listdir("/proc/%d/task" % pid):
+            try:
+                with open("/proc/%d/task/%s/comm" % (pid, tid)) as f:
+                    threads.append(f.read().strip())
+            except (FileNotFoundError, ProcessLookupError):
+                pass                             # the thread ended meanwhile
+        for fd in os.listdir("/proc/%d/fd" % pid):
+            try:
+                target = os.readlink("/proc/%d/fd/%s" % (pid, fd))
+            except (FileNotFoundError, ProcessLookupError):
+                continue
+            # a socket's or pipe's inode tells nothing across samples: its kind does
+            fds.append(re.sub(r"^(socket|pipe):\[\d+\]$", r"\1", target))
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return sorted(threads), sorted(fds)
+
+
+def name_change(before, after):
+    """'+a, +b, -c' of two sorted name lists (a multiset difference), '' if none."""
+    from collections import Counter
+    b, a = Counter(before), Counter(after)
+    return ", ".join(["+" + n for n in sorted((a - b).elements())] + ["-" + n for n in sorted((b - a).elements())])
+
+
 def proc_stats(pid):
     """(resident MB, open descriptors, threads) of process ``pid``, or None once it is gone."""
     try:
@@ -61,11 +94,17 @@ def proc_stats(pid):
 
 
 class Watch:
-    """Samples every process of a launcher once per ``period_s`` in a thread of its own."""
+    """Samples every process of a launcher once per ``period_s`` in a thread of its own.
+
+    Whenever a process's count of descriptors or threads differs from its last sample, the names
+    are taken again (:func:`proc_names`) and kept with their time in :attr:`snaps`: a bound
+    exceeded then says what was opened, and when."""
 
     def __init__(self, procs, period_s=1.0):
         self.pids = {name: p.pid for name, p in procs.items()}
         self.samples = {name: [] for name in self.pids}        # (t, rss_mb, fds, threads)
+        t = time.monotonic()
+        self.snaps = {name: [(t,) + (proc_names(pid) or ([], []))] for name, pid in self.pids.items()}
         self.period_s = period_s
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -76,9 +115,50 @@ class Watch:
             t = time.monotonic()
             for name, pid in self.pids.items():
                 s = proc_stats(pid)
-                if s is not None:
-                    self.samples[name].append((t,) + s)
+                if s is None:
+                    continue
+                last = self.samples[name][-1] if self.samples[name] else None
+                self.samples[name].append((t,) + s)
+                if last is not None and last[2:] != s[1:]:
+                    now = proc_names(pid)
+                    if now is not None:
+                        self.snaps[name].append((t,) + now)
             self.stop.wait(self.period_s)
+
+    def names_at(self, name, t):
+        """(thread names, descriptor targets) of ``name`` as last taken at or before ``t``."""
+        snap = self.snaps[name][0]
+        for s in self.snaps[name]:
+            if s[0] > t:
+                break
+            snap = s
+        return snap[1:]
+
+    def what_changed(self, name, ta, tb, kind):
+        """The names of ``kind`` ("threads" or "descriptors") at ``tb`` against those at ``ta``:
+        '+a, -b', and when each name added was first seen after ``ta``."""
+        i = {"threads": 1, "descriptors": 2}[kind]
+        a, b = self.names_at(name, ta)[i - 1], self.names_at(name, tb)[i - 1]
+        diff = name_change(a, b)
+        if not diff:
+            return ""
+        when = []
+        for added in dict.fromkeys(d[1:] for d in diff.split(", ") if d.startswith("+")):
+            t = next((s[0] for s in self.snaps[name] if ta < s[0] <= tb
+                      and s[i].count(added) > a.count(added)), None)
+            if t is not None:
+                when.append("%s first at +%.0f s" % (added, t - ta))
+        return diff + (" (%s)" % "; ".join(when) if when else "")
+
+    def change_log(self, t0):
+        """Every change of names taken, a line each: seconds from ``t0``, node, '+a, -b'."""
+        lines = []
+        for name, snaps in self.snaps.items():
+            for a, b in zip(snaps, snaps[1:]):
+                diff = "; ".join(d for d in (name_change(a[1], b[1]), name_change(a[2], b[2])) if d)
+                if diff:
+                    lines.append((b[0] - t0, name, diff))
+        return "".join("%9.1f %s %s\n" % ln for ln in sorted(lines))
 
     def now(self, name):
         return self.samples[name][-1][1:] if self.samples[name] else (float("nan"),) * 3
@@ -106,12 +186,15 @@ def growth_rows(run, watch, t0, t1, rows, failures):
                                                        ("fd_growth", "descriptors", FD_GROWTH_BOUND, min),
                                                        ("thread_growth", "threads", THREAD_GROWTH_BOUND, min)),
                                                       start=1):
-            a, b = pick(s[i] for s in first), pick(s[i] for s in last)
+            sa, sb = pick(first, key=lambda s: s[i]), pick(last, key=lambda s: s[i])
+            a, b = sa[i], sb[i]
             g = b - a
             rows.append(row("soak_%s_%s_%s" % (run, name, what), g, "%s, %s of the last tenth - %s of the first "
                             "(%.4g -> %.4g)" % (unit, pick.__name__, pick.__name__, a, b), bound))
             if g > bound:
-                failures.append("%s %s: %s %.4g > bound %g" % (run, name, what, g, bound))
+                seen = watch.what_changed(name, sa[0], sb[0], unit) if i > 1 else ""
+                failures.append("%s %s: %s %.4g > bound %g%s" % (run, name, what, g, bound,
+                                                                 "; names: %s" % seen if seen else ""))
 
 
 class Runner:
@@ -171,9 +254,13 @@ def telemetry_blocks(samples, block=1000):
     return -(-samples // block)
 
 
-def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=None):
+def log_dir(tmp, logs, run):
+    return os.path.join(logs, run) if logs else os.path.join(tmp, run, "logs")
+
+
+def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=None, logs=None):
     """One experiment of ``seconds``, recorded; peak memory above idle (after a warm-up experiment)."""
-    r = Runner(graph, overrides, os.path.join(tmp, run, "logs"))
+    r = Runner(graph, overrides, log_dir(tmp, logs, run))
     codes = {}
     try:
         warm = r.run(run + "-warm", dict(SINE, duration_s=1.0), os.path.join(tmp, run, "warm"), 60, progress=False)
@@ -219,12 +306,21 @@ def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=No
         if peak_bound is not None and peak - idle[name] > peak_bound:
             failures.append("%s %s: peak %.0f MB above idle > %g" % (run, name, peak - idle[name], peak_bound))
     growth_rows(run, r.watch, t0, t1, rows, failures)
+    keep_names(r.watch, t0, logs, run)
     if any(c != 0 for c in codes.values()):
         failures.append("%s: exit codes %s" % (run, codes))
 
 
-def soak_many(run, count, tmp, rows, failures):
-    r = Runner("sim", {}, os.path.join(tmp, run, "logs"))
+def keep_names(watch, t0, logs, run):
+    """With ``--logs``: every change of thread and descriptor names, next to the logs."""
+    if logs:
+        with open(os.path.join(logs, run, "names.txt"), "w") as f:
+            f.write("# seconds from the start of the run, node, names added (+) and gone (-)\n")
+            f.write(watch.change_log(t0))
+
+
+def soak_many(run, count, tmp, rows, failures, logs=None):
+    r = Runner("sim", {}, log_dir(tmp, logs, run))
     bad = []
     try:
         t0 = time.monotonic()
@@ -248,6 +344,7 @@ def soak_many(run, count, tmp, rows, failures):
     if bad or closed != count:
         failures.append("%s: %d failed (%s), %d bags not closed" % (run, len(bad), "; ".join(bad[:3]), count - closed))
     growth_rows(run, r.watch, t0, t1, rows, failures)
+    keep_names(r.watch, t0, logs, run)
     if any(c != 0 for c in codes.values()):
         failures.append("%s: exit codes %s" % (run, codes))
 
@@ -261,6 +358,8 @@ def main(argv=None):
     ap.add_argument("--hour-s", type=float, default=3600.0)
     ap.add_argument("--experiments", type=int, default=1000)
     ap.add_argument("--out", default=os.path.join(HERE, "..", "results", "bench"))
+    ap.add_argument("--logs", default=None, help="keep every node's log under LOGS/<run>/ (default: deleted "
+                    "with the run's temporary directory, bags included)")
     a = ap.parse_args(argv)
     which = a.only or ["bridge_10min", "sim_1h", "sim_1000"]
     import rclpy
@@ -274,15 +373,15 @@ def main(argv=None):
                       flush=True)
                 over = {"loop_node": {"max_experiment_s": seconds + 10, "bridge_port": port},
                         "target_emulator": {"port": port}}
-                soak_long(run, "bridge", over, seconds, tmp, rows, failures)
+                soak_long(run, "bridge", over, seconds, tmp, rows, failures, logs=a.logs)
         if "sim_1h" in which:
             print("soak: simulated graph, one %g s experiment, recorded" % a.hour_s, file=sys.stderr, flush=True)
             soak_long("sim_1h", "sim", {"loop_node": {"max_experiment_s": a.hour_s + 10}}, a.hour_s, tmp, rows,
-                      failures, peak_bound=PEAK_BOUND_MB)
+                      failures, peak_bound=PEAK_BOUND_MB, logs=a.logs)
         if "sim_1000" in which:
             print("soak: %d consecutive experiments through the simulated graph" % a.experiments, file=sys.stderr,
                   flush=True)
-            soak_many("sim_1000", a.experiments, tmp, rows, failures)
+            soak_many("sim_1000", a.experiments, tmp, rows, failures, logs=a.logs)
     rows.append(row("soak_bounds_exceeded", float(len(failures)), "bounds exceeded or runs failed", 0.0))
     os.makedirs(a.out, exist_ok=True)
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
