@@ -250,6 +250,7 @@ def test_an_id_run_again_after_a_loop_restart_is_a_new_experiment_to_every_node(
     from piezo_bringup.launcher import GRAPHS, Launcher
     from piezo_msgs.msg import TrackingMetrics
     from piezo_ros.common import METRICS_QOS
+    from piezo_ros.conversions import run_start_ns
     metrics = []
     sub = ros.create_subscription(TrackingMetrics, "/piezo/metrics", metrics.append, METRICS_QOS)
     la = Launcher(log_dir=str(tmp_path / "logs"))
@@ -296,10 +297,16 @@ def test_an_id_run_again_after_a_loop_restart_is_a_new_experiment_to_every_node(
     for m, res in zip(got, (first, second)):
         assert m.complete and m.lost_blocks == 0 and m.samples_received == res.n_samples
         assert m.e_rms_um == pytest.approx(res.metrics.e_rms_um, abs=1e-12)
+    # the metrics say which run they measured: its start, the one the loop's result gives
+    assert [run_start_ns(m) for m in got] == [run_start_ns(r.metrics) for r in (first, second)]
+    assert 0 < run_start_ns(got[0]) < run_start_ns(got[1])
     with AnyReader([tmp_path / "second"]) as reader:
         specs = [t for c, t, _ in reader.messages() if c.topic == "/piezo/experiment"]
         stamps = [t for c, t, _ in reader.messages() if c.topic == "/piezo/metrics"]
+        starts = [reader.deserialize(raw, c.msgtype).run_start for c, _, raw in reader.messages()
+                  if c.topic == "/piezo/metrics"]
     assert len(specs) == 1 and len(stamps) == 1 and stamps[0] > specs[0], (specs, stamps)
+    assert starts[0].sec * 10**9 + starts[0].nanosec == specs[0] == run_start_ns(second.metrics)
     t1, t2 = read_telemetry(tmp_path / "first"), read_telemetry(tmp_path / "second")
     assert t2["complete"] and t2["position_um"].size == second.n_samples
     assert np.array_equal(t1["reference_um"], t2["reference_um"])

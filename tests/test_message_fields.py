@@ -17,7 +17,7 @@ ALLOWED = {
     "ReferenceBlock": set(),
     "FeedForwardBlock": {"model_version": "the paper's stated model is version 0"},
     "TelemetryBlock": set(),
-    "TrackingMetrics": {"lost_blocks": "none lost"},
+    "TrackingMetrics": {"lost_blocks": "none lost", "run_start.nanosec": "may be 0"},
     "PiezoModel": {"pi_tuned.kp": "the paper's model has no auto-tuned PI (has_pi_tuned false)",
                    "pi_tuned.ki": "", "pi_tuned.anti_windup": "", "pi_tuned.kb": "", "pi_tuned.u_fb_min_v": "",
                    "pi_tuned.u_fb_max_v": "", "pi_tuned_target_phase_margin_deg": "", "pi.kb": "conditional: no kb",
@@ -26,7 +26,8 @@ ALLOWED = {
                    "frf_f_hz": "the paper's stated model has no measured response", "frf_re": "", "frf_im": "",
                    "frf_coherence": ""},
     "Result": {"position_um": "only for samples references", "lost_blocks": "none lost",
-               "metrics.lost_blocks": "none lost", "metrics.header.stamp.nanosec": "may be 0"},
+               "metrics.lost_blocks": "none lost", "metrics.header.stamp.nanosec": "may be 0",
+               "metrics.run_start.nanosec": "may be 0"},
     "Feedback": set(),
     "BlockAck": set(),
 }

@@ -20,7 +20,8 @@ from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
 from piezo_ros.common import (BLOCK_QOS, METRICS_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY,
                               EarlyMessages, Param, ParameterSet, as_numpy, block_acker)
-from piezo_ros.conversions import EARLIER, LATER, SAME, run_order, sample_time_ns, spec_from_msg, time_msg
+from piezo_ros.conversions import EARLIER, LATER, SAME, run_order, run_start_ns, sample_time_ns, spec_from_msg, \
+    time_msg
 
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
 
@@ -31,8 +32,9 @@ KEEP_EXPERIMENTS = 256          # announcements and tallies kept (the oldest go)
 class ExperimentTally:
     """Completeness and metrics of one experiment's telemetry (ROS-free)."""
 
-    def __init__(self, experiment_id, total, settle):
+    def __init__(self, experiment_id, total, settle, run_start_ns=None):
         self.experiment_id = experiment_id
+        self.run_start_ns = run_start_ns      # when the run's sample 0 was taken, if known
         self.total = int(total)
         self.settle = int(settle)
         self.next_seq = 0
@@ -148,7 +150,7 @@ class MonitorNode(Node):
         if t is None:
             spec = self.specs.get(msg.experiment_id, {})
             t = self.tallies[msg.experiment_id] = ExperimentTally(msg.experiment_id, msg.total_samples,
-                                                                  spec.get("settle_samples", 0))
+                                                                  spec.get("settle_samples", 0), run_start_ns(msg))
             while len(self.tallies) > KEEP_EXPERIMENTS:
                 self.tallies.pop(next(iter(self.tallies)))
         had_fault = t.fault_sample is not None
@@ -179,6 +181,8 @@ class MonitorNode(Node):
                             frequencies_hz=freqs, amplitude_um=amplitude, e_pv_um=pv, e_rms_um=rms, e_max_abs_um=mx,
                             first_sample=t.settle, n_samples=n,
                             samples_received=t.received, lost_blocks=t.lost_blocks, complete=t.complete)
+        if t.run_start_ns is not None:
+            m.run_start = time_msg(t.run_start_ns)
         t0 = spec.get("t0_ns")          # the time of the experiment's end, or now
         m.header.stamp = time_msg(sample_time_ns(t0, t.total, spec["sample_period_s"])) if t0 else \
             self.get_clock().now().to_msg()

@@ -123,18 +123,12 @@ class RecorderNode(Node):
                 self._unrecorded(exp_id, now)
                 self.early.discard(exp_id)
             return
-        if topic == "/piezo/metrics":
-            # stamped at its run's end: a latched one of an earlier run of the id (a recorder started
-            # later) is older than the run it would be filed with
-            if known is not None and now < known:
-                return
-        else:
-            order = run_order(known, msg)
-            if order == EARLIER:
-                return                   # a block of an earlier run of the id: over
-            if order == LATER:           # a block of a later run: it waits for its announcement
-                self.early.hold(exp_id, (topic, now, data))
-                return
+        order = run_order(known, msg)    # blocks and metrics (their run_start) alike
+        if order == EARLIER:
+            return                       # of an earlier run of the id (a latched metrics one, say): over
+        if order == LATER:               # of a later run: it waits for its announcement
+            self.early.hold(exp_id, (topic, now, data))
+            return
         bag = self.bags.get(exp_id)
         if bag is None:
             if exp_id not in self.unrecorded:

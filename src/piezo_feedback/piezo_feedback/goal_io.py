@@ -27,6 +27,7 @@ class GoalIO(ExperimentIO):
         sim = node.runner.plant.kind == "sim"
         self.clock = node.params["publish_clock"] and sim
         self.flow = sim and not node.params["realtime"]
+        self.t0_ns = None                # the time of sample 0, once announced
 
     def wait_ready(self):
         node, need = self.node, self.node.params["min_telemetry_subscribers"]

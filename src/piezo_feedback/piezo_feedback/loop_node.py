@@ -268,13 +268,14 @@ class LoopNode(LifecycleNode):
                              max_experiment_s=self.params["max_experiment_s"])
         req = ExperimentRequest(g.controller, g.reference_json, as_numpy(g.samples), g.settle_s, g.experiment_id,
                                 g.bag_path, g.correction_id, bool(g.return_samples))
-        res = self.runner.run(req, GoalIO(self, goal_handle), self.feedforward, options)
+        io = GoalIO(self, goal_handle)
+        res = self.runner.run(req, io, self.feedforward, options)
         if res.status == "fault":
             self.get_logger().error("FAULT: %s; servo off, output at %g V; /piezo/reset clears it"
                                     % (self.runner.fault_reason, self.runner.guard.safe_voltage_v))
         if not res.success:
             self.get_logger().error("experiment %s: %s" % (res.status, res.message))
-        return res.status, experiment_result_msg(res, self.get_clock().now().to_msg())
+        return res.status, experiment_result_msg(res, self.get_clock().now().to_msg(), io.t0_ns)
 
     def close(self):
         self._release()

@@ -1,5 +1,6 @@
 # Tracking metrics of one experiment (paper Sect. 4.1), error(k) = x(k) - x_d(k).
-std_msgs/Header header
+std_msgs/Header header       # stamped with the time of the run's last sample
+builtin_interfaces/Time run_start   # when sample 0 of the run was taken (its ExperimentSpec's stamp): tells runs of one id apart
 string experiment_id
 string controller             # pi | pi_notch | composite | composite_tuned | open_loop | ...
 string reference              # sine | multisine | ...

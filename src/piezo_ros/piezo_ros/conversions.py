@@ -176,8 +176,9 @@ def msg_to_correction(msg):
     return c
 
 
-def experiment_result_msg(res, stamp=None):
-    """RunExperiment.Result of a ``piezo_feedback.runner.ExperimentResult``: the one place results are built."""
+def experiment_result_msg(res, stamp=None, run_start_ns=None):
+    """RunExperiment.Result of a ``piezo_feedback.runner.ExperimentResult``: the one place results are
+    built.  ``stamp``: the metrics' header stamp; ``run_start_ns``: when the run's sample 0 was taken."""
     out = RunExperiment.Result(success=res.success, message=res.message, n_samples=res.n_samples,
                                lost_blocks=res.lost_blocks, flags_seen=res.flags_seen)
     if res.metrics is not None:
@@ -190,6 +191,8 @@ def experiment_result_msg(res, stamp=None):
                                       complete=res.lost_blocks == 0 and res.samples_received == res.n_samples)
         if stamp is not None:
             out.metrics.header.stamp = stamp
+        if run_start_ns is not None:
+            out.metrics.run_start = time_msg(run_start_ns)
     if res.position_um is not None:
         out.position_um = to_array_d(res.position_um)
     return out
@@ -215,11 +218,14 @@ def sample_time_ns(t0_ns, k, period_s):
 
 
 def run_start_ns(msg):
-    """When sample 0 of the run ``msg`` belongs to was taken, ns: an ExperimentSpec's stamp, or a
-    block's (reference, feed-forward, telemetry) stamp less its first sample's offset.
+    """When sample 0 of the run ``msg`` belongs to was taken, ns: an ExperimentSpec's stamp, a
+    block's (reference, feed-forward, telemetry) stamp less its first sample's offset, or the
+    ``run_start`` a TrackingMetrics carries.
 
     Experiment ids are unique among the experiments of one loop node's lifetime (it refuses one used
     before); after a restart of the loop node an id may come again, and this tells the runs apart."""
+    if hasattr(msg, "run_start"):
+        return stamp_ns(msg.run_start)
     ns = stamp_ns(msg.header.stamp)
     if not hasattr(msg, "first_sample"):
         return ns
