@@ -215,11 +215,15 @@ class Runner:
         self.watch = Watch(self.la.procs)
         self.caller = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_soak")
         self._last_print = 0.0
+        self.feedback_span = None           # (first, last) feedback of the last run, monotonic s
 
     def run(self, eid, ref, bag, timeout_s, settle_s=0.5, progress=True):
+        self.feedback_span = None
+
         def fb(msg):
             f = msg.feedback
             now = time.monotonic()
+            self.feedback_span = (self.feedback_span or (now,))[:1] + (now,)
             if progress and now - self._last_print > 10.0:
                 self._last_print = now
                 mem = ", ".join("%s %.0f MB" % (n, self.watch.now(n)[0]) for n in self.watch.pids)
@@ -268,13 +272,17 @@ def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=No
             failures.append("%s: warm-up experiment failed: %s" % (run, warm.message))
         wait_bag(os.path.join(tmp, run, "warm"))
         time.sleep(3.0)
-        idle = {n: r.watch.now(n)[0] for n in r.watch.pids}
+        t_idle = time.monotonic()
+        idle_counts = {n: r.watch.now(n) for n in r.watch.pids}        # (rss, descriptors, threads)
+        idle = {n: c[0] for n, c in idle_counts.items()}
         bag = os.path.join(tmp, run, "bag")
         t0 = time.monotonic()
         res = r.run(run, dict(SINE, duration_s=seconds), bag, seconds * 2 + 600)
         t1 = time.monotonic()
         counts = wait_bag(bag, 600) or {}
-        time.sleep(2.0)
+        time.sleep(3.0)
+        t_after = time.monotonic()
+        after = {n: r.watch.now(n) for n in r.watch.pids}
     finally:
         codes = r.close()
     n = int(seconds * 20000)
@@ -299,13 +307,31 @@ def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=No
             rows.append(row("soak_%s_%s" % (run, what.replace(" ", "_")), v, "(of the run)", 0.0, n))
             if v != 0:
                 failures.append("%s: %s = %g" % (run, what, v))
+    # Descriptors and threads over the experiment's steady part: from its first progress feedback
+    # (its bag, its worker and courier threads are open by then) to its last.  A window from the
+    # goal to the result took the experiment's own start in its first tenth and not its end in the
+    # last: one bag and one thread "more" at the end (the first two-hour run).  Whether they are
+    # released is the idle rows' question.
+    span = r.feedback_span
+    g0, g1 = (span[0] + 2 * r.watch.period_s, span[1] - 2 * r.watch.period_s) if span else (t0, t1)
+    if g1 - g0 < 10 * r.watch.period_s:
+        g0, g1 = t0, t1                          # too short to hold a tenth of samples: the whole run
     for name in r.watch.pids:
         peak = max(s[1] for s in r.watch.window(name, t0, t1))
         rows.append(row("soak_%s_%s_peak_above_idle_mb" % (run, name), peak - idle[name],
                         "MB (idle %.0f MB, peak %.0f MB)" % (idle[name], peak), peak_bound, n))
         if peak_bound is not None and peak - idle[name] > peak_bound:
             failures.append("%s %s: peak %.0f MB above idle > %g" % (run, name, peak - idle[name], peak_bound))
-    growth_rows(run, r.watch, t0, t1, rows, failures)
+    growth_rows(run, r.watch, g0, g1, rows, failures)
+    for name in r.watch.pids:                    # idle after the run against idle before it
+        for i, what in ((1, "descriptors"), (2, "threads")):
+            g = after[name][i] - idle_counts[name][i]
+            rows.append(row("soak_%s_%s_idle_%s_growth" % (run, name, what), g, "%s idle after the run - idle "
+                            "before it (%d -> %d)" % (what, idle_counts[name][i], after[name][i]), 0.0))
+            if g > 0:
+                seen = r.watch.what_changed(name, t_idle, t_after, what)
+                failures.append("%s %s: %g %s more idle after the run than before%s" % (
+                    run, name, g, what, "; names: %s" % seen if seen else ""))
     keep_names(r.watch, t0, logs, run)
     if any(c != 0 for c in codes.values()):
         failures.append("%s: exit codes %s" % (run, codes))
