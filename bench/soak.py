@@ -11,13 +11,16 @@ Three runs, each on a freshly launched graph, every node process watched once a 
 * ``sim_1h``: the simulated graph, one recorded composite experiment of ``--hour-s`` (3600 s) of
   stage time: every telemetry block in the bag, the metrics complete, and each node's peak memory
   within ``PEAK_BOUND_MB`` of its idle memory (measured after a warm-up experiment).
-* ``sim_1000``: ``--experiments`` (1000) consecutive recorded 0.1 s experiments through the
+* ``sim_1000``: ``--experiments`` (1000) consecutive recorded 0.4 s experiments through the
   simulated graph: all succeed, every bag closed.
 
 For each run and node: growth of resident memory (the maximum over each tenth), descriptors and
 threads (the minimum over each tenth: what stays open between experiments, an open bag or a running
 experiment's thread is not a leak) from the first tenth of the run to the last, each against its
-stated bound; a descriptor or thread bound exceeded names what was opened (thread names, descriptor
+stated bound.  A run of one long experiment is compared over the experiment's steady part (its
+first to its last progress feedback, so both tenths hold its bag and its threads), and its nodes'
+descriptors and threads idle after it against idle before it (bound 0: what it opened is
+released).  A descriptor or thread bound exceeded names what was opened (thread names, descriptor
 targets, taken whenever a count changes) and when.  ``--logs DIR`` keeps the nodes' logs.  Exit
 code 1 if a bound is exceeded or an experiment failed.
 """
@@ -313,16 +316,18 @@ def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=No
     # last: one bag and one thread "more" at the end (the first two-hour run).  Whether they are
     # released is the idle rows' question.
     span = r.feedback_span
-    g0, g1 = (span[0] + 2 * r.watch.period_s, span[1] - 2 * r.watch.period_s) if span else (t0, t1)
-    if g1 - g0 < 10 * r.watch.period_s:
-        g0, g1 = t0, t1                          # too short to hold a tenth of samples: the whole run
+    g0, g1 = (span[0] + 2 * r.watch.period_s, span[1] - 2 * r.watch.period_s) if span else (t0, t0)
     for name in r.watch.pids:
         peak = max(s[1] for s in r.watch.window(name, t0, t1))
         rows.append(row("soak_%s_%s_peak_above_idle_mb" % (run, name), peak - idle[name],
                         "MB (idle %.0f MB, peak %.0f MB)" % (idle[name], peak), peak_bound, n))
         if peak_bound is not None and peak - idle[name] > peak_bound:
             failures.append("%s %s: peak %.0f MB above idle > %g" % (run, name, peak - idle[name], peak_bound))
-    growth_rows(run, r.watch, g0, g1, rows, failures)
+    if g1 - g0 >= 20 * r.watch.period_s:         # two samples a tenth at least
+        growth_rows(run, r.watch, g0, g1, rows, failures)
+    else:
+        print("soak: %s: a steady part of %.0f s is too short to compare its tenths: idle rows only"
+              % (run, max(g1 - g0, 0.0)), file=sys.stderr, flush=True)
     for name in r.watch.pids:                    # idle after the run against idle before it
         for i, what in ((1, "descriptors"), (2, "threads")):
             g = after[name][i] - idle_counts[name][i]
