@@ -21,7 +21,7 @@ stated bound.  A run of one long experiment is compared over the experiment's st
 first to its last progress feedback, so both tenths hold its bag and its threads), and its nodes'
 descriptors and threads idle after it against idle before it (bound 0: what it opened is
 released).  A descriptor or thread bound exceeded names what was opened (thread names, descriptor
-targets, taken whenever a count changes) and when.  ``--logs DIR`` keeps the nodes' logs.  Exit
+targets, taken with every sample) and when.  ``--logs DIR`` keeps the nodes' logs.  Exit
 code 1 if a bound is exceeded or an experiment failed.
 """
 import argparse
@@ -99,9 +99,9 @@ def proc_stats(pid):
 class Watch:
     """Samples every process of a launcher once per ``period_s`` in a thread of its own.
 
-    Whenever a process's count of descriptors or threads differs from its last sample, the names
-    are taken again (:func:`proc_names`) and kept with their time in :attr:`snaps`: a bound
-    exceeded then says what was opened, and when."""
+    The names of its threads and descriptors (:func:`proc_names`) are taken with every sample and
+    kept with their time in :attr:`snaps` whenever they changed: a bound exceeded then says what
+    was opened, and when (a descriptor opened and closed between two samples is not seen)."""
 
     def __init__(self, procs, period_s=1.0):
         self.pids = {name: p.pid for name, p in procs.items()}
@@ -120,12 +120,10 @@ class Watch:
                 s = proc_stats(pid)
                 if s is None:
                     continue
-                last = self.samples[name][-1] if self.samples[name] else None
+                now = proc_names(pid)            # kept before the sample: whoever sees it sees these
+                if now is not None and now != self.snaps[name][-1][1:]:
+                    self.snaps[name].append((t,) + now)
                 self.samples[name].append((t,) + s)
-                if last is not None and last[2:] != s[1:]:
-                    now = proc_names(pid)
-                    if now is not None:
-                        self.snaps[name].append((t,) + now)
             self.stop.wait(self.period_s)
 
     def names_at(self, name, t):
