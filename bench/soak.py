@@ -53,9 +53,9 @@ def row(name, value, unit, bound, n_samples=None):
 
 
 def proc_names(pid):
-    """(thread names, descriptor targets) of process ``pid``, each a sorted list, or None once it is gone:
-    what a changed count was (Fast DDS names its threads ``dds.*``; Python threads carry the
-    process's name)."""
+    """(thread names, descriptor targets) of process ``pid``, each a sorted list, or None once it is
+    gone: what a count is made of (Fast DDS names its threads ``dds.*``; Python threads carry the
+    process's name; sockets and pipes are named by their kind)."""
     threads, fds = [], []
     try:
         for tid in os.listdir("/proc/%d/task" % pid):
