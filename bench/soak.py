@@ -20,7 +20,8 @@ experiment's thread is not a leak) from the first tenth of the run to the last, 
 stated bound.  A run of one long experiment is compared over the experiment's steady part (its
 first to its last progress feedback, so both tenths hold its bag and its threads), and its nodes'
 descriptors and threads idle after it against idle before it (bound 0: what it opened is
-released).  A descriptor or thread bound exceeded names what was opened (thread names, descriptor
+released; so too after the many experiments of ``sim_1000``, each run after a warm-up
+experiment).  A descriptor or thread bound exceeded names what was opened (thread names, descriptor
 targets, taken with every sample) and when.  ``--logs DIR`` keeps the nodes' logs.  Exit
 code 1 if a bound is exceeded or an experiment failed.
 """
@@ -272,18 +273,14 @@ def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=No
         if not warm.success:
             failures.append("%s: warm-up experiment failed: %s" % (run, warm.message))
         wait_bag(os.path.join(tmp, run, "warm"))
-        time.sleep(3.0)
-        t_idle = time.monotonic()
-        idle_counts = {n: r.watch.now(n) for n in r.watch.pids}        # (rss, descriptors, threads)
+        t_idle, idle_counts = idle_point(r.watch)
         idle = {n: c[0] for n, c in idle_counts.items()}
         bag = os.path.join(tmp, run, "bag")
         t0 = time.monotonic()
         res = r.run(run, dict(SINE, duration_s=seconds), bag, seconds * 2 + 600)
         t1 = time.monotonic()
         counts = wait_bag(bag, 600) or {}
-        time.sleep(3.0)
-        t_after = time.monotonic()
-        after = {n: r.watch.now(n) for n in r.watch.pids}
+        t_after, after = idle_point(r.watch)
     finally:
         codes = r.close()
     n = int(seconds * 20000)
@@ -326,18 +323,31 @@ def soak_long(run, graph, overrides, seconds, tmp, rows, failures, peak_bound=No
     else:
         print("soak: %s: a steady part of %.0f s is too short to compare its tenths: idle rows only"
               % (run, max(g1 - g0, 0.0)), file=sys.stderr, flush=True)
-    for name in r.watch.pids:                    # idle after the run against idle before it
-        for i, what in ((1, "descriptors"), (2, "threads")):
-            g = after[name][i] - idle_counts[name][i]
-            rows.append(row("soak_%s_%s_idle_%s_growth" % (run, name, what), g, "%s idle after the run - idle "
-                            "before it (%d -> %d)" % (what, idle_counts[name][i], after[name][i]), 0.0))
-            if g > 0:
-                seen = r.watch.what_changed(name, t_idle, t_after, what)
-                failures.append("%s %s: %g %s more idle after the run than before%s" % (
-                    run, name, g, what, "; names: %s" % seen if seen else ""))
+    idle_rows(run, r.watch, (t_idle, idle_counts), (t_after, after), rows, failures)
     keep_names(r.watch, t0, logs, run)
     if any(c != 0 for c in codes.values()):
         failures.append("%s: exit codes %s" % (run, codes))
+
+
+def idle_point(watch):
+    """(now, {node: (rss, descriptors, threads)}) of an idle graph (3 s after its last work)."""
+    time.sleep(3.0)
+    return time.monotonic(), {n: watch.now(n) for n in watch.pids}
+
+
+def idle_rows(run, watch, before, after, rows, failures):
+    """Descriptors and threads of every node idle after the run against idle before it (bound 0:
+    what the run opened is released), naming what stayed open."""
+    (ta, a), (tb, b) = before, after
+    for name in watch.pids:
+        for i, what in ((1, "descriptors"), (2, "threads")):
+            g = b[name][i] - a[name][i]
+            rows.append(row("soak_%s_%s_idle_%s_growth" % (run, name, what), g, "%s idle after the run - idle "
+                            "before it (%d -> %d)" % (what, a[name][i], b[name][i]), 0.0))
+            if g > 0:
+                seen = watch.what_changed(name, ta, tb, what)
+                failures.append("%s %s: %g %s more idle after the run than before%s" % (
+                    run, name, g, what, "; names: %s" % seen if seen else ""))
 
 
 def keep_names(watch, t0, logs, run):
@@ -352,6 +362,11 @@ def soak_many(run, count, tmp, rows, failures, logs=None):
     r = Runner("sim", {}, log_dir(tmp, logs, run))
     bad = []
     try:
+        warm = r.run(run + "-warm", dict(SINE, duration_s=0.4), os.path.join(tmp, run, "warm"), 120, settle_s=0.1,
+                     progress=False)
+        if not warm.success or wait_bag(os.path.join(tmp, run, "warm"), 30) is None:
+            failures.append("%s: warm-up experiment failed: %s" % (run, warm.message))
+        before = idle_point(r.watch)
         t0 = time.monotonic()
         for i in range(count):
             bag = os.path.join(tmp, run, "bags", "e%04d" % i)
@@ -363,6 +378,7 @@ def soak_many(run, count, tmp, rows, failures, logs=None):
                 print("soak: %s %d of %d; %s" % (run, i + 1, count, mem), file=sys.stderr, flush=True)
         t1 = time.monotonic()
         closed = sum(wait_bag(os.path.join(tmp, run, "bags", "e%04d" % i), 30) is not None for i in range(count))
+        after = idle_point(r.watch)
     finally:
         codes = r.close()
     rows.append(row("soak_%s_experiments_per_s" % run, count / (t1 - t0), "experiments/s (0.4 s each, recorded)",
@@ -373,6 +389,7 @@ def soak_many(run, count, tmp, rows, failures, logs=None):
     if bad or closed != count:
         failures.append("%s: %d failed (%s), %d bags not closed" % (run, len(bad), "; ".join(bad[:3]), count - closed))
     growth_rows(run, r.watch, t0, t1, rows, failures)
+    idle_rows(run, r.watch, before, after, rows, failures)
     keep_names(r.watch, t0, logs, run)
     if any(c != 0 for c in codes.values()):
         failures.append("%s: exit codes %s" % (run, codes))
