@@ -5,6 +5,7 @@ nothing recorded so far is lost (a killed recorder's bag recovers all but its la
 """
 import os
 import re
+import shutil
 import signal
 import threading
 import time
@@ -242,17 +243,24 @@ class Stuck(Node):
     def destroy_node(self):
         if sys.argv[2] == "hang":          # as Fast DDS's participant destruction hangs, now and then
             threading.Event().wait()
+        if sys.argv[2] == "hang_holding_gil":   # as it hung in destroy_service: in C, the GIL held
+            import ctypes
+            mutex = ctypes.create_string_buffer(64)            # PTHREAD_MUTEX_INITIALIZER: zeros
+            gil_kept = ctypes.PyDLL(None)                        # calls that do not release the GIL
+            gil_kept.pthread_mutex_lock(mutex)
+            gil_kept.pthread_mutex_lock(mutex)                   # never returns
         super().destroy_node()
 
 sys.exit(run_nodes([Stuck], teardown_timeout_s=1.0))
 '''
 
 
-@pytest.mark.parametrize("mode", ["hang", "clean"])
+@pytest.mark.parametrize("mode", ["hang", "hang_holding_gil", "clean"])
 def test_crash_a_teardown_that_hangs_ends_by_its_guard_after_the_node_closed(tmp_path, mode):
     """A node whose DDS teardown never returns (the Fast DDS deadlock seen at SIGINT) still exits,
-    with its code, after its files were closed, and says why on stderr with its stacks; a
-    teardown that returns says nothing."""
+    with its code, after its files were closed, and says why on stderr with its stacks -- also
+    when it hangs in C holding the GIL, where no Python thread can run; a teardown that returns
+    says nothing."""
     import subprocess
     import sys
     from piezo_ros.node_main import TEARDOWN_HUNG
@@ -271,8 +279,10 @@ def test_crash_a_teardown_that_hangs_ends_by_its_guard_after_the_node_closed(tmp
             p.wait()
     assert p.returncode == 0, err
     assert open(mark + ".closed").read() == "closed"
-    if mode == "hang":
-        assert TEARDOWN_HUNG in err and "within 1.0 s" in err, err
+    if mode.startswith("hang"):
+        assert err.count(TEARDOWN_HUNG) == 1 and "within 1.0 s" in err, err
         assert "in destroy_node" in err, err                 # the Python stack of the hung main thread
+        if mode == "hang_holding_gil" and shutil.which("gdb"):
+            assert "pthread_mutex_lock" in err, err          # its native stack
     else:
         assert TEARDOWN_HUNG not in err, err

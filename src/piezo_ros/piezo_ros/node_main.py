@@ -17,12 +17,22 @@ The DDS teardown itself is guarded: once every node's own work has ended and its
 closed, destroying the nodes and the context must finish within ``teardown_timeout_s``.  Fast DDS
 2.14 can deadlock there when the other processes of a graph leave at the same moment (the main
 thread waits in ``DomainParticipant::set_listener`` for a discovery callback that waits for a
-lock; seen twice, in full test-suite runs).  The process then says so on stderr, with every
-thread's Python and native stacks, and exits with its code: nothing of the node's is lost by then,
-and Ctrl-C never leaves a process behind.
+lock; or in ``DataReaderImpl::stop`` for the event thread, which waits for a lock a receive thread
+holds while it waits for the event thread; seen three times, in full test-suite runs).  The
+process then says so on stderr, with every thread's Python and native stacks, and exits with its
+code: nothing of the node's is lost by then, and Ctrl-C never leaves a process behind.
+
+The guard needs no GIL (:class:`NativeExit`): the third deadlock hung inside rclpy's
+``destroy_service`` with the GIL held, where a Python timer thread never runs.  Its deadline is a
+POSIX timer whose expiry glibc hands to a thread of its own (``SIGEV_THREAD``), which calls libc's
+``system()`` (the message and gdb's native stacks) and then ``_exit(code)`` directly, while
+faulthandler's watchdog thread, also native, writes the Python stacks.  Where POSIX timers are
+not available (not glibc) a Python timer thread does the same, for hangs that release the GIL.
 """
+import ctypes
 import faulthandler
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -35,7 +45,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-__all__ = ["run_nodes", "Worker", "StopRequested", "native_stacks", "TEARDOWN_HUNG"]
+__all__ = ["run_nodes", "Worker", "StopRequested", "native_stacks", "NativeExit", "TEARDOWN_HUNG"]
 
 #: the first words of the line a process writes to stderr when its DDS teardown hung
 TEARDOWN_HUNG = "warning: DDS teardown hung"
@@ -99,35 +109,163 @@ def _workers(node):
     return [w for w in vars(node).values() if isinstance(w, Worker)]
 
 
+def _gdb_command(pid):
+    """gdb's command line for every thread's native stack of ``pid`` (None without gdb)."""
+    gdb = shutil.which("gdb")
+    return [gdb, "-p", str(pid), "-batch", "-nx", "-ex", "thread apply all bt"] if gdb else None
+
+
 def native_stacks(pid, timeout_s=60.0):
     """Every thread's native stack of process ``pid`` (gdb's ``thread apply all bt``), or why not:
     Python's own dump stops at the first C call, e.g. inside DDS."""
-    gdb = shutil.which("gdb")
-    if not gdb:
+    cmd = _gdb_command(pid)
+    if cmd is None:
         return "no gdb installed: no native stacks"
     try:
-        return subprocess.run([gdb, "-p", str(pid), "-batch", "-nx", "-ex", "thread apply all bt"],
-                              capture_output=True, text=True, timeout=timeout_s).stdout
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s).stdout
     except (OSError, subprocess.TimeoutExpired) as exc:
         return "gdb failed: %s" % exc
 
 
+class _Sigevent(ctypes.Structure):
+    """glibc's ``struct sigevent`` (64 bytes) as ``SIGEV_THREAD`` uses it."""
+    _fields_ = [("sigev_value", ctypes.c_void_p), ("sigev_signo", ctypes.c_int),
+                ("sigev_notify", ctypes.c_int), ("sigev_notify_function", ctypes.c_void_p),
+                ("sigev_notify_attributes", ctypes.c_void_p), ("_pad", ctypes.c_int * 8)]
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+_SIGEV_THREAD = 2
+_CLOCK_MONOTONIC = 1
+
+
+def _libc_timers():
+    """libc with ``timer_create`` & co. declared, or None where there are none (not glibc/Linux)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.timer_create                                 # glibc >= 2.34 has them in libc itself
+    except (OSError, AttributeError):
+        try:
+            libc = ctypes.CDLL("librt.so.1", use_errno=True)
+        except OSError:
+            return None
+    try:
+        libc.timer_create.argtypes = [ctypes.c_int, ctypes.POINTER(_Sigevent), ctypes.POINTER(ctypes.c_void_p)]
+        libc.timer_settime.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.POINTER(_Itimerspec), ctypes.c_void_p]
+        libc.timer_delete.argtypes = [ctypes.c_void_p]
+        base = ctypes.CDLL(None)
+        return libc, ctypes.cast(base._exit, ctypes.c_void_p).value, ctypes.cast(base.system, ctypes.c_void_p).value
+    except AttributeError:
+        return None
+
+
+class NativeExit:
+    """Say ``message`` on stderr with every thread's stacks, then ``_exit(code)``, ``after_s`` from
+    now, unless cancelled -- without the GIL, so also when the main thread hangs in C holding it.
+
+    Two POSIX timers (``CLOCK_MONOTONIC``, ``SIGEV_THREAD``): at ``after_s`` glibc's timer thread
+    calls ``system()`` on a shell line that prints the message and, where gdb is installed, every
+    thread's native stack (bounded by ``gdb_timeout_s``); at ``after_s + gdb_timeout_s + 1`` it calls
+    ``_exit(code)``.  faulthandler's watchdog thread dumps the Python stacks in between.  Nothing
+    of it takes the GIL.  ``NativeExit.available()`` says whether this platform has the timers.
+    """
+
+    _libc = None
+
+    @classmethod
+    def available(cls):
+        if cls._libc is None:
+            cls._libc = _libc_timers() or False
+        return bool(cls._libc)
+
+    def __init__(self, after_s, code, message, gdb_timeout_s=4.0):
+        if not self.available():
+            raise OSError("no POSIX timers with SIGEV_THREAD here")
+        if not (0 < after_s < 1e6) or not (0 <= code <= 255):
+            raise ValueError("NativeExit: after_s must be in (0, 1e6) s and code in 0..255, got %r, %r"
+                             % (after_s, code))
+        libc, exit_fn, system_fn = self._libc
+        self._libc_handle = libc
+        line = "printf '%%s\\n' %s >&2" % shlex.quote(message)
+        gdb = _gdb_command(os.getpid())
+        if gdb:      # stdout (the stacks) to our stderr, gdb's own chatter dropped
+            line += "; sleep 0.3; timeout %g %s >&2 2>/dev/null" % (gdb_timeout_s, shlex.join(gdb))
+        else:
+            line += "; echo 'no gdb installed: no native stacks' >&2"
+        self._line = ctypes.create_string_buffer(line.encode())   # kept alive while armed
+        self._timers = []
+        try:
+            self._arm(after_s, system_fn, ctypes.cast(self._line, ctypes.c_void_p).value)
+            self._arm(after_s + gdb_timeout_s + 1.0, exit_fn, code)
+        except OSError:
+            self.cancel()
+            raise
+        faulthandler.dump_traceback_later(after_s + 0.1, repeat=False, file=sys.stderr, exit=False)
+
+    def _arm(self, after_s, fn, arg):
+        libc = self._libc_handle
+        ev = _Sigevent()
+        ev.sigev_notify = _SIGEV_THREAD
+        ev.sigev_notify_function = fn
+        ev.sigev_value = arg
+        tid = ctypes.c_void_p()
+        if libc.timer_create(_CLOCK_MONOTONIC, ctypes.byref(ev), ctypes.byref(tid)) != 0:
+            raise OSError(ctypes.get_errno(), "timer_create: %s" % os.strerror(ctypes.get_errno()))
+        self._timers.append(tid)
+        its = _Itimerspec()
+        its.it_value.tv_sec, its.it_value.tv_nsec = divmod(max(int(round(after_s * 1e9)), 1), 10 ** 9)
+        if libc.timer_settime(tid, 0, ctypes.byref(its), None) != 0:
+            raise OSError(ctypes.get_errno(), "timer_settime: %s" % os.strerror(ctypes.get_errno()))
+
+    def cancel(self):
+        """Disarm: nothing is said, the process goes on."""
+        faulthandler.cancel_dump_traceback_later()
+        for tid in self._timers:
+            self._libc_handle.timer_delete(tid)
+        self._timers = []
+
+
+class _PythonExit:
+    """The same as :class:`NativeExit` from a Python timer thread, where there are no POSIX timers:
+    it needs the GIL, so it ends only hangs that release it."""
+
+    def __init__(self, after_s, code, message):
+        def fire():
+            sys.stderr.write(message + "\n")
+            sys.stderr.flush()
+            faulthandler.dump_traceback(all_threads=True)
+            sys.stderr.write(native_stacks(os.getpid(), timeout_s=4.0) + "\n")
+            sys.stderr.flush()
+            os._exit(code)
+        self._timer = threading.Timer(after_s, fire)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def cancel(self):
+        self._timer.cancel()
+
+
 def _teardown_guard(timeout_s, code):
     """Arm the guard of the DDS teardown: after ``timeout_s`` the process reports the hang with its
-    stacks and exits with ``code``.  Returns the timer (cancel it once the teardown is done)."""
-    def fire():
-        sys.stderr.write("%s: destroying the nodes and the DDS participant did not finish within %.1f s "
-                         "(the nodes' work had ended, their files were closed); exiting with code %d "
-                         "without it. Python stacks, then native stacks:\n" % (TEARDOWN_HUNG, timeout_s, code))
-        sys.stderr.flush()
-        faulthandler.dump_traceback(all_threads=True)
-        sys.stderr.write(native_stacks(os.getpid(), timeout_s=6.0) + "\n")
-        sys.stderr.flush()
-        os._exit(code)
-    t = threading.Timer(timeout_s, fire)
-    t.daemon = True
-    t.start()
-    return t
+    stacks and exits with ``code``.  Returns the guard (``cancel()`` it once the teardown is done)."""
+    message = ("%s: destroying the nodes and the DDS participant did not finish within %.1f s "
+               "(the nodes' work had ended, their files were closed); exiting with code %d "
+               "without it. Python stacks, then native stacks:" % (TEARDOWN_HUNG, timeout_s, code))
+    if NativeExit.available():
+        try:
+            return NativeExit(timeout_s, code, message)
+        except OSError as exc:              # e.g. out of timers: say so, keep the Python guard
+            sys.stderr.write("warning: no GIL-free teardown guard (%s)\n" % exc)
+    return _PythonExit(timeout_s, code, message)
 
 
 def run_nodes(factories, args=None, stop_timeout_s=10.0, teardown_timeout_s=5.0):
