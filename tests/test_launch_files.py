@@ -37,6 +37,10 @@ def test_launch_file_names_real_executables_and_the_shared_yaml(path):
         assert os.access(executable_path(pkg, exe), os.X_OK)
         assert NODES[kw["name"].value] == (pkg, exe)
         assert "parameters" in kw
+        # every node in the file's namespace argument (one graph per axis)
+        assert isinstance(kw.get("namespace"), ast.Name) and kw["namespace"].id == "ns", ast.dump(call)
+    assert [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") == "namespace_argument"]
+    assert len(managed[0].args) == 2 and getattr(managed[0].args[1], "id", "") == "ns"
     # the parameter file: share/piezo_bringup/config/graph.yaml, the launcher's default
     strings = {c.value for c in ast.walk(tree) if isinstance(c, ast.Constant) and isinstance(c.value, str)}
     assert {"piezo_bringup", "config", "graph.yaml"} <= strings
@@ -47,8 +51,9 @@ def test_graph_yaml_covers_every_node():
     import yaml
     from piezo_bringup.launcher import NODES, default_params_file
     doc = yaml.safe_load(open(default_params_file()))
-    assert set(NODES) <= set(doc)
-    assert all("ros__parameters" in doc[n] for n in NODES)
+    keys = {"/**/" + n for n in NODES}           # in every namespace: one graph per axis takes the same file
+    assert keys <= set(doc)
+    assert all("ros__parameters" in doc[k] for k in keys)
 
 
 def test_the_managed_loop_node_action_names_the_real_lifecycle_executable():

@@ -1,5 +1,6 @@
 # Parameters of every node of the graph (one file for the project's launcher and for ros2 launch).
-loop_node:
+# Keys /**/<node> apply in every namespace: the graph of each axis (namespace /x, /y) takes this file.
+/**/loop_node:
   ros__parameters:
     model_file: ""                 # "" = the paper's stated model until identification publishes one
     stage_profile: paper_stage
@@ -17,26 +18,26 @@ loop_node:
     bridge_port: 47800
     bridge_key_file: ""            # the bridge's pre-shared key (protocol v2); the launcher makes one for the emulator
     bridge_allow_v1: false         # unauthenticated protocol v1: loopback only, when explicitly allowed
-reference_node:
+/**/reference_node:
   ros__parameters:
     blocks_per_tick: 50
-feedforward_node:
+/**/feedforward_node:
   ros__parameters:
     model_file: ""
-monitor_node:
+/**/monitor_node:
   ros__parameters:
     diagnostics_period_s: 1.0
-recorder_node:
+/**/recorder_node:
   ros__parameters:
     bag_path: ""
     close_after_s: 2.0
-ident_node:
+/**/ident_node:
   ros__parameters:
     model_path: identified_model.yaml
     loop_delay_samples: 2
     target_phase_margin_deg: 45.0
     bag_dir: ""                    # record the identification experiments (replay: reidentify)
-learning_node:
+/**/learning_node:
   ros__parameters:
     correction_dir: learned        # learned corrections (.npz), by id
     trials: 10                     # learning trials after trial 0
@@ -45,7 +46,7 @@ learning_node:
     divergence_factor: 1.5         # a trial this much worse than the best stops learning
     saturation_patience: 2         # stage saturated at a harmonic: trials without a new best before it stops
     trial_timeout_s: 600.0
-target_emulator:
+/**/target_emulator:
   ros__parameters:
     stage_profile: paper_stage
     stage_seed: -1
@@ -56,12 +57,12 @@ target_emulator:
     telemetry_samples: 200
     key_file: ""                   # the same key as loop_node.bridge_key_file
     allow_v1: false
-feedback_node:
+/**/feedback_node:
   ros__parameters:
     model_file: ""
     block_size: 1000
     v0_v: 0.0
-plant_node:
+/**/plant_node:
   ros__parameters:
     stage_profile: paper_stage
     stage_seed: -1

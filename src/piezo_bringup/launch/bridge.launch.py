@@ -16,20 +16,23 @@ from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from piezo_bringup.launch_actions import managed_loop_node
+from piezo_bringup.launch_actions import managed_loop_node, namespace_argument
 
 
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
+    namespace_arg, ns = namespace_argument()
     return LaunchDescription([
+        namespace_arg,
         DeclareLaunchArgument("emulator", default_value="true"),
         DeclareLaunchArgument("key_file", description="the bridge's pre-shared key: hex text, mode 600 "
                                                       "(python3 -m piezo_core.bridge_key new FILE)"),
-        Node(package="piezo_plant_sim", executable="target_emulator", name="target_emulator",
+        Node(package="piezo_plant_sim", namespace=ns, executable="target_emulator", name="target_emulator",
              parameters=[params, {"key_file": LaunchConfiguration("key_file")}],
              condition=IfCondition(LaunchConfiguration("emulator"))),
-        *managed_loop_node([params, {"plant": "bridge", "bridge_key_file": LaunchConfiguration("key_file")}]),
-        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
+        *managed_loop_node([params, {"plant": "bridge", "bridge_key_file": LaunchConfiguration("key_file")}], ns),
+        Node(package="piezo_bringup", namespace=ns, executable="monitor_node", name="monitor_node",
              parameters=[params, {"watch_nodes": "target_emulator,loop_node,recorder_node"}]),
-        Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),
+        Node(package="piezo_bringup", namespace=ns,
+             executable="recorder_node", name="recorder_node", parameters=[params]),
     ])

@@ -11,16 +11,20 @@ from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch_ros.actions import Node
 
-from piezo_bringup.launch_actions import managed_loop_node
+from piezo_bringup.launch_actions import managed_loop_node, namespace_argument
 
 
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("piezo_bringup"), "config", "graph.yaml")
+    namespace_arg, ns = namespace_argument()
     return LaunchDescription([
-        *managed_loop_node([params]),
-        Node(package="piezo_bringup", executable="monitor_node", name="monitor_node",
+        namespace_arg,
+        *managed_loop_node([params], ns),
+        Node(package="piezo_bringup", namespace=ns, executable="monitor_node", name="monitor_node",
              parameters=[params, {"watch_nodes": "loop_node,recorder_node,learning_node"}]),
-        Node(package="piezo_bringup", executable="recorder_node", name="recorder_node", parameters=[params]),
-        Node(package="piezo_ident", executable="ident_node", name="ident_node", parameters=[params]),
-        Node(package="piezo_ident", executable="learning_node", name="learning_node", parameters=[params]),
+        Node(package="piezo_bringup", namespace=ns,
+             executable="recorder_node", name="recorder_node", parameters=[params]),
+        Node(package="piezo_ident", namespace=ns, executable="ident_node", name="ident_node", parameters=[params]),
+        Node(package="piezo_ident", namespace=ns,
+             executable="learning_node", name="learning_node", parameters=[params]),
     ])

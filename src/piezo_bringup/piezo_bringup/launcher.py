@@ -5,8 +5,10 @@ and started with ``--ros-args --params-file <yaml>`` (plus ``-p name:=value`` ov
 the launcher waits until every node is visible in the ROS graph, brings the managed (lifecycle)
 nodes up to *active* through their standard lifecycle services (configure, then activate), and
 stops them with SIGINT, then SIGTERM/SIGKILL after a timeout, checking exit codes.  Importable (``Launcher``) and a
-CLI (``launch_graph``).  On a full ROS 2 install the launch files in ``launch/`` start the
-same executables with the same YAML.
+CLI (``launch_graph``).  A ``namespace`` puts the whole graph in it (``-r __ns:=/x``): one graph per
+axis of a multi-axis stage, in one ROS domain, each with its own topics, actions and parameters.
+On a full ROS 2 install the launch files in ``launch/`` start the same executables with the same
+YAML.
 """
 import argparse
 import os
@@ -87,12 +89,16 @@ class Launcher:
         ROS parameter YAML given to every process (default: piezo_bringup's graph.yaml).
     log_dir : str, optional
         Each process's stdout/stderr go to ``<log_dir>/<name>.log`` (default: inherited).
+    namespace : str, optional
+        Every node in this namespace ("/x"; default the root one).
     """
 
-    def __init__(self, params_file=None, log_dir=None):
+    def __init__(self, params_file=None, log_dir=None, namespace=None):
+        from piezo_ros.common import normalize_namespace
         self.params_file = params_file or default_params_file()
         if not os.path.isfile(self.params_file):
             raise FileNotFoundError("parameter file %s not found" % self.params_file)
+        self.namespace = normalize_namespace(namespace)
         self.log_dir = log_dir
         self.procs = {}
         self._logs = []
@@ -114,6 +120,8 @@ class Launcher:
     def start(self, name, overrides=None, node_name=None):
         pkg, exe = NODES[name]
         cmd = [executable_path(pkg, exe), "--ros-args", "--params-file", self.params_file]
+        if self.namespace != "/":
+            cmd += ["-r", "__ns:=" + self.namespace]
         for k, v in (overrides or {}).items():
             cmd += ["-p", "%s:=%s" % (k, _fmt(v))]
         out = None
@@ -154,6 +162,7 @@ class Launcher:
         """Wait until every started node appears in the ROS graph, then (``activate``) configure and
         activate the managed ones; raise if one dies, refuses or time runs out."""
         import rclpy
+        from piezo_ros.common import qualified
         own = node is None
         if own:
             if not rclpy.ok():
@@ -166,7 +175,7 @@ class Launcher:
                 for name, p in self.procs.items():
                     if p.poll() is not None:
                         raise RuntimeError("%s exited with code %d during start-up" % (name, p.returncode))
-                seen = set(node.get_node_names())
+                seen = {n for n, ns in node.get_node_names_and_namespaces() if ns == self.namespace}
                 if want <= seen:
                     break
                 if time.monotonic() > end:
@@ -174,7 +183,8 @@ class Launcher:
                 rclpy.spin_once(node, timeout_sec=0.1)
             for name in (n for n in MANAGED if n in self.procs) if activate else ():
                 for transition in ("configure", "activate"):
-                    change_state(node, name, transition, max(end - time.monotonic(), 5.0), spin=own)
+                    change_state(node, qualified(self.namespace, name), transition, max(end - time.monotonic(), 5.0),
+                                 spin=own)
         finally:
             if own:
                 node.destroy_node()
@@ -259,12 +269,18 @@ def main(argv=None):
     ap.add_argument("--params-file", default=None, help="parameter YAML (default: piezo_bringup config/graph.yaml)")
     ap.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a parameter")
     ap.add_argument("--log-dir", default=None)
+    ap.add_argument("--namespace", default=None, help="every node in this namespace, e.g. /x (one graph per axis)")
     a = ap.parse_args(argv)
-    launcher = Launcher(a.params_file, a.log_dir)
+    try:
+        launcher = Launcher(a.params_file, a.log_dir, a.namespace)
+    except ValueError as exc:
+        print("launch_graph: %s" % exc, file=sys.stderr)
+        return 2
     launcher.start_graph(a.graph, _parse_overrides(a.set))
     try:
         launcher.wait_ready()
-        print("launch_graph: %s graph up (%s); Ctrl-C to stop" % (a.graph, ", ".join(launcher.procs)), flush=True)
+        print("launch_graph: %s graph up in %s (%s); Ctrl-C to stop"
+              % (a.graph, launcher.namespace, ", ".join(launcher.procs)), flush=True)
         signal.sigwait([signal.SIGINT, signal.SIGTERM])
     except KeyboardInterrupt:
         pass

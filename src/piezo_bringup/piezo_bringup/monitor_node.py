@@ -19,7 +19,8 @@ from rclpy.node import Node
 from piezo_core.metrics import MetricsAccumulator
 from piezo_feedforward.experiment import reference_summary
 from piezo_ros.common import (BLOCK_QOS, METRICS_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_METRICS, TOPIC_TELEMETRY,
-                              EarlyMessages, Param, ParameterSet, as_numpy, block_acker)
+                              TOPIC_DIAGNOSTICS, EarlyMessages, Param, ParameterSet, as_numpy, block_acker,
+                              diagnostic_name, nodes_up)
 from piezo_ros.conversions import EARLIER, LATER, SAME, run_order, run_start_ns, sample_time_ns, spec_from_msg, \
     time_msg
 
@@ -98,7 +99,7 @@ class MonitorNode(Node):
         self.seen_nodes = set()
         self.gone_nodes = set()
         self.pub_metrics = self.create_publisher(TrackingMetrics, TOPIC_METRICS, METRICS_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
         self.create_subscription(ExperimentSpec, TOPIC_EXPERIMENT, self._on_spec, SPEC_QOS)
         self.create_subscription(TelemetryBlock, TOPIC_TELEMETRY, self._on_telemetry, BLOCK_QOS)
         self.specs = {}
@@ -193,7 +194,7 @@ class MonitorNode(Node):
     def _diagnostics(self):
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
-        st = DiagnosticStatus(name="piezo/telemetry", hardware_id="piezo_loop")
+        st = DiagnosticStatus(name=diagnostic_name(self, "piezo/telemetry"), hardware_id="piezo_loop")
         t = self.last
         if self.alarm:
             st.level, st.message = DiagnosticStatus.ERROR, self.alarm
@@ -219,11 +220,11 @@ class MonitorNode(Node):
 
     def _graph_status(self):
         """piezo/graph: which watched nodes are up, which were up and are gone."""
-        g = DiagnosticStatus(name="piezo/graph", hardware_id="ros_graph")
+        g = DiagnosticStatus(name=diagnostic_name(self, "piezo/graph"), hardware_id="ros_graph")
         if not self.watch:
             g.level, g.message = DiagnosticStatus.OK, "no nodes watched"
             return g
-        up = set(self.get_node_names())
+        up = nodes_up(self)
         for n in self.watch:
             if n in up:
                 self.seen_nodes.add(n)

@@ -10,6 +10,11 @@ closes once its last telemetry block and the monitor's metrics are in, or ``clos
 after that last block -- or, if the last block never comes (its sender died), after
 ``idle_close_s`` without a message for it, with a warning: a bag is never left open.
 
+The graph's topics are subscribed to in the recorder's namespace (``piezo/...``: an axis's graph in
+``/x`` records ``/x/piezo/telemetry``) and written under their names in the root one
+(``/piezo/telemetry``), so a bag reads the same whatever axis recorded it; ``/diagnostics`` is
+global, every axis's.
+
 Every message is logged at its own ``header.stamp`` -- for an experiment's messages that is the
 time of their samples (the experiment's start + k T) -- or, without a stamp, when it arrived.  An
 experiment bag also holds the decimated per-sample LoopSamples (``/piezo/samples``, every
@@ -26,8 +31,8 @@ import importlib
 
 from rclpy.node import Node
 
-from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, METRICS_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, EarlyMessages, Param,
-                              ParameterSet, block_acker)
+from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, METRICS_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, TOPIC_TELEMETRY,
+                              EarlyMessages, Param, ParameterSet, block_acker)
 from piezo_ros.conversions import EARLIER, LATER, SAME, decimation, loop_samples_cdr, run_order, stamp_ns
 
 from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore
@@ -73,11 +78,12 @@ class RecorderNode(Node):
         self.unrecorded = {}     # experiments announced without a bag_path, or whose bag is closed (the newest):
         #                          experiment id -> the start of its run, ns
         self.latest_model = None
-        self.acker = block_acker(self, "/piezo/telemetry")      # flow control: a simulation waits for what was recorded
+        self.acker = block_acker(self, TOPIC_TELEMETRY)      # flow control: a simulation waits for what was recorded
         for topic, ty in RECORDED_TOPICS.items():
             pkg, _, name = ty.split("/")
             cls = getattr(importlib.import_module(pkg + ".msg"), name)
-            self.create_subscription(cls, topic, lambda data, t=topic: self._on_raw(t, data),
+            live = topic[1:] if topic.startswith("/piezo/") else topic     # in the recorder's namespace
+            self.create_subscription(cls, live, lambda data, t=topic: self._on_raw(t, data),
                                      QOS.get(topic, BLOCK_QOS if topic.startswith("/piezo/") else 10), raw=True)
         self.create_timer(0.2, self._maybe_close)
         self.create_timer(self.params["flush_period_s"], self._flush)

@@ -73,14 +73,15 @@ def analyse(path, plot=None):
     return out
 
 
-def rerun(path, controller=None, experiment_id=None, bag_path="", timeout_s=600.0):
-    """Run the bag's recorded reference through the running graph; returns the action result."""
+def rerun(path, controller=None, experiment_id=None, bag_path="", timeout_s=600.0, namespace=None):
+    """Run the bag's recorded reference through the running graph (in ``namespace``); returns the
+    action result."""
     from piezo_msgs.action import RunExperiment
     from piezo_ros.client import ActionCaller
     from piezo_ros.common import ACTION_EXPERIMENT, to_array_d
     tel = read_telemetry(path)
     spec = read_spec(path)
-    caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "piezo_replay")
+    caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "piezo_replay", namespace)
     try:
         goal = RunExperiment.Goal(experiment_id=experiment_id or "rerun-%s-%d" % (spec["experiment_id"], time.time()),
                                   controller=controller or spec["controller"], reference_json='{"kind": "samples"}',
@@ -114,7 +115,8 @@ def reidentify(hysteresis_bag, frf_bag=None, seed=0, loop_delay_samples=2):
     return out
 
 
-def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_nodes=("monitor_node",)):
+def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_nodes=("monitor_node",),
+         namespace=None):
     """Publish the bag's /piezo/experiment and /piezo/telemetry (serialized, as recorded) into the graph.
 
     Waits until the nodes ``wait_for_nodes`` subscribe to the telemetry and every telemetry
@@ -127,9 +129,9 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
     from rosbags.highlevel import AnyReader
     from piezo_msgs.msg import ExperimentSpec, TelemetryBlock
     from piezo_ros.client import SpunNode
-    from piezo_ros.common import BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_TELEMETRY
+    from piezo_ros.common import BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_TELEMETRY, bag_topic
     own = node is None
-    spun = SpunNode("piezo_replay") if own else None
+    spun = SpunNode("piezo_replay", namespace) if own else None
     node = spun.node if own else node
     pubs = {TOPIC_EXPERIMENT: node.create_publisher(ExperimentSpec, TOPIC_EXPERIMENT, SPEC_QOS),
             TOPIC_TELEMETRY: node.create_publisher(TelemetryBlock, TOPIC_TELEMETRY, BLOCK_QOS)}
@@ -155,17 +157,19 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
             period = None
             # the announcement first (latched), then the blocks: the recorder stamps messages as they
             # arrive, and blocks that came before their announcement are stamped earlier than it
-            for conn, _, raw in reader.messages([c for c in reader.connections if c.topic == TOPIC_EXPERIMENT]):
+            spec_conns = [c for c in reader.connections if c.topic == bag_topic(TOPIC_EXPERIMENT)]
+            for conn, _, raw in reader.messages(spec_conns):
                 period = reader.deserialize(raw, conn.msgtype).sample_period_s
                 pubs[TOPIC_EXPERIMENT].publish(bytes(raw))
             time.sleep(0.2)
             t0 = time.monotonic()
-            for conn, _, raw in reader.messages([c for c in reader.connections if c.topic == TOPIC_TELEMETRY]):
+            block_conns = [c for c in reader.connections if c.topic == bag_topic(TOPIC_TELEMETRY)]
+            for conn, _, raw in reader.messages(block_conns):
                 if rate > 0 and period:
                     m = reader.deserialize(raw, conn.msgtype)
                     due = t0 + m.first_sample * period / rate
                     time.sleep(max(0.0, due - time.monotonic()))
-                pubs[conn.topic].publish(bytes(raw))
+                pub.publish(bytes(raw))
                 n += 1
         # a reliable writer destroyed before its samples are acknowledged drops them
         from rclpy.duration import Duration
@@ -199,6 +203,8 @@ def main(argv=None):
     a4.add_argument("--rate", type=float, default=0.0, help="x real time (0 = as fast as possible)")
     a4.add_argument("--subscribers", type=int, default=1, help="telemetry subscribers to wait for")
     a4.add_argument("--wait-for", nargs="*", default=["monitor_node"], help="nodes that must be listening")
+    for a_ in (a2, a4):
+        a_.add_argument("--namespace", default=None, help="the graph's namespace, e.g. /x (default: the root one)")
     a5 = sub.add_parser("recover", help="make a complete bag of one whose recorder died (kill -9, power loss)")
     a5.add_argument("bag")
     a5.add_argument("--out", default=None, help="recovered bag (default <bag>-recovered)")
@@ -210,7 +216,7 @@ def main(argv=None):
         elif a.cmd == "analyse":
             print(json.dumps(analyse(a.bag, a.plot), indent=1))
         elif a.cmd == "rerun":
-            r = rerun(a.bag, a.controller, bag_path=a.record)
+            r = rerun(a.bag, a.controller, bag_path=a.record, namespace=a.namespace)
             print(json.dumps({"success": r.success, "message": r.message, "e_pv_um": r.metrics.e_pv_um,
                               "e_rms_um": r.metrics.e_rms_um, "n_samples": int(r.n_samples)}, indent=1))
             return 0 if r.success else 1
@@ -218,7 +224,7 @@ def main(argv=None):
             print(json.dumps(reidentify(a.hysteresis, a.frf, loop_delay_samples=a.loop_delay_samples), indent=1))
         else:
             print("published %d telemetry blocks" % play(a.bag, rate=a.rate, subscribers=a.subscribers,
-                                                         wait_for_nodes=tuple(a.wait_for)))
+                                                         wait_for_nodes=tuple(a.wait_for), namespace=a.namespace))
     except (ValueError, OSError, TimeoutError) as exc:
         print("piezo_replay: %s" % exc, file=sys.stderr)
         return 2

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezo_ros.common import ACTION_EXPERIMENT, ACTION_IDENTIFY, ACTION_LEARN, nodes_up
+
 __all__ = ["Session", "ExperimentData", "SessionError"]
 
 
@@ -123,12 +125,18 @@ class Session:
         Where the nodes' logs go (default: a fresh temporary folder).
     progress : bool or callable
         Show progress on stderr; or a callable that takes each progress line.
+    namespace : str, optional
+        The graph's namespace ("/x"): one graph per axis of a multi-axis stage, each with its own
+        session (default: the root namespace).
     """
 
-    def __init__(self, graph="sim", attach=False, params=None, params_file=None, log_dir=None, progress=True):
+    def __init__(self, graph="sim", attach=False, params=None, params_file=None, log_dir=None, progress=True,
+                 namespace=None):
+        from piezo_ros.common import normalize_namespace
         from .launcher import GRAPHS
         if graph not in GRAPHS:
             raise ValueError("unknown graph %r (known: %s)" % (graph, ", ".join(GRAPHS)))
+        self.namespace = normalize_namespace(namespace)
         self.graph, self.attach, self.params, self.params_file = graph, bool(attach), dict(params or {}), params_file
         self.log_dir = log_dir
         self.progress = progress
@@ -162,25 +170,27 @@ class Session:
                 self._owns_rclpy = True
             if not self.attach:
                 log_dir = self.log_dir or tempfile.mkdtemp(prefix="piezo-session-")
-                self.launcher = Launcher(self.params_file, log_dir)
+                self.launcher = Launcher(self.params_file, log_dir, self.namespace)
                 listeners = sum(n in GRAPHS[self.graph] for n in TELEMETRY_LISTENERS)
                 over = {k: dict(v) for k, v in self.params.items()}
                 # the loop waits for this session's telemetry subscription too
                 over.setdefault("loop_node", {}).setdefault("min_telemetry_subscribers", listeners + 1)
-                self._say("starting the %s graph (logs in %s)" % (self.graph, log_dir))
+                self._say("starting the %s graph%s (logs in %s)" % (
+                    self.graph, "" if self.namespace == "/" else " in " + self.namespace, log_dir))
                 self.launcher.start_graph(self.graph, over)
                 self.launcher.wait_ready(timeout_s)
-            self._spun = SpunNode("piezo_session")
+            self._spun = SpunNode("piezo_session", self.namespace)
             node = self._spun.node
             self._collector = _Collector(node)
             self._watch_model(node)
             end = time.monotonic() + timeout_s
             while self._collector.publishers() < 1:           # matched with the loop's telemetry
                 if time.monotonic() > end:
-                    raise TimeoutError("no loop node publishes telemetry (is the graph running on ROS_DOMAIN_ID %s?)"
-                                       % os.environ.get("ROS_DOMAIN_ID", "0"))
+                    raise TimeoutError("no loop node publishes telemetry in %s (is the graph running on ROS_DOMAIN_ID "
+                                       "%s, in that namespace?)"
+                                       % (self.namespace, os.environ.get("ROS_DOMAIN_ID", "0")))
                 time.sleep(0.02)
-            self._say("graph ready: %s" % ", ".join(sorted(node.get_node_names())))
+            self._say("graph ready: %s" % ", ".join(sorted(nodes_up(node))))
         except BaseException:
             self.close()
             raise
@@ -228,7 +238,7 @@ class Session:
                                   samples=to_array_d(samples), settle_s=float(settle_s), bag_path=bag_path,
                                   correction_id=correction_id)
         self._collector.expect(exp_id)
-        res = self._call(RunExperiment, "/piezo/run_experiment", goal, timeout_s,
+        res = self._call(RunExperiment, ACTION_EXPERIMENT, goal, timeout_s,
                          self._experiment_progress(exp_id, say))
         got = self._collector.take(exp_id, 30.0 if res.success else 2.0)
         if not res.success:
@@ -264,7 +274,7 @@ class Session:
             if f.progress - last[0] >= 0.1 or f.progress >= 1.0:
                 last[0] = f.progress
                 self._say("identification: %-20s %3.0f %%" % (f.stage, 100 * f.progress))
-        res = self._call(Identify, "/piezo/identify", goal, timeout_s, fb)
+        res = self._call(Identify, ACTION_IDENTIFY, goal, timeout_s, fb)
         if not res.success:
             raise SessionError("identification failed: %s" % res.message)
         model = load_model(res.model_path)
@@ -316,7 +326,7 @@ class Session:
             say("learning trial %2d: e_rms %.4f um (%.3f %% of the range), best trial %d%s"
                 % (f.trial, f.e_rms_um, f.e_rms_pct, f.best_trial, ", %d samples clipped" % f.n_clipped
                    if f.n_clipped else ""))
-        res = self._call(LearnReference, "/piezo/learn_reference", goal, timeout_s, fb)
+        res = self._call(LearnReference, ACTION_LEARN, goal, timeout_s, fb)
         if not res.success:
             raise SessionError("learning failed: %s" % res.message)
         for w in res.warnings:
@@ -386,7 +396,7 @@ class Session:
         from piezo_ros.client import ActionCaller
         caller = self._callers.get(name)
         if caller is None:
-            caller = self._callers[name] = ActionCaller(action_type, name, "piezo_session")
+            caller = self._callers[name] = ActionCaller(action_type, name, "piezo_session", self.namespace)
         try:
             return caller.call(goal, timeout_s, feedback)
         except KeyboardInterrupt:

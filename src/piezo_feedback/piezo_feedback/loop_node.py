@@ -28,7 +28,8 @@ from rosgraph_msgs.msg import Clock
 from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, CORRECTION_QOS, LATCHED_QOS, SAMPLE_QOS,
                               SERVICE_RESET, SERVICE_SERVO, SPEC_QOS, TOPIC_CORRECTION, TOPIC_EXPERIMENT,
                               TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES, TOPIC_BLOCK_ACK, TOPIC_TELEMETRY,
-                              ParameterSet, as_numpy, model_from_params, block_acker, stage_from_params)
+                              TOPIC_DIAGNOSTICS, ParameterSet, as_numpy, model_from_params, block_acker,
+                              diagnostic_name, nodes_up, stage_from_params)
 from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_correction, msg_to_model
 from piezo_ros.flow import ConsumerWindow
 from piezo_ros.lifecycle import guard_change_state
@@ -64,7 +65,7 @@ class LoopNode(LifecycleNode):
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
         self.pub_clock = self.create_publisher(Clock, "/clock", 10)
         self.pub_samples = self.create_publisher(LoopSample, TOPIC_SAMPLES, SAMPLE_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
         self.monitor_seen = self.monitor_gone = False
         self.create_timer(self.params["diagnostics_period_s"], self._diagnostics)
         io = ReentrantCallbackGroup()
@@ -169,9 +170,9 @@ class LoopNode(LifecycleNode):
     def _diagnostics(self):
         """piezo/loop: the lifecycle state and the monitor -- the watcher watched (a monitor that was up
         and is gone leaves nobody checking the telemetry)."""
-        st = DiagnosticStatus(name="piezo/loop", hardware_id="piezo_loop")
+        st = DiagnosticStatus(name=diagnostic_name(self, "piezo/loop"), hardware_id="piezo_loop")
         name = self.params["watch_monitor"]
-        if name and name in self.get_node_names():
+        if name and name in nodes_up(self):
             if self.monitor_gone:
                 self.get_logger().warning("monitor %s is back" % name)
             self.monitor_seen, self.monitor_gone = True, False

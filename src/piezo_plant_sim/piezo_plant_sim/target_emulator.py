@@ -10,7 +10,7 @@ import threading
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
-from piezo_ros.common import STAGE_PARAMS, Param, ParameterSet, stage_from_params
+from piezo_ros.common import STAGE_PARAMS, TOPIC_DIAGNOSTICS, Param, ParameterSet, diagnostic_name, stage_from_params
 
 from piezo_core import bridge_protocol as bp
 
@@ -52,7 +52,7 @@ class TargetEmulatorNode(Node):
         self.died = ""                       # the real-time thread's exception, if it ever raises
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
-        self.pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
         self.create_timer(1.0, self._diagnostics)
         self.get_logger().info("target emulator on udp://%s:%d, stage %s, protocol version %d"
                                % (self.target.address + (stage.name, self.target.version)))
@@ -67,7 +67,8 @@ class TargetEmulatorNode(Node):
                                     % (self.died, traceback.format_exc()))
 
     def _diagnostics(self):
-        st = DiagnosticStatus(name="piezo/target_emulator", hardware_id="udp:%d" % self.target.address[1])
+        st = DiagnosticStatus(name=diagnostic_name(self, "piezo/target_emulator"),
+                              hardware_id="udp:%d" % self.target.address[1])
         st.level = DiagnosticStatus.ERROR if self.target.fault or self.died else DiagnosticStatus.OK
         st.message = ("fault %d (%s)" % (self.target.fault, FAULT_TEXT.get(self.target.fault, "?"))
                       if self.target.fault else "ok")

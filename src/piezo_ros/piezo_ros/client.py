@@ -23,6 +23,12 @@ import time
 __all__ = ["ActionCaller", "call_service", "first_answer", "SpunNode"]
 
 _ids = itertools.count()
+# rosidl's generated classes import their C type support lazily, the action's own before its
+# services' and messages' (``Metaclass.__import_type_support__``): a second thread that creates a
+# client of the same action meanwhile finds the action's set, goes on, and meets a request class
+# whose converters are still None ("Object of type 'NoneType' is not an instance of 'capsule'",
+# seen with two sessions, one per axis, calling from two threads).  Clients are made under this lock.
+_TYPE_SUPPORT_LOCK = threading.Lock()
 PROBE_EVERY_S = 0.3          # a result probe not answered by then is sent again
 RESULT_AGAIN_S = 1.0         # a goal over for this long without its result: the result is asked again
 
@@ -30,15 +36,19 @@ RESULT_AGAIN_S = 1.0         # a goal over for this long without its result: the
 class ActionCaller:
     """A private node with one action client, spun by the caller during :meth:`call`."""
 
-    def __init__(self, action_type, action_name, node_name="piezo_action_caller"):
+    def __init__(self, action_type, action_name, node_name="piezo_action_caller", namespace=None):
         import rclpy
         from rclpy.action import ActionClient
         from rclpy.executors import SingleThreadedExecutor
+        from .common import normalize_namespace
         if not rclpy.ok():
             rclpy.init()
-        self.node = rclpy.create_node("%s_%d_%d" % (node_name, os.getpid(), next(_ids)))
+        # a relative ``action_name`` resolves in ``namespace`` (the graph's, one per axis)
+        self.node = rclpy.create_node("%s_%d_%d" % (node_name, os.getpid(), next(_ids)),
+                                      namespace=normalize_namespace(namespace))
         self.action_type = action_type
-        self.client = ActionClient(self.node, action_type, action_name)
+        with _TYPE_SUPPORT_LOCK:          # the type support imported whole before another thread uses it
+            self.client = ActionClient(self.node, action_type, action_name)
         self.feedback_topic = action_name.rstrip("/") + "/_action/feedback"
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
@@ -205,13 +215,14 @@ class SpunNode:
     (seen once in CI: every later subscription of the test session stayed silent).  The thread here
     spins again instead: the next wait set no longer holds the destroyed entity."""
 
-    def __init__(self, name="piezo_client"):
+    def __init__(self, name="piezo_client", namespace=None):
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
+        from .common import normalize_namespace
         self.owns_rclpy = not rclpy.ok()
         if self.owns_rclpy:
             rclpy.init()
-        self.node = rclpy.create_node("%s_%d" % (name, os.getpid()))
+        self.node = rclpy.create_node("%s_%d" % (name, os.getpid()), namespace=normalize_namespace(namespace))
         self.executor = MultiThreadedExecutor(num_threads=4)
         self.executor.add_node(self.node)
         self.entities_gone = 0         # wait sets rebuilt because an entity was destroyed meanwhile

@@ -15,25 +15,68 @@ __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MOD
            "ACTION_IDENTIFY", "ACTION_LEARN", "TOPIC_CORRECTION", "CORRECTION_QOS", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",
            "STAGE_PARAMS", "stage_from_params", "MODEL_PARAMS", "model_from_params", "Outbox",
-           "EarlyMessages"]
+           "EarlyMessages", "TOPIC_DIAGNOSTICS", "normalize_namespace", "qualified", "bag_topic", "nodes_up",
+           "diagnostic_name"]
 
-TOPIC_REFERENCE = "/piezo/reference"
-TOPIC_FEEDFORWARD = "/piezo/feedforward"
-TOPIC_TELEMETRY = "/piezo/telemetry"
-TOPIC_MODEL = "/piezo/model"
-TOPIC_EXPERIMENT = "/piezo/experiment"
-TOPIC_METRICS = "/piezo/metrics"
-TOPIC_SAMPLES = "/piezo/samples"            # decimated per-sample scalars (LoopSample), for plotting
-TOPIC_BLOCK_ACK = "/piezo/block_ack"        # consumers' progress: flow control of simulations (piezo_ros.flow)
+# Names relative to the graph's namespace: one graph per axis (``--ros-args -r __ns:=/x``, the
+# launcher's and the session's ``namespace``); in the root namespace they are /piezo/...  Bags keep
+# them as /piezo/... whatever the namespace (:func:`bag_topic`).  /diagnostics stays global.
+TOPIC_REFERENCE = "piezo/reference"
+TOPIC_FEEDFORWARD = "piezo/feedforward"
+TOPIC_TELEMETRY = "piezo/telemetry"
+TOPIC_MODEL = "piezo/model"
+TOPIC_EXPERIMENT = "piezo/experiment"
+TOPIC_METRICS = "piezo/metrics"
+TOPIC_SAMPLES = "piezo/samples"            # decimated per-sample scalars (LoopSample), for plotting
+TOPIC_BLOCK_ACK = "piezo/block_ack"        # consumers' progress: flow control of simulations (piezo_ros.flow)
 SAMPLE_TOPIC_RATE_HZ = 1000.0               # their default rate (loop node and recorder)
-TOPIC_LOCKSTEP_MEASUREMENT = "/piezo/lockstep/measurement"   # plant -> feedback, one sample each
-TOPIC_LOCKSTEP_COMMAND = "/piezo/lockstep/command"           # feedback -> plant, one sample each
-ACTION_EXPERIMENT = "/piezo/run_experiment"
-ACTION_IDENTIFY = "/piezo/identify"
-ACTION_LEARN = "/piezo/learn_reference"
-TOPIC_CORRECTION = "/piezo/learned_correction"   # LearnedCorrection, latched: experiments name them by id
-SERVICE_SERVO = "/piezo/set_servo"
-SERVICE_RESET = "/piezo/reset"
+TOPIC_LOCKSTEP_MEASUREMENT = "piezo/lockstep/measurement"   # plant -> feedback, one sample each
+TOPIC_LOCKSTEP_COMMAND = "piezo/lockstep/command"           # feedback -> plant, one sample each
+ACTION_EXPERIMENT = "piezo/run_experiment"
+ACTION_IDENTIFY = "piezo/identify"
+ACTION_LEARN = "piezo/learn_reference"
+TOPIC_CORRECTION = "piezo/learned_correction"   # LearnedCorrection, latched: experiments name them by id
+SERVICE_SERVO = "piezo/set_servo"
+SERVICE_RESET = "piezo/reset"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+
+
+def normalize_namespace(namespace):
+    """``namespace`` as ROS writes it ("/", "/x", "/lab/x"); raises ValueError on a malformed one."""
+    import re
+    ns = "/" + (namespace or "").strip("/")
+    if ns != "/" and not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", ns):
+        raise ValueError("namespace %r: each part must start with a letter or _ and hold only letters, digits "
+                         "and _" % namespace)
+    return ns
+
+
+def qualified(namespace, name):
+    """The fully qualified name of the graph-relative ``name`` in ``namespace`` ("/x" + "piezo/reset"
+    -> "/x/piezo/reset"); an absolute ``name`` is returned as it is."""
+    if name.startswith("/"):
+        return name
+    ns = normalize_namespace(namespace)
+    return (ns.rstrip("/") + "/" + name) if ns != "/" else "/" + name
+
+
+def bag_topic(name):
+    """The name a graph-relative topic is recorded under in a bag: /piezo/..., whatever the namespace."""
+    return name if name.startswith("/") else "/" + name
+
+
+def nodes_up(node):
+    """The names of the nodes up in ``node``'s namespace (another axis's nodes of the same names are not)."""
+    ns = node.get_namespace()
+    return {n for n, s in node.get_node_names_and_namespaces() if s == ns}
+
+
+def diagnostic_name(node, name):
+    """A DiagnosticStatus name, prefixed by the node's namespace outside the root one ("x/piezo/loop"):
+    every axis publishes on the one /diagnostics."""
+    ns = node.get_namespace().strip("/")
+    return "%s/%s" % (ns, name) if ns else name
+
 
 # High-rate blocks must not be lost: reliable + KEEP_ALL on both ends (KEEP_LAST(100) lost half
 # of a fast stream between two processes here); receivers prove completeness from seq numbers.

@@ -43,7 +43,8 @@ def guard_change_state(node):
 
 class LifecycleClient:
     """Transitions and state of the managed node ``name``, from ``node`` (spun here during a call
-    unless ``spin`` is False: a node an executor spins elsewhere).
+    unless ``spin`` is False: a node an executor spins elsewhere).  A relative ``name`` is in
+    ``node``'s namespace ("loop_node"), an absolute one is fully qualified ("/x/loop_node").
 
     ``asked_again`` counts the state queries and transition requests sent again because no answer
     came; ``answers_lost`` the transitions found done by their node though their answer never came."""
@@ -51,8 +52,10 @@ class LifecycleClient:
     def __init__(self, node, name, spin=True):
         from lifecycle_msgs.srv import ChangeState, GetState
         self.node, self.name, self.spin = node, name, spin
-        self._change = node.create_client(ChangeState, "/%s/change_state" % name)
-        self._state = node.create_client(GetState, "/%s/get_state" % name)
+        from .common import qualified
+        fq = qualified(node.get_namespace(), name)
+        self._change = node.create_client(ChangeState, fq + "/change_state")
+        self._state = node.create_client(GetState, fq + "/get_state")
         self.asked_again = {"state": 0, "transition": 0}
         self.answers_lost = 0
 
