@@ -286,3 +286,12 @@ def test_crash_a_teardown_that_hangs_ends_by_its_guard_after_the_node_closed(tmp
             assert "pthread_mutex_lock" in err, err          # its native stack
     else:
         assert TEARDOWN_HUNG not in err, err
+
+
+def test_crash_the_native_exit_refuses_bad_arguments():
+    from piezo_ros.node_main import NativeExit
+    if not NativeExit.available():
+        pytest.skip("no POSIX timers here")
+    for after_s, code in ((float("nan"), 0), (-1.0, 0), (1.0, 256), (1.0, -1)):
+        with pytest.raises(ValueError, match="after_s must be"):
+            NativeExit(after_s, code, "never said")
