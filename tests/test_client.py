@@ -89,6 +89,43 @@ def test_a_lost_probe_is_sent_again_and_a_lost_result_request_is_asked_again(ros
         cli.close()
 
 
+def test_feedback_that_arrives_after_the_result_is_delivered_and_only_the_goals_own(ros, loop, monkeypatch):
+    """A fresh client's feedback reader can match the server's writer after the first feedback was
+    sent; that feedback then arrives repaired, after the result (``bench/feedback_race.py``: up to
+    7 of 80 fresh clients' 0.2 s goals lost one).  Made certain here: as the result arrives, another publisher sends one
+    feedback of the goal and one of another goal; the first is delivered, the second is not."""
+    import os
+    import time
+    import piezo_ros.client as client
+    from piezo_msgs.action import RunExperiment
+    from unique_identifier_msgs.msg import UUID
+    monkeypatch.setattr(client, "FEEDBACK_AFTER_RESULT_S", 5.0)      # DDS on a busy machine: ample
+    pub = ros.create_publisher(RunExperiment.Impl.FeedbackMessage, "/piezo/run_experiment/_action/feedback", 10)
+    cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")
+    got = []
+    real = cli._result
+
+    def result_then_late_feedback(handle, timeout_s):
+        res = real(handle, timeout_s)
+        for goal_id, done in ((handle.goal_id, 123456789), (UUID(uuid=list(os.urandom(16))), 987654321)):
+            late = RunExperiment.Impl.FeedbackMessage(goal_id=goal_id)
+            late.feedback.samples_done = done
+            pub.publish(late)
+        return res
+    cli._result = result_then_late_feedback
+    try:
+        assert wait_for(lambda: cli._feedback_reader.get_publisher_count() >= 2, 30)    # the server's and ours
+        t0 = time.monotonic()
+        res = cli.call(_goal("late-feedback"), 60, feedback=lambda m: got.append(m.feedback.samples_done))
+        assert res.success, res.message
+        assert time.monotonic() - t0 >= 5.0                      # it went on listening after the result
+    finally:
+        cli.close()
+        ros.destroy_publisher(pub)
+    assert got and got[-1] == 123456789 and 987654321 not in got, got
+    assert res.n_samples in got                                    # the server's own final feedback
+
+
 def test_the_goal_ended_but_its_result_never_came_says_so_when_the_server_is_gone(ros, loop):
     from piezo_msgs.action import RunExperiment
     cli = ActionCaller(RunExperiment, "/piezo/run_experiment", "piezo_test")

@@ -14,6 +14,16 @@ the result of a goal nobody sent, through the client's own endpoints, until it a
 again for the result of a goal that the status topic says is over but whose result has not come.
 (The rare goal left unanswered when the whole graph is stopped by SIGINT is not this: there the
 goal's final status is lost too; see the README's reliability table.)
+
+Feedback has a race of its own: a fresh client's reader can match the server's feedback writer
+only after the first feedback was sent, and then receives it repaired, late -- after the result,
+and after a later feedback (seen: 1000 samples done arriving after 4000 of 4000).  rclpy's action
+client forgets a goal's feedback callback as soon as its result arrives, so such feedback was
+dropped (``bench/feedback_race.py``: 7 and 2 of 80 fresh clients' 0.2 s goals lost one of their
+two feedback messages; 6 of 60 goals of 0.01 s got none).
+:class:`ActionCaller` therefore reads the feedback topic with a reader of its own, keeps to the
+goal it sent (its own goal id), and goes on delivering for ``FEEDBACK_AFTER_RESULT_S`` after the
+result.  Feedback can come out of order.
 """
 import itertools
 import os
@@ -31,6 +41,7 @@ _ids = itertools.count()
 _TYPE_SUPPORT_LOCK = threading.Lock()
 PROBE_EVERY_S = 0.3          # a result probe not answered by then is sent again
 RESULT_AGAIN_S = 1.0         # a goal over for this long without its result: the result is asked again
+FEEDBACK_AFTER_RESULT_S = 0.2   # feedback is still delivered this long after the result (see above)
 
 
 class ActionCaller:
@@ -50,11 +61,20 @@ class ActionCaller:
         with _TYPE_SUPPORT_LOCK:          # the type support imported whole before another thread uses it
             self.client = ActionClient(self.node, action_type, action_name)
         self.feedback_topic = action_name.rstrip("/") + "/_action/feedback"
+        from rclpy.qos import QoSProfile
+        self._feedback_to = None       # (goal id, callback) of the call in progress
+        self._feedback_reader = self.node.create_subscription(     # the action client's feedback QoS
+            action_type.Impl.FeedbackMessage, self.feedback_topic, self._on_feedback, QoSProfile(depth=10))
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
         self.handle = None             # the goal in progress
         self.asked_again = {"probe": 0, "result": 0}    # requests sent again because no answer came
+
+    def _on_feedback(self, msg):
+        to = self._feedback_to
+        if to is not None and bytes(msg.goal_id.uuid) == to[0]:
+            to[1](msg)
 
     def _spin_until(self, future, timeout_s, what, gone_after_s=2.0, on_wait=None, step_s=0.25):
         """Spin until ``future`` is done; a server that disappears (its node died) is an error
@@ -133,7 +153,9 @@ class ActionCaller:
             raise
 
     def call(self, goal, timeout_s=120.0, feedback=None):
-        """Send ``goal``; the result message.  Feedback callbacks run in this thread."""
+        """Send ``goal``; the result message.  ``feedback(msg)`` (the action's FeedbackMessage: goal
+        id and feedback) runs in this thread, for every feedback of this goal, in the order they
+        arrive, until shortly after the result."""
         with self.lock:
             if not self.client.wait_for_server(timeout_sec=30.0):
                 raise TimeoutError("action server not available")
@@ -144,18 +166,23 @@ class ActionCaller:
                 while self.node.count_publishers(self.feedback_topic) < 1 and time.monotonic() < end:
                     self.executor.spin_once(timeout_sec=0.02)
             self._confirm_result_service()
-            handle = self._spin_until(self.client.send_goal_async(goal, feedback_callback=feedback), timeout_s,
-                                      "goal")
-            if not handle.accepted:
-                raise RuntimeError("goal rejected")
-            self.handle = handle              # kept if the wait is interrupted: cancel() needs it
-            res = self._result(handle, timeout_s).result
-            self.handle = None
-            if feedback is not None:          # feedback sent just before the result may come just after it
-                end = time.monotonic() + 0.2
-                while time.monotonic() < end:
-                    self.executor.spin_once(timeout_sec=0.02)
-            return res
+            from unique_identifier_msgs.msg import UUID
+            goal_id = UUID(uuid=list(os.urandom(16)))
+            self._feedback_to = (bytes(goal_id.uuid), feedback) if feedback is not None else None
+            try:
+                handle = self._spin_until(self.client.send_goal_async(goal, goal_uuid=goal_id), timeout_s, "goal")
+                if not handle.accepted:
+                    raise RuntimeError("goal rejected")
+                self.handle = handle              # kept if the wait is interrupted: cancel() needs it
+                res = self._result(handle, timeout_s).result
+                self.handle = None
+                if feedback is not None:          # feedback repaired late comes after the result
+                    end = time.monotonic() + FEEDBACK_AFTER_RESULT_S
+                    while time.monotonic() < end:
+                        self.executor.spin_once(timeout_sec=0.02)
+                return res
+            finally:
+                self._feedback_to = None
 
     def cancel(self, timeout_s=5.0):
         """Cancel the goal in progress (after an interrupted :meth:`call`); waits for its answer."""
