@@ -2,10 +2,10 @@
 client process of its own (a fresh DDS participant, as a user's script is), counting the progress
 feedback each receives.
 
-``--client caller``: ``piezo_ros.client.ActionCaller`` as it is (its own feedback reader, feedback
-delivered until shortly after the result).  ``--client rclpy``: the same waits and result path, but
-feedback through rclpy's per-goal ``feedback_callback``, which rclpy forgets once the result has
-arrived (what ActionCaller did before).  Prints how many goals got how many feedback messages.
+``--client caller``: ``piezo_ros.client.ActionCaller`` as it is (feedback delivered until shortly
+after the result).  ``--client rclpy``: the same waits and result path through rclpy's own
+ActionClient, whose per-goal ``feedback_callback`` rclpy forgets once the result has arrived (what
+ActionCaller did before).  Prints how many goals got how many feedback messages.
 """
 import argparse
 import collections
@@ -28,7 +28,10 @@ c = ActionCaller(RunExperiment, "/piezo/run_experiment", "feedback_race")
 if mode == "caller":
     res = c.call(goal, 60, feedback=lambda m: got.append(int(m.feedback.samples_done)))
 else:
-    # ActionCaller.call's waits, then rclpy's own feedback path
+    # ActionCaller.call's waits, then rclpy's own client and feedback path (the callback dropped at the result)
+    from rclpy.action import ActionClient
+    c.client.destroy()
+    c.client = ActionClient(c.node, RunExperiment, "/piezo/run_experiment")
     assert c.client.wait_for_server(timeout_sec=30.0)
     end = time.monotonic() + 10.0
     while c.node.count_publishers(c.feedback_topic) < 1 and time.monotonic() < end:

@@ -92,10 +92,10 @@ def test_a_lost_probe_is_sent_again_and_a_lost_result_request_is_asked_again(ros
 def test_feedback_that_arrives_after_the_result_is_delivered_and_only_the_goals_own(ros, loop, monkeypatch):
     """A fresh client's feedback reader can match the server's writer after the first feedback was
     sent; that feedback then arrives repaired, after the result (``bench/feedback_race.py``: up to
-    7 of 80 fresh clients' 0.2 s goals lost one).  Made certain here: as the result arrives, another publisher sends one
-    feedback of the goal and one of another goal; the first is delivered, the second is not."""
+    7 of 80 fresh clients' 0.2 s goals lost one).  Made certain here: as the result arrives, another
+    publisher sends one feedback of the goal and one of another goal; the first is delivered, the
+    second is not, and the goal's callback is gone once the call has returned."""
     import os
-    import time
     import piezo_ros.client as client
     from piezo_msgs.action import RunExperiment
     from unique_identifier_msgs.msg import UUID
@@ -114,11 +114,10 @@ def test_feedback_that_arrives_after_the_result_is_delivered_and_only_the_goals_
         return res
     cli._result = result_then_late_feedback
     try:
-        assert wait_for(lambda: cli._feedback_reader.get_publisher_count() >= 2, 30)    # the server's and ours
-        t0 = time.monotonic()
+        assert wait_for(lambda: pub.get_subscription_count() >= 1, 30)     # the caller's feedback reader
         res = cli.call(_goal("late-feedback"), 60, feedback=lambda m: got.append(m.feedback.samples_done))
         assert res.success, res.message
-        assert time.monotonic() - t0 >= 5.0                      # it went on listening after the result
+        assert not cli.client._feedback_callbacks                # dropped after the call, not kept for ever
     finally:
         cli.close()
         ros.destroy_publisher(pub)

@@ -15,16 +15,19 @@ again for the result of a goal that the status topic says is over but whose resu
 (The rare goal left unanswered when the whole graph is stopped by SIGINT is not this: there the
 goal's final status is lost too; see the README's reliability table.)
 
-Feedback has a race of its own: a fresh client's reader can match the server's feedback writer
+Feedback has a race of its own: a fresh client's feedback reader can match the server's writer
 only after the first feedback was sent, and then receives it repaired, late -- after the result,
-and after a later feedback (seen: 1000 samples done arriving after 4000 of 4000).  rclpy's action
-client forgets a goal's feedback callback as soon as its result arrives, so such feedback was
-dropped (``bench/feedback_race.py``: 7 and 2 of 80 fresh clients' 0.2 s goals lost one of their
-two feedback messages; 6 of 60 goals of 0.01 s got none).
-:class:`ActionCaller` therefore reads the feedback topic with a reader of its own, keeps to the
-goal it sent (its own goal id), and goes on delivering for ``FEEDBACK_AFTER_RESULT_S`` after the
-result.  Feedback can come out of order.
+and even after a later feedback (seen: 1000 samples done arriving after 4000 of 4000).  rclpy's
+action client forgets a goal's feedback callback as soon as its result arrives, so such feedback
+was dropped (``bench/feedback_race.py``: 7 and 2 of 80 fresh clients' 0.2 s goals lost one of
+their two feedback messages; 6 of 60 goals of 0.01 s got none).  :class:`ActionCaller`'s client
+keeps the callback until ``FEEDBACK_AFTER_RESULT_S`` after the result (:class:`_FeedbackAfterResult`,
+which overrides the one rclpy method that drops it); feedback can come out of order.  (A first
+version read the feedback with a reader of its own, one DDS reader more per client: the full test
+suite's runs with it met the Fast DDS teardown deadlock in 3 of 6, without it in 0 of 4.  This one
+adds no DDS entity.)
 """
+import functools
 import itertools
 import os
 import threading
@@ -44,12 +47,28 @@ RESULT_AGAIN_S = 1.0         # a goal over for this long without its result: the
 FEEDBACK_AFTER_RESULT_S = 0.2   # feedback is still delivered this long after the result (see above)
 
 
+@functools.cache
+def _feedback_after_result_client():
+    """rclpy's ActionClient, but a goal's feedback callback is not dropped when its result arrives:
+    :meth:`ActionCaller.call` drops it ``FEEDBACK_AFTER_RESULT_S`` later (see the module docstring).
+    rclpy drops it in ``_remove_pending_result_request``, the done-callback of the result's future;
+    this class keeps the callbacks across it.  Nothing else differs, no DDS entity is added."""
+    from rclpy.action import ActionClient
+
+    class _FeedbackAfterResult(ActionClient):
+        def _remove_pending_result_request(self, future):
+            kept = dict(self._feedback_callbacks)
+            super()._remove_pending_result_request(future)
+            self._feedback_callbacks.update(kept)
+
+    return _FeedbackAfterResult
+
+
 class ActionCaller:
     """A private node with one action client, spun by the caller during :meth:`call`."""
 
     def __init__(self, action_type, action_name, node_name="piezo_action_caller", namespace=None):
         import rclpy
-        from rclpy.action import ActionClient
         from rclpy.executors import SingleThreadedExecutor
         from .common import normalize_namespace
         if not rclpy.ok():
@@ -59,22 +78,13 @@ class ActionCaller:
                                       namespace=normalize_namespace(namespace))
         self.action_type = action_type
         with _TYPE_SUPPORT_LOCK:          # the type support imported whole before another thread uses it
-            self.client = ActionClient(self.node, action_type, action_name)
+            self.client = _feedback_after_result_client()(self.node, action_type, action_name)
         self.feedback_topic = action_name.rstrip("/") + "/_action/feedback"
-        from rclpy.qos import QoSProfile
-        self._feedback_to = None       # (goal id, callback) of the call in progress
-        self._feedback_reader = self.node.create_subscription(     # the action client's feedback QoS
-            action_type.Impl.FeedbackMessage, self.feedback_topic, self._on_feedback, QoSProfile(depth=10))
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
         self.handle = None             # the goal in progress
         self.asked_again = {"probe": 0, "result": 0}    # requests sent again because no answer came
-
-    def _on_feedback(self, msg):
-        to = self._feedback_to
-        if to is not None and bytes(msg.goal_id.uuid) == to[0]:
-            to[1](msg)
 
     def _spin_until(self, future, timeout_s, what, gone_after_s=2.0, on_wait=None, step_s=0.25):
         """Spin until ``future`` is done; a server that disappears (its node died) is an error
@@ -155,7 +165,7 @@ class ActionCaller:
     def call(self, goal, timeout_s=120.0, feedback=None):
         """Send ``goal``; the result message.  ``feedback(msg)`` (the action's FeedbackMessage: goal
         id and feedback) runs in this thread, for every feedback of this goal, in the order they
-        arrive, until shortly after the result."""
+        arrive, until ``FEEDBACK_AFTER_RESULT_S`` after the result."""
         with self.lock:
             if not self.client.wait_for_server(timeout_sec=30.0):
                 raise TimeoutError("action server not available")
@@ -168,9 +178,9 @@ class ActionCaller:
             self._confirm_result_service()
             from unique_identifier_msgs.msg import UUID
             goal_id = UUID(uuid=list(os.urandom(16)))
-            self._feedback_to = (bytes(goal_id.uuid), feedback) if feedback is not None else None
             try:
-                handle = self._spin_until(self.client.send_goal_async(goal, goal_uuid=goal_id), timeout_s, "goal")
+                handle = self._spin_until(self.client.send_goal_async(goal, feedback_callback=feedback,
+                                                                      goal_uuid=goal_id), timeout_s, "goal")
                 if not handle.accepted:
                     raise RuntimeError("goal rejected")
                 self.handle = handle              # kept if the wait is interrupted: cancel() needs it
@@ -181,8 +191,8 @@ class ActionCaller:
                     while time.monotonic() < end:
                         self.executor.spin_once(timeout_sec=0.02)
                 return res
-            finally:
-                self._feedback_to = None
+            finally:                              # the callback kept past the result goes now
+                self.client._feedback_callbacks.pop(bytes(goal_id.uuid), None)
 
     def cancel(self, timeout_s=5.0):
         """Cancel the goal in progress (after an interrupted :meth:`call`); waits for its answer."""
