@@ -189,3 +189,13 @@ def test_check_after_mounting_a_sample_example(tmp_path):
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "6"], tmp_path)
     assert re.search(r"composite_tuned +tolerates .* NOT: skipped", out), out
     assert out.count("100 Hz sine e_rms_um=") == 2 and "beyond what the loop of composite_tuned" in out
+
+
+def test_two_axes_example(tmp_path):
+    """Two graphs, /x and /y, at once: each axis's line with its bag, in the axis's own folder."""
+    out = _run([os.path.join(EXAMPLES, "two_axes.py"), "bags"], tmp_path)
+    for ax, kind in (("x", "raster"), ("y", "step")):
+        m = re.search(r"^%s \([a-z_]+, %s\): e_rms_um=([0-9.]+) .* bag=(\S+)$" % (ax, kind), out, re.M)
+        assert m, out
+        assert float(m.group(1)) < 0.2 and os.path.isfile(os.path.join(m.group(2), "metadata.yaml"))
+        assert m.group(2).endswith(os.path.join("bags", ax))
