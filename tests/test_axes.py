@@ -73,7 +73,7 @@ def test_two_axes_in_one_domain_are_two_graphs(ros, tmp_path):
 def test_namespaces_are_checked_and_names_qualified():
     import pytest
     from piezo_bringup.launcher import Launcher
-    from piezo_ros.common import TOPIC_TELEMETRY, bag_topic, normalize_namespace, qualified
+    from piezo_ros.common import TOPIC_TELEMETRY, bag_topic, live_topic, normalize_namespace, qualified
     assert ([normalize_namespace(n) for n in (None, "", "/", "x", "/x/", "lab/x")]
             == ["/", "/", "/", "/x", "/x", "/lab/x"])
     for bad in ("1x", "/x y", "/x//y", "/x-y"):
@@ -84,3 +84,4 @@ def test_namespaces_are_checked_and_names_qualified():
     assert qualified("/x", TOPIC_TELEMETRY) == "/x/piezo/telemetry"
     assert qualified("/", TOPIC_TELEMETRY) == "/piezo/telemetry"
     assert qualified("/x", "/diagnostics") == "/diagnostics" and bag_topic(TOPIC_TELEMETRY) == "/piezo/telemetry"
+    assert live_topic(bag_topic(TOPIC_TELEMETRY)) == TOPIC_TELEMETRY and live_topic("/diagnostics") == "/diagnostics"

@@ -162,7 +162,7 @@ class Launcher:
         """Wait until every started node appears in the ROS graph, then (``activate``) configure and
         activate the managed ones; raise if one dies, refuses or time runs out."""
         import rclpy
-        from piezo_ros.common import qualified
+        from piezo_ros.common import nodes_up, qualified
         own = node is None
         if own:
             if not rclpy.ok():
@@ -175,7 +175,7 @@ class Launcher:
                 for name, p in self.procs.items():
                     if p.poll() is not None:
                         raise RuntimeError("%s exited with code %d during start-up" % (name, p.returncode))
-                seen = {n for n, ns in node.get_node_names_and_namespaces() if ns == self.namespace}
+                seen = nodes_up(node, self.namespace)
                 if want <= seen:
                     break
                 if time.monotonic() > end:

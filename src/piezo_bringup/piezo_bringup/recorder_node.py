@@ -32,7 +32,7 @@ import importlib
 from rclpy.node import Node
 
 from piezo_ros.common import (BLOCK_QOS, LATCHED_QOS, METRICS_QOS, SAMPLE_TOPIC_RATE_HZ, SPEC_QOS, TOPIC_TELEMETRY,
-                              EarlyMessages, Param, ParameterSet, block_acker)
+                              EarlyMessages, Param, ParameterSet, block_acker, live_topic)
 from piezo_ros.conversions import EARLIER, LATER, SAME, decimation, loop_samples_cdr, run_order, stamp_ns
 
 from .bags import RECORDED_TOPICS, BagWriter, header_stamp_ns, piezo_typestore
@@ -82,8 +82,7 @@ class RecorderNode(Node):
         for topic, ty in RECORDED_TOPICS.items():
             pkg, _, name = ty.split("/")
             cls = getattr(importlib.import_module(pkg + ".msg"), name)
-            live = topic[1:] if topic.startswith("/piezo/") else topic     # in the recorder's namespace
-            self.create_subscription(cls, live, lambda data, t=topic: self._on_raw(t, data),
+            self.create_subscription(cls, live_topic(topic), lambda data, t=topic: self._on_raw(t, data),
                                      QOS.get(topic, BLOCK_QOS if topic.startswith("/piezo/") else 10), raw=True)
         self.create_timer(0.2, self._maybe_close)
         self.create_timer(self.params["flush_period_s"], self._flush)

@@ -15,8 +15,8 @@ __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MOD
            "ACTION_IDENTIFY", "ACTION_LEARN", "TOPIC_CORRECTION", "CORRECTION_QOS", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",
            "STAGE_PARAMS", "stage_from_params", "MODEL_PARAMS", "model_from_params", "Outbox",
-           "EarlyMessages", "TOPIC_DIAGNOSTICS", "normalize_namespace", "qualified", "bag_topic", "nodes_up",
-           "diagnostic_name"]
+           "EarlyMessages", "TOPIC_DIAGNOSTICS", "normalize_namespace", "qualified", "bag_topic", "live_topic",
+           "nodes_up", "diagnostic_name"]
 
 # Names relative to the graph's namespace: one graph per axis (``--ros-args -r __ns:=/x``, the
 # launcher's and the session's ``namespace``); in the root namespace they are /piezo/...  Bags keep
@@ -65,9 +65,16 @@ def bag_topic(name):
     return name if name.startswith("/") else "/" + name
 
 
-def nodes_up(node):
-    """The names of the nodes up in ``node``'s namespace (another axis's nodes of the same names are not)."""
-    ns = node.get_namespace()
+def live_topic(name):
+    """The graph-relative name a bag's /piezo/... topic has live (:func:`bag_topic` inverted); any
+    other name (/diagnostics) is global and stays as it is."""
+    return name[1:] if name.startswith("/piezo/") else name
+
+
+def nodes_up(node, namespace=None):
+    """The names of the nodes up in ``namespace`` (default ``node``'s own), as ``node`` sees the
+    graph; another axis's nodes of the same names are not."""
+    ns = node.get_namespace() if namespace is None else normalize_namespace(namespace)
     return {n for n, s in node.get_node_names_and_namespaces() if s == ns}
 
 

@@ -193,8 +193,7 @@ class NativeExit:
         if not (0 < after_s < 1e6) or not (0 <= code <= 255):
             raise ValueError("NativeExit: after_s must be in (0, 1e6) s and code in 0..255, got %r, %r"
                              % (after_s, code))
-        libc, exit_fn, system_fn = self._libc
-        self._libc_handle = libc
+        exit_fn, system_fn = self._libc[1:]
         line = "printf '%%s\\n' %s >&2" % shlex.quote(message)
         gdb = _gdb_command(os.getpid())
         if gdb:      # stdout (the stacks) to our stderr, gdb's own chatter dropped
@@ -212,7 +211,7 @@ class NativeExit:
         faulthandler.dump_traceback_later(after_s + 0.1, repeat=False, file=sys.stderr, exit=False)
 
     def _arm(self, after_s, fn, arg):
-        libc = self._libc_handle
+        libc = self._libc[0]
         ev = _Sigevent()
         ev.sigev_notify = _SIGEV_THREAD
         ev.sigev_notify_function = fn
@@ -230,7 +229,7 @@ class NativeExit:
         """Disarm: nothing is said, the process goes on."""
         faulthandler.cancel_dump_traceback_later()
         for tid in self._timers:
-            self._libc_handle.timer_delete(tid)
+            self._libc[0].timer_delete(tid)
         self._timers = []
 
 
