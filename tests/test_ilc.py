@@ -229,7 +229,7 @@ def test_learning_reaches_the_noise_floor_on_stages_the_model_does_not_describe(
         assert res.trials[-1].linear["fraction"] == pytest.approx(0.8, abs=0.01)
 
 
-def test_periodic_averaging_keeps_what_repeats_and_the_lead_in():
+def test_periodic_averaging_keeps_what_repeats_faded_in_over_the_lead_in():
     from piezo_core.signals import make_signal
     from piezo_feedback.ilc import period_samples
     assert period_samples(make_signal({"kind": "sine", "frequency_hz": 150.0, "amplitude": 1.0})) == 400
@@ -247,16 +247,44 @@ def test_periodic_averaging_keeps_what_repeats_and_the_lead_in():
     e = repeating + rng.normal(0, 0.01, n)
     got = ilc.learning_error(e)
     s = ilc.settle
-    assert np.array_equal(got[:s], e[:s])                                    # the lead-in as it was
     first = -(-s // 500) * 500
     periods = (n - first) // 500
     want = e[first:first + periods * 500].reshape(periods, 500).mean(axis=0)   # the slow way, phase by phase
-    for i in range(s, n, 97):
-        assert got[i] == pytest.approx(want[i % 500], abs=1e-15)
+    ramp, fade = 0.1 * FS, 0.05 * FS                                         # SINE's lead-in, samples
+    for i in range(0, n, 37):                                                # the quintic fade-in, written out
+        x = min(max((i - ramp) / fade, 0.0), 1.0)
+        assert got[i] == pytest.approx(x ** 3 * (10 - 15 * x + 6 * x * x) * want[i % 500], abs=1e-15)
+    assert np.all(got[:int(ramp) + 1] == 0.0)                                # nothing during the offset ramp
     # what repeats stays, the noise shrinks by the square root of the number of periods
     resid = got[s:] - repeating[s:]
     assert np.std(resid) < 0.01 / np.sqrt(periods) * 1.5
+    # learn_lead_in: the samples before the settling time learn their own error
+    raw = IterativeLearning(model, "composite", SINE, 0.25, IlcSettings(learn_lead_in=True)).learning_error(e)
+    assert np.array_equal(raw[:s], e[:s]) and np.array_equal(raw[s:], got[s:])
     assert IterativeLearning(model, "composite", SINE, 0.25, IlcSettings(periodic_average=False)).period is None
+
+
+def test_learning_from_a_stale_model_does_not_learn_the_lead_in_transient(tmp_path):
+    """The paper's model (the bare stage) and 5 g mounted: the first mode moves 95.8 -> 91.3 Hz,
+    the notch and G^-1 are detuned, and the fade-in of a 100 Hz sine rings at the moved mode for
+    half a second.  Learned as it is (``learn_lead_in``), that transient grows from trial to trial
+    -- L's phase at 91 Hz comes from the bare stage -- and learning stops at trial 3; learning only
+    what repeats converges to within 2x the noise."""
+    from piezo_core.stage import write_derived_profile
+    model = _model()
+    stage = write_derived_profile("payload", str(tmp_path / "payload_5g.yaml"), "payload_5g",
+                                  {"payload": {"payload_kg": 0.005}})
+    ref = json.dumps({"kind": "sine", "frequency_hz": 100, "amplitude": 2, "offset": 6, "duration_s": 1.8,
+                      "ramp_s": 0.2, "fade_s": 0.1})
+    noise = load_stage_profile(stage).noise_std_um
+    runs = {lead: IterativeLearning(model, "composite", ref, settle_s=0.8,
+                                    settings=IlcSettings(trials=6, learn_lead_in=lead)).run(
+        LoopTrialRunner(LoopRunner(SimulatedPlant(stage), model))) for lead in (True, False)}
+    errs = [t.e_rms_um for t in runs[False].trials]
+    assert runs[False].stopped == "" and errs[-1] <= 2 * noise and errs[0] > 50 * noise, errs
+    old = runs[True]
+    assert "learning stopped" in old.stopped and len(old.trials) < 7, [t.e_rms_um for t in old.trials]
+    assert old.trials[-1].e_rms_um > 20 * errs[-1]
 
 
 def _trial(y, uff):

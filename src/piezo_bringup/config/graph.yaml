@@ -45,6 +45,7 @@
     margin: 0.2                    # convergence margin the learning bandwidth keeps
     divergence_factor: 1.5         # a trial this much worse than the best stops learning
     saturation_patience: 2         # stage saturated at a harmonic: trials without a new best before it stops
+    learn_lead_in: false           # periodic references: the lead-in learns the steady part's error, faded in
     trial_timeout_s: 600.0
 /**/target_emulator:
   ros__parameters:

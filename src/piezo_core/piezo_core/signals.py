@@ -53,6 +53,12 @@ class Signal:
     def _evaluate(self, t):
         raise NotImplementedError
 
+    def oscillation_envelope(self, first=0, n=None):
+        """The weight (0 .. 1) of the signal's oscillation at samples ``first .. first+n-1``: 1
+        throughout for a signal without a lead-in (see :class:`Multisine` for one with)."""
+        n = self.n_samples - int(first) if n is None else int(n)
+        return np.ones(n)
+
     def describe(self):
         """A dict that :func:`make_signal` turns back into this signal."""
         raise NotImplementedError
@@ -99,8 +105,19 @@ def _lead_in(t, offset, osc, dosc, ddosc, ramp_s, fade_s):
     return pos, vel, acc
 
 
-def _lead_in_samples(sig):
-    return int(math.ceil((sig.ramp_s + sig.fade_s) * sig.sample_rate_hz - 1e-9))
+class _LeadIn:
+    """The lead-in of :func:`_lead_in` (``ramp_s``, ``fade_s`` set by :func:`_check_lead_in`)."""
+
+    @property
+    def lead_in_samples(self):
+        """Samples of the lead-in (ramp + fade)."""
+        return int(math.ceil((self.ramp_s + self.fade_s) * self.sample_rate_hz - 1e-9))
+
+    def oscillation_envelope(self, first=0, n=None):
+        """The fade-in of the oscillation: 0 during the offset ramp, the quintic step over ``fade_s``,
+        then 1."""
+        n = self.n_samples - int(first) if n is None else int(n)
+        return smoothstep5(self.times(first, n), self.ramp_s, self.ramp_s + self.fade_s)[0]
 
 
 def _check_lead_in(sig, ramp_s, fade_s):
@@ -111,7 +128,7 @@ def _check_lead_in(sig, ramp_s, fade_s):
                               % (sig.ramp_s, sig.fade_s, sig.duration_s))
 
 
-class Multisine(Signal):
+class Multisine(_LeadIn, Signal):
     """``offset + sum_i a_i sin(2 pi f_i t + phi_i)``, exact derivatives.
 
     A lead-in starts it from rest: the offset ramps from 0 over ``ramp_s``, then the
@@ -152,11 +169,6 @@ class Multisine(Signal):
         dosc = c @ (self.amplitudes * w)
         ddosc = -(s @ (self.amplitudes * w * w))
         return _lead_in(t, self.offset, osc, dosc, ddosc, self.ramp_s, self.fade_s)
-
-    @property
-    def lead_in_samples(self):
-        """Samples of the lead-in (ramp + fade)."""
-        return _lead_in_samples(self)
 
     @property
     def peak(self):
@@ -218,7 +230,7 @@ class Triangle(Signal):
                 "offset": self.offset, "sample_rate_hz": self.sample_rate_hz, "duration_s": self.duration_s}
 
 
-class Raster(Signal):
+class Raster(_LeadIn, Signal):
     """Raster scan lines: a triangle ``offset +- amplitude`` at ``frequency_hz`` (one line up and one
     down per period) whose turnarounds are smoothed, with exact derivatives.
 
@@ -275,10 +287,6 @@ class Raster(Signal):
         vel = np.select(seg, [-vb, v, vt, -v], -vb)
         acc = np.select(seg, [-ab, 0.0, at, 0.0], -ab)
         return _lead_in(t, self.offset, pos, vel, acc, self.ramp_s, self.fade_s)
-
-    @property
-    def lead_in_samples(self):
-        return _lead_in_samples(self)
 
     def linear_mask(self, first=0, n=None):
         """True where sample ``first + i`` lies on a line's constant-velocity part (after the lead-in)."""

@@ -21,6 +21,9 @@ with a learned correction u_k (V) added to the feed-forward; its error e_k = r -
 * For a periodic reference, L is corrected at its harmonics by what the trials measure
   (:class:`HarmonicEstimate`): the small-signal P_S can be off by 2x at a scan's amplitude near the
   loop's crossover, where the model's L would stall.
+* For a periodic reference, it learns from the error averaged over the periods of the steady
+  part, repeated under the reference's fade-in through the lead-in
+  (:meth:`IterativeLearning.learning_error`): what repeats, not a start-up transient.
 
 Both act in the frequency domain on the trial zero-padded by ``pad_samples`` (one real FFT of
 length M >= N + pad; the padding keeps the look-ahead of the trial's end out of its start).
@@ -80,6 +83,9 @@ class IlcSettings:
     require_monotonic: bool = True    # refuse to learn when the measured-response check fails
     periodic_average: bool = True     # learn from the error averaged over the periods of a periodic
     #                                   reference's steady part (what does not repeat averages out)
+    learn_lead_in: bool = False       # with periodic_average: the samples before settle_s learn their own
+    #                                   error (True), or the steady part's average under the reference's
+    #                                   fade-in (False: a lead-in transient is not learned)
     harmonic_update: bool = True      # periodic references (with periodic_average): correct L at the
     #                                   reference's harmonics by the P_S the trials measure (secant)
     harmonic_snr: float = 8.0         # a harmonic's estimate is updated only when its response change
@@ -666,9 +672,18 @@ class IterativeLearning:
                             n_clipped, record.experiment_id)
 
     def learning_error(self, e):
-        """The error L learns from: with ``periodic_average`` and a periodic reference, the steady part
-        (from ``settle_s``) replaced by its average over whole periods, phase by phase (a trial's noise
-        and anything else that does not repeat averages out; the lead-in is kept as it was)."""
+        """The error L learns from.
+
+        With ``periodic_average`` and a periodic reference: the error of the steady part (from
+        ``settle_s``) averaged over whole periods, phase by phase (a trial's noise and anything else
+        that does not repeat averages out), repeated over the whole trial under the reference's
+        fade-in (``oscillation_envelope``: 0 during its offset ramp, 1 from the end of its fade).
+        So the lead-in and the settling part learn what the steady state repeats, not their own
+        transient: that transient does not repeat from trial to trial once the correction changes,
+        and where the model is stale near a mode (a payload mounted after identification) L
+        amplifies it -- learning it made 4-7 g payloads diverge.  ``learn_lead_in`` learns the
+        samples before ``settle_s`` from their own error instead.  Otherwise the error as it is.
+        """
         e = np.array(e, dtype=float)
         P = self.period
         if P is None:
@@ -677,9 +692,11 @@ class IterativeLearning:
         if seg is None:
             return e
         mean = seg.mean(axis=0)
-        idx = np.arange(self.settle, e.size)
-        e[self.settle:] = mean[idx % P]
-        return e
+        if self.settings.learn_lead_in:
+            idx = np.arange(self.settle, e.size)
+            e[self.settle:] = mean[idx % P]
+            return e
+        return self.signal.oscillation_envelope() * mean[np.arange(e.size) % P]
 
     def next_correction(self, correction_v, record, trial):
         """The correction learned from a trial that ran with ``correction_v`` (clipped, as applied)."""

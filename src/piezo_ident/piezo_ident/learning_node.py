@@ -82,6 +82,8 @@ class LearningNode(Node):
             "divergence_factor": Param(1.5, "a trial this much worse than the best stops learning", (1.0, 100.0)),
             "saturation_patience": Param(2, "with the stage found saturated, trials without a new best before "
                                          "learning stops (0: never)", (0, 1000)),
+            "learn_lead_in": Param(False, "periodic references: the lead-in learns its own error (true) or the "
+                                   "steady part's under the reference's fade-in (false: robust to a stale model)"),
             "trial_timeout_s": Param(600.0, "longest wait for one trial, s", (1.0, 1e6)),
         })
         self.cb = ReentrantCallbackGroup()
@@ -124,7 +126,8 @@ class LearningNode(Node):
                 s = IlcSettings(trials=int(g.trials) or self.params["trials"], gain=float(g.gain) or 1.0,
                                 q_cutoff_hz=float(g.q_cutoff_hz) or None, margin=self.params["margin"],
                                 divergence_factor=self.params["divergence_factor"],
-                                saturation_patience=self.params["saturation_patience"])
+                                saturation_patience=self.params["saturation_patience"],
+                                learn_lead_in=self.params["learn_lead_in"])
                 controller = g.controller or self.params["controller"]
                 ilc = IterativeLearning(model, controller, g.reference_json, float(g.settle_s), s)
                 rep = ilc.report
