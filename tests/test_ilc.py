@@ -287,9 +287,10 @@ def test_learning_from_a_stale_model_does_not_learn_the_lead_in_transient(tmp_pa
     assert old.trials[-1].e_rms_um > 20 * errs[-1]
 
 
-def _trial(y, uff):
+def _trial(y, uff, reference=None):
     from piezo_feedback.ilc import TrialRecord
-    return TrialRecord(reference_um=np.zeros_like(y), position_um=y, u_ff_v=uff, u_v=None, flags=None)
+    r = np.zeros_like(y) if reference is None else reference
+    return TrialRecord(reference_um=r, position_um=y, u_ff_v=uff, u_v=None, flags=None)
 
 
 def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
@@ -314,11 +315,11 @@ def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
         du += a * np.cos(w)
         dy += (a * c * p * np.exp(1j * w)).real
     noise = [rng.normal(0, 0.01, n) for _ in range(4)]
-    before = _trial(noise[0], np.zeros(n))
-    after = _trial(noise[1] + dy, du)
+    before = _trial(noise[0], np.zeros(n), dy)       # the reference is dy: the change takes the error away
+    after = _trial(noise[1] + dy, du, dy)
 
     def pair(scale=1.0):                            # another pair with fresh noise, the response x scale
-        return _trial(noise[2], np.zeros(n)), _trial(noise[3] + dy * scale, du)
+        return _trial(noise[2], np.zeros(n), dy), _trial(noise[3] + dy * scale, du, dy)
     # harmonics against an explicit DFT of the period average
     X, sigma = est.harmonics(after.position_um)
     seg = after.position_um[8000:8000 + 70 * P].reshape(70, P).mean(axis=0)
@@ -349,8 +350,43 @@ def test_harmonic_estimate_measures_the_loop_at_the_harmonics():
     odd = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
     odd.update(before, after)
     b2, a2 = pair()
-    turned = _trial(b2.position_um + np.fft.irfft(np.fft.rfft(dy) * np.exp(0.7j), n), du)   # 40 deg turned
+    turned = _trial(b2.position_um + np.fft.irfft(np.fft.rfft(dy) * np.exp(0.7j), n), du, dy)   # 40 deg turned
     assert odd.update(b2, turned) == 0 and not odd.known.any()
+    assert np.all(est.backoff == 1) and np.all(odd.backoff == 1)   # the error shrank: no backoff
+
+
+def test_harmonic_estimate_backs_off_where_learning_made_the_error_grow():
+    """A pair whose feed-forward change moves the stage as the model says at harmonics 1 and 3 but
+    makes the error grow there (the change went the wrong way): the gain there halves per such
+    pair, down to 1 / max_ratio, and L is divided by it; a harmonic whose error grows by less than
+    its noise, or where the stage once did not respond (saturated), keeps its gain."""
+    from piezo_feedback.ilc import HarmonicEstimate, process_sensitivity
+    model = _model()
+    P, settle, n = 400, 8000, 36000
+    t = np.arange(n)
+    ps = process_sensitivity(model, "composite", [50.0, 100.0, 150.0])
+    du, dy, tiny = np.zeros(n), np.zeros(n), np.zeros(n)
+    small = 0.5 * 8 * math.hypot(1, 1) * 0.01 * 2 / math.sqrt(P * 70) / abs(ps[1])   # moves it by half its noise
+    for h, a, p in ((1, 0.05, ps[0]), (2, small, ps[1]), (3, 0.03, ps[2])):
+        w = 2 * math.pi * h * t / P
+        du += a * np.cos(w)
+        (tiny if h == 2 else dy)[:] += (a * p * np.exp(1j * w)).real
+    rng = np.random.default_rng(5)
+    est = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
+    gains = []
+    for _ in range(4):                              # each pair: from the noise alone to noise + the change
+        est.update(_trial(rng.normal(0, 0.01, n), np.zeros(n)), _trial(rng.normal(0, 0.01, n) + dy + tiny, du))
+        gains.append(est.backoff[[0, 1, 2]].tolist())
+    assert gains == [[0.5, 1, 0.5], [0.25, 1, 0.25], [0.25, 1, 0.25], [0.25, 1, 0.25]]
+    d = est.as_dict()
+    assert d["backoff_f_hz"] == [50.0, 150.0] and d["backoff"] == [0.25, 0.25]
+    g = est.ratio([50.0, 100.0, 150.0, 200.0])     # the measured ratio (1: as the model) over the gain
+    assert np.allclose(np.abs(g), [4.0, 4.0, 4.0, 1.0], rtol=0.03) and np.allclose(np.angle(g), 0.0, atol=0.03)
+    # where the stage once did not respond, the error's growth is saturation's, not L's
+    sat = HarmonicEstimate(model, "composite", P, settle, n, f_max_hz=400.0)
+    sat.update(_trial(rng.normal(0, 0.01, n), np.zeros(n)), _trial(rng.normal(0, 0.01, n) + 0.1 * dy, du))
+    sat.update(_trial(rng.normal(0, 0.01, n), np.zeros(n)), _trial(rng.normal(0, 0.01, n) + dy, du))
+    assert sat.unresponsive[[0, 2]].tolist() == [1, 1] and np.all(sat.backoff == 1)
 
 
 def test_harmonic_estimate_lets_learning_converge_where_the_small_signal_model_stalls():
@@ -375,6 +411,10 @@ def test_harmonic_estimate_lets_learning_converge_where_the_small_signal_model_s
     h = out[True][0].harmonic
     i = h["f_hz"].index(150.0)
     assert 1.4 < h["ratio_abs"][i] < 2.6 and abs(h["ratio_deg"][i]) < 30, h
+    # the error grew at 150 Hz from trial 1 to 2 (L too large there): the gain halved, and from
+    # trial 2 on no trial is worse than the one before, within a tenth of the noise
+    assert 150.0 in h["backoff_f_hz"], h
+    assert all(b <= a + 0.1 * noise for a, b in zip(learned[2:], learned[3:])), learned
 
 
 def test_coherent_band_ends_where_coherence_is_lost_not_at_a_lucky_point():

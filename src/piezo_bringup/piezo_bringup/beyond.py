@@ -216,7 +216,9 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                                  "within_envelope": within, "envelope": why, "warnings": list(res.warnings),
                                  "harmonic_estimate": {"f_hz": list(res.harmonic_f_hz),
                                                        "ratio_abs": list(res.harmonic_ratio_abs),
-                                                       "ratio_deg": list(res.harmonic_ratio_deg)}})
+                                                       "ratio_deg": list(res.harmonic_ratio_deg),
+                                                       "backoff_f_hz": list(res.harmonic_backoff_f_hz),
+                                                       "backoff": list(res.harmonic_backoff)}})
                 for k in res.trial:
                     t = read_telemetry("%s_trial%02d" % (prefix, k))
                     met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs)

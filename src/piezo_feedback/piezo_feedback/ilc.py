@@ -20,7 +20,8 @@ with a learned correction u_k (V) added to the feed-forward; its error e_k = r -
   ``1 - Q`` of it), and at order 4 that was 4 % of a 150 Hz sine's error under a 225 Hz cut-off.
 * For a periodic reference, L is corrected at its harmonics by what the trials measure
   (:class:`HarmonicEstimate`): the small-signal P_S can be off by 2x at a scan's amplitude near the
-  loop's crossover, where the model's L would stall.
+  loop's crossover, where the model's L would stall; until the estimate is confirmed, a harmonic
+  whose error grew from one trial to the next learns at half the gain.
 * For a periodic reference, it learns from the error averaged over the periods of the steady
   part, repeated under the reference's fade-in through the lead-in
   (:meth:`IterativeLearning.learning_error`): what repeats, not a start-up transient.
@@ -406,9 +407,18 @@ class HarmonicEstimate:
     -- the estimate slows learning where the stage responds more than the model says, and turns
     its phase, but never speeds it up.  The learning filter divides L by it (the secant method,
     per harmonic).  Without an estimate the ratio is 1 (L as identified).
+
+    And a harmonic whose error grew from one trial to the next, by more than ``snr`` times its
+    noise, where the learned change moved the stage as expected (never found unresponsive: a
+    saturated harmonic is the warning's), has its learning gain halved (``backoff``, down to
+    ``1 / max_ratio`` of L): where
+    ``|1 - L P_S| > 1`` there -- an L too large, as near the crossover before the secant is
+    confirmed -- the error shrinks again instead of growing for the trials the estimate needs.
+    :meth:`ratio` includes it; :meth:`harmonic_ratios` is the estimate alone.
     """
 
     AGREE = 0.25                       # a pair is used when within this of the last one (relative)
+    BACKOFF = 0.5                      # a harmonic's learning gain is multiplied by this where its error grew
 
     def __init__(self, model, controller, period, settle, n_samples, f_max_hz, snr=8.0, max_ratio=4.0,
                  forgetting=0.5, max_phase_deg=60.0):
@@ -428,6 +438,7 @@ class HarmonicEstimate:
         self.D = np.zeros(self.h.size)
         self.unresponsive = np.zeros(self.h.size, dtype=int)   # pairs where the stage moved < 1/max_ratio
         self._last = np.full(self.h.size, np.nan + 0j)         # the last usable pair's ratio, per harmonic
+        self.backoff = np.ones(self.h.size)                     # learning gain kept, per harmonic
         self.pairs = 0
 
     def harmonics(self, x):
@@ -451,6 +462,12 @@ class HarmonicEstimate:
             r = dy / (du * self.model_ps)
         pair, turn = np.abs(r), np.degrees(np.abs(np.angle(r)))
         self.unresponsive += expected & ~(pair >= 1.0 / self.max_ratio)   # the model said it would move
+        # where the learned change moved the stage (and always had: not saturated) and the error grew,
+        # L is too large: halve it there
+        e0, n0 = self.harmonics(before.reference_um - before.position_um)
+        e1, n1 = self.harmonics(after.reference_um - after.position_um)
+        grew = expected & (self.unresponsive == 0) & (np.abs(e1) - np.abs(e0) > self.snr * math.hypot(n0, n1))
+        self.backoff = np.where(grew, np.maximum(self.backoff * self.BACKOFF, 1.0 / self.max_ratio), self.backoff)
         cand = expected & (np.abs(dy) >= noise) & (pair >= 1.0 / self.max_ratio) & (pair <= self.max_ratio) & \
             (turn <= self.max_phase_deg)
         with np.errstate(invalid="ignore"):
@@ -479,10 +496,15 @@ class HarmonicEstimate:
         return f, self._clamp(ps / self.model_ps[self.known])
 
     def ratio(self, f_grid):
-        """measured / model P_S on ``f_grid`` (1 where nothing is known)."""
+        """What L is divided by on ``f_grid``: measured / model P_S over the backoff at the harmonics
+        where either is known, as described above (1 where nothing is)."""
         f_grid = np.asarray(f_grid, dtype=float)
         out = np.ones(f_grid.shape, dtype=complex)
-        f, r = self.harmonic_ratios()
+        r = np.ones(self.h.size, dtype=complex)
+        k, b = self.known, self.backoff < 1.0
+        r[k] = self.harmonic_ratios()[1]
+        r[b] = self._clamp(r[b] / self.backoff[b])
+        f, r = self.f_hz[k | b], r[k | b]
         if f.size == 0:
             return out
         xs = np.r_[max(f[0] - self.f1, 0.0), f, f[-1] + self.f1]
@@ -508,8 +530,10 @@ class HarmonicEstimate:
 
     def as_dict(self):
         f, r = self.harmonic_ratios()
+        b = self.backoff < 1.0
         return {"pairs": self.pairs, "f_hz": f.tolist(), "ratio_abs": np.abs(r).tolist(),
-                "ratio_deg": np.degrees(np.angle(r)).tolist(), "unresponsive_hz": self.unresponsive_hz()}
+                "ratio_deg": np.degrees(np.angle(r)).tolist(), "unresponsive_hz": self.unresponsive_hz(),
+                "backoff_f_hz": self.f_hz[b].tolist(), "backoff": self.backoff[b].tolist()}
 
 
 # ---- trials -----------------------------------------------------------------------------------------

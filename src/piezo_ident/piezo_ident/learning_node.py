@@ -179,7 +179,8 @@ class LearningNode(Node):
             e_rms_pct=[x.e_rms_pct for x in t], q_cutoff_hz=rep.q_cutoff_hz, convergence_margin=rep.margin,
             convergence_basis=rep.basis, monotonic=rep.monotonic,
             harmonic_f_hz=list(h.get("f_hz", [])), harmonic_ratio_abs=list(h.get("ratio_abs", [])),
-            harmonic_ratio_deg=list(h.get("ratio_deg", [])), warnings=list(res.warnings))
+            harmonic_ratio_deg=list(h.get("ratio_deg", [])), harmonic_backoff_f_hz=list(h.get("backoff_f_hz", [])),
+            harmonic_backoff=list(h.get("backoff", [])), warnings=list(res.warnings))
 
 
 def main(args=None):
