@@ -11,7 +11,9 @@ that and goes unstable past it.  This script plays it on the simulated stage:
    model applied to it -- nothing re-identified;
 3. ``Session.check_model`` measures the first mode in open loop (safe whatever the loop would do)
    and says which controllers' loops still tolerate the shift;
-4. a 100 Hz sine runs with every controller whose loop does.
+4. a 100 Hz sine runs with every controller whose loop does;
+5. iterative learning (the learning node, 10 trials) learns that sine under ``composite`` around
+   the detuned model -- still nothing re-identified -- and the learned correction is run once more.
 """
 import os
 import sys
@@ -46,6 +48,12 @@ def main(sample_grams="3"):
             if c["within"]:
                 r = s.run(SINE, ctrl, settle_s=0.8, quiet=True)
                 print("%-16s 100 Hz sine e_rms_um=%.4f" % (ctrl, r.metrics.e_rms_um))
+        if check["controllers"]["composite"]["within"]:
+            res = s.learn(SINE, "composite", trials=10, settle_s=0.8, quiet=True)
+            print("learned around the detuned model: trial e_rms_um " + " ".join("%.4f" % e for e in res.e_rms_um)
+                  + ("" if res.message == "ok" else " (%s)" % res.message))
+            again = s.run(SINE, "composite", settle_s=0.8, correction_id=res.correction_id, quiet=True)
+            print("composite + learned correction %s: e_rms_um=%.4f" % (res.correction_id, again.metrics.e_rms_um))
 
 
 if __name__ == "__main__":

@@ -180,15 +180,28 @@ def test_learn_a_raster_scan_example(tmp_path):
     assert re.search(r"correction lc-[0-9a-f]{16} -> \S+\.npz", out)
 
 
+def _learned(out):
+    m = re.search(r"learned around the detuned model: trial e_rms_um ([0-9. ]+)", out)
+    assert m, out
+    again = float(re.search(r"composite \+ learned correction lc-[0-9a-f]{16}: e_rms_um=(\S+)", out).group(1))
+    return [float(x) for x in m.group(1).split()], again
+
+
 def test_check_after_mounting_a_sample_example(tmp_path):
-    """3 g: every loop tolerates it (a detuned warning), all three controllers run; 6 g: composite_tuned's
-    loop does not, so it is skipped, the other two run."""
+    """3 g: every loop tolerates it (a detuned warning), all three controllers run, and learning
+    around the detuned model takes composite's 100 Hz error to the noise floor (the stage's 10 nm,
+    within 2x); 6 g: composite_tuned's loop does not, so it is skipped, the other two run, and
+    learning still removes most of composite's error."""
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "3"], tmp_path)
     assert re.search(r"with 3 g: first mode 93\.\d\d Hz \(-2\.[5-9]\d %\)", out), out
     assert out.count("100 Hz sine e_rms_um=") == 3 and "NOT" not in out and "detuned" in out
+    errs, again = _learned(out)
+    assert len(errs) == 11 and errs[0] > 0.2 and errs[-1] < 0.02 and again < 0.02, (errs, again)
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "6"], tmp_path)
     assert re.search(r"composite_tuned +tolerates .* NOT: skipped", out), out
     assert out.count("100 Hz sine e_rms_um=") == 2 and "beyond what the loop of composite_tuned" in out
+    errs, again = _learned(out)
+    assert len(errs) == 11 and errs[-1] < errs[0] / 5 and again < errs[0] / 5, (errs, again)
 
 
 def test_two_axes_example(tmp_path):

@@ -411,10 +411,9 @@ class HarmonicEstimate:
     And a harmonic whose error grew from one trial to the next, by more than ``snr`` times its
     noise, where the learned change moved the stage as expected (never found unresponsive: a
     saturated harmonic is the warning's), has its learning gain halved (``backoff``, down to
-    ``1 / max_ratio`` of L): where
-    ``|1 - L P_S| > 1`` there -- an L too large, as near the crossover before the secant is
-    confirmed -- the error shrinks again instead of growing for the trials the estimate needs.
-    :meth:`ratio` includes it; :meth:`harmonic_ratios` is the estimate alone.
+    ``1 / max_ratio`` of L): where ``|1 - L P_S| > 1`` -- an L too large, as near the crossover
+    before the secant is confirmed -- the error then shrinks instead of growing for the trials
+    the estimate needs.  :meth:`ratio` includes it; :meth:`harmonic_ratios` is the estimate alone.
     """
 
     AGREE = 0.25                       # a pair is used when within this of the last one (relative)
