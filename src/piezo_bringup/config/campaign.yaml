@@ -72,6 +72,14 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
           identified_with: {payload: {payload_kg: 0.0}}
           runs_with: {payload: {payload_kg: 0.003}}
           why: "a 3 g sample mounted after identification (first mode -2.9 %)"
+        # 5 g: the first mode -4.7 % (91.3 Hz), composite_tuned's loop past its tolerance (its sensor
+        # guard trips), composite's within: what learning had diverged on before it learnt the
+        # lead-in from what repeats (README, "Learning from a stale model").
+        - name: payload_stale_5g
+          profile: payload
+          identified_with: {payload: {payload_kg: 0.0}}
+          runs_with: {payload: {payload_kg: 0.005}}
+          why: "a 5 g sample mounted after identification (first mode -4.7 %)"
         - realistic
       references: all
       trials: 10
