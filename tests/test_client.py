@@ -176,3 +176,75 @@ def test_spun_node_goes_on_spinning_after_an_entity_destroyed_under_its_wait_set
     finally:
         spun.close()
     assert not spun.thread.is_alive()
+
+
+INTERRUPT_SCRIPT = r"""
+import os, signal, sys, threading, time
+from piezo_ros.client import DeferredInterrupt
+
+
+class Finalized:
+    def __del__(self):                   # SIGINT lands while this runs (rclpy's Future.__del__ did)
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            pass
+
+
+def wait(check, signals=1):
+    def send():
+        time.sleep(0.1)
+        for _ in range(signals):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.7)              # the next one after the finalizer
+    threading.Thread(target=send).start()
+    Finalized()
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:        # the wait loop: the check is its step
+        check()
+        time.sleep(0.01)
+    return "ran on"
+
+
+mode = sys.argv[1]
+try:
+    if mode == "plain":
+        print(wait(lambda: None))
+    elif mode == "deferred":
+        with DeferredInterrupt() as d:
+            print(wait(d.check))
+    elif mode == "twice":                # no check: the second SIGINT (in the wait) raises at once
+        with DeferredInterrupt() as d:
+            print(wait(lambda: None, signals=2))
+    else:                                # not the main thread: nothing installed
+        out = []
+        def worker():
+            with DeferredInterrupt() as d:
+                out.append(signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+                d.pending = False
+                d.check()
+        t = threading.Thread(target=worker)
+        t.start()
+        t.join()
+        print("thread", out)
+except KeyboardInterrupt:
+    print("interrupted")
+print("restored", signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+"""
+
+
+@pytest.mark.parametrize("mode, want", [("plain", "ran on"), ("deferred", "interrupted"), ("twice", "interrupted"),
+                                        ("thread", "thread [True]")])
+def test_a_ctrl_c_that_lands_in_a_finalizer_is_not_lost(tmp_path, mode, want):
+    """SIGINT while a finalizer runs: Python's own handler raises KeyboardInterrupt inside it, where
+    it is printed and dropped, and the wait runs on ("plain": what lost a Ctrl-C in a CI run);
+    under DeferredInterrupt the wait's check raises it; a second SIGINT raises at once; the handler
+    is restored afterwards; in another thread nothing is installed."""
+    import subprocess
+    import sys
+    script = tmp_path / "interrupt.py"
+    script.write_text(INTERRUPT_SCRIPT)
+    p = subprocess.run([sys.executable, str(script), mode], capture_output=True, text=True, timeout=60)
+    lines = p.stdout.split("\n")
+    assert lines[0] == want and lines[1] == "restored True", (p.stdout, p.stderr)
+    if mode == "plain":
+        assert "Exception ignored" in p.stderr and "KeyboardInterrupt" in p.stderr, p.stderr

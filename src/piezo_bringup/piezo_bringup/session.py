@@ -393,12 +393,13 @@ class Session:
             time.sleep(0.02)
 
     def _call(self, action_type, name, goal, timeout_s, feedback):
-        from piezo_ros.client import ActionCaller
+        from piezo_ros.client import ActionCaller, DeferredInterrupt
         caller = self._callers.get(name)
         if caller is None:
             caller = self._callers[name] = ActionCaller(action_type, name, "piezo_session", self.namespace)
         try:
-            return caller.call(goal, timeout_s, feedback)
+            with DeferredInterrupt() as interrupt:      # Ctrl-C raised in the wait loop, never lost
+                return caller.call(goal, timeout_s, feedback, check=interrupt.check)
         except KeyboardInterrupt:
             self._say("interrupted: canceling the running goal")
             caller.cancel()

@@ -26,14 +26,57 @@ which overrides the one rclpy method that drops it); feedback can come out of or
 version read the feedback with a reader of its own, one DDS reader more per client: the full test
 suite's runs with it met the Fast DDS teardown deadlock in 3 of 6, without it in 0 of 4.  This one
 adds no DDS entity.)
+
+Ctrl-C during a call: Python raises KeyboardInterrupt wherever the main thread happens to be when
+the signal is handled, and an exception raised inside a finalizer is printed and dropped ("Exception
+ignored in: <function Future.__del__ ...>"): the Ctrl-C was lost and the experiment ran on (seen
+once in a CI run).  :class:`DeferredInterrupt` makes SIGINT only set a flag during the wait, and the
+call's own loop raises KeyboardInterrupt at its next step (at most ``step_s`` later).
 """
 import functools
 import itertools
 import os
+import signal
 import threading
 import time
 
-__all__ = ["ActionCaller", "call_service", "first_answer", "SpunNode"]
+__all__ = ["ActionCaller", "call_service", "first_answer", "SpunNode", "DeferredInterrupt"]
+
+
+class DeferredInterrupt:
+    """A context in which SIGINT sets a flag instead of raising KeyboardInterrupt at once:
+    :meth:`check`, called from a wait loop, raises it there -- never inside a finalizer, which
+    would swallow it.  A second SIGINT before the check raises at once.  Only in the main thread
+    and only over Python's default handler (another handler, or another thread: nothing changes,
+    and :meth:`check` never raises)."""
+
+    def __init__(self):
+        self.pending = False
+        self._previous = None
+
+    def _on_sigint(self, signum, frame):
+        if self.pending:
+            raise KeyboardInterrupt
+        self.pending = True
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread() and \
+                signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+        return False
+
+    def check(self):
+        """Raise KeyboardInterrupt if SIGINT came since the last check."""
+        if self.pending:
+            self.pending = False
+            raise KeyboardInterrupt
+
 
 _ids = itertools.count()
 # rosidl's generated classes import their C type support lazily, the action's own before its
@@ -85,6 +128,7 @@ class ActionCaller:
         self.lock = threading.Lock()
         self.handle = None             # the goal in progress
         self.asked_again = {"probe": 0, "result": 0}    # requests sent again because no answer came
+        self._check = None             # the call's interrupt check (see call)
 
     def _spin_until(self, future, timeout_s, what, gone_after_s=2.0, on_wait=None, step_s=0.25):
         """Spin until ``future`` is done; a server that disappears (its node died) is an error
@@ -96,6 +140,8 @@ class ActionCaller:
             if left <= 0:
                 raise TimeoutError("%s: no answer within %.0f s" % (what, timeout_s))
             self.executor.spin_until_future_complete(future, timeout_sec=min(left, step_s))
+            if self._check is not None:
+                self._check()
             if future.done():
                 break
             if on_wait is not None:
@@ -162,37 +208,46 @@ class ActionCaller:
                                    % (exc, over[handle.status])) from None
             raise
 
-    def call(self, goal, timeout_s=120.0, feedback=None):
+    def call(self, goal, timeout_s=120.0, feedback=None, check=None):
         """Send ``goal``; the result message.  ``feedback(msg)`` (the action's FeedbackMessage: goal
         id and feedback) runs in this thread, for every feedback of this goal, in the order they
-        arrive, until ``FEEDBACK_AFTER_RESULT_S`` after the result."""
+        arrive, until ``FEEDBACK_AFTER_RESULT_S`` after the result.  ``check()`` runs at every step
+        of the waits (e.g. :meth:`DeferredInterrupt.check`); what it raises ends the call, the goal
+        left to :meth:`cancel`."""
         with self.lock:
-            if not self.client.wait_for_server(timeout_sec=30.0):
-                raise TimeoutError("action server not available")
-            if feedback is not None:
-                # the server's services can be matched before its feedback publisher is: a short goal
-                # would then be over before any feedback could reach us (seen with a busy core)
-                end = time.monotonic() + 10.0
-                while self.node.count_publishers(self.feedback_topic) < 1 and time.monotonic() < end:
-                    self.executor.spin_once(timeout_sec=0.02)
-            self._confirm_result_service()
-            from unique_identifier_msgs.msg import UUID
-            goal_id = UUID(uuid=list(os.urandom(16)))
+            self._check = check
             try:
-                handle = self._spin_until(self.client.send_goal_async(goal, feedback_callback=feedback,
-                                                                      goal_uuid=goal_id), timeout_s, "goal")
-                if not handle.accepted:
-                    raise RuntimeError("goal rejected")
-                self.handle = handle              # kept if the wait is interrupted: cancel() needs it
-                res = self._result(handle, timeout_s).result
-                self.handle = None
-                if feedback is not None:          # feedback repaired late comes after the result
-                    end = time.monotonic() + FEEDBACK_AFTER_RESULT_S
-                    while time.monotonic() < end:
-                        self.executor.spin_once(timeout_sec=0.02)
-                return res
-            finally:                              # the callback kept past the result goes now
-                self.client._feedback_callbacks.pop(bytes(goal_id.uuid), None)
+                return self._call(goal, timeout_s, feedback)
+            finally:
+                self._check = None
+
+    def _call(self, goal, timeout_s, feedback):
+        if not self.client.wait_for_server(timeout_sec=30.0):
+            raise TimeoutError("action server not available")
+        if feedback is not None:
+            # the server's services can be matched before its feedback publisher is: a short goal
+            # would then be over before any feedback could reach us (seen with a busy core)
+            end = time.monotonic() + 10.0
+            while self.node.count_publishers(self.feedback_topic) < 1 and time.monotonic() < end:
+                self.executor.spin_once(timeout_sec=0.02)
+        self._confirm_result_service()
+        from unique_identifier_msgs.msg import UUID
+        goal_id = UUID(uuid=list(os.urandom(16)))
+        try:
+            handle = self._spin_until(self.client.send_goal_async(goal, feedback_callback=feedback,
+                                                                  goal_uuid=goal_id), timeout_s, "goal")
+            if not handle.accepted:
+                raise RuntimeError("goal rejected")
+            self.handle = handle              # kept if the wait is interrupted: cancel() needs it
+            res = self._result(handle, timeout_s).result
+            self.handle = None
+            if feedback is not None:          # feedback repaired late comes after the result
+                end = time.monotonic() + FEEDBACK_AFTER_RESULT_S
+                while time.monotonic() < end:
+                    self.executor.spin_once(timeout_sec=0.02)
+            return res
+        finally:                              # the callback kept past the result goes now
+            self.client._feedback_callbacks.pop(bytes(goal_id.uuid), None)
 
     def cancel(self, timeout_s=5.0):
         """Cancel the goal in progress (after an interrupted :meth:`call`); waits for its answer."""
