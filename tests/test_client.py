@@ -215,6 +215,10 @@ try:
     elif mode == "twice":                # no check: the second SIGINT (in the wait) raises at once
         with DeferredInterrupt() as d:
             print(wait(lambda: None, signals=2))
+    elif mode == "unchecked":            # no check at all: raised as the context ends
+        with DeferredInterrupt() as d:
+            wait(lambda: None)
+        print("ran on")
     else:                                # not the main thread: nothing installed
         out = []
         def worker():
@@ -233,12 +237,13 @@ print("restored", signal.getsignal(signal.SIGINT) is signal.default_int_handler)
 
 
 @pytest.mark.parametrize("mode, want", [("plain", "ran on"), ("deferred", "interrupted"), ("twice", "interrupted"),
-                                        ("thread", "thread [True]")])
+                                        ("unchecked", "interrupted"), ("thread", "thread [True]")])
 def test_a_ctrl_c_that_lands_in_a_finalizer_is_not_lost(tmp_path, mode, want):
     """SIGINT while a finalizer runs: Python's own handler raises KeyboardInterrupt inside it, where
     it is printed and dropped, and the wait runs on ("plain": what lost a Ctrl-C in a CI run);
-    under DeferredInterrupt the wait's check raises it; a second SIGINT raises at once; the handler
-    is restored afterwards; in another thread nothing is installed."""
+    under DeferredInterrupt the wait's check raises it; a second SIGINT raises at once; one no check
+    saw is raised as the context ends; the handler is restored afterwards; in another thread nothing
+    is installed."""
     import subprocess
     import sys
     script = tmp_path / "interrupt.py"

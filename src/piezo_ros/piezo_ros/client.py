@@ -46,7 +46,8 @@ __all__ = ["ActionCaller", "call_service", "first_answer", "SpunNode", "Deferred
 class DeferredInterrupt:
     """A context in which SIGINT sets a flag instead of raising KeyboardInterrupt at once:
     :meth:`check`, called from a wait loop, raises it there -- never inside a finalizer, which
-    would swallow it.  A second SIGINT before the check raises at once.  Only in the main thread
+    would swallow it.  A second SIGINT before the check raises at once; one that no check saw is
+    raised when the context ends (nothing else is on its way out).  Only in the main thread
     and only over Python's default handler (another handler, or another thread: nothing changes,
     and :meth:`check` never raises)."""
 
@@ -65,10 +66,13 @@ class DeferredInterrupt:
             self._previous = signal.signal(signal.SIGINT, self._on_sigint)
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, tb):
         if self._previous is not None:
             signal.signal(signal.SIGINT, self._previous)
             self._previous = None
+        if self.pending and exc_type is None:     # came after the last check: not lost either
+            self.pending = False
+            raise KeyboardInterrupt
         return False
 
     def check(self):
