@@ -219,6 +219,29 @@ try:
         with DeferredInterrupt() as d:
             wait(lambda: None)
         print("ran on")
+    elif mode in ("bag", "model"):        # a Session's own short waits (for a bag to close, a model)
+        from piezo_bringup.session import Session
+        s = Session("sim")                # not started: the waits need no graph
+        real, calls = time.monotonic, []
+
+        def monotonic():                  # the wait's first step: SIGINT lands in a finalizer
+            calls.append(1)
+            if len(calls) == 2:
+                threading.Thread(target=lambda: (time.sleep(0.1), os.kill(os.getpid(), signal.SIGINT))).start()
+                Finalized()
+            return real()
+        time.monotonic = monotonic
+        try:
+            if mode == "bag":
+                s._wait_bag(os.path.join(os.path.dirname(os.path.abspath(__file__)), "no-such-bag"), timeout_s=3.0)
+            else:
+                s._wait_model(1, timeout_s=3.0)
+        except Exception as exc:          # the wait ran to its end: the Ctrl-C was lost
+            print("ran on: %s" % type(exc).__name__)
+        else:
+            print("ran on")
+        finally:
+            time.monotonic = real
     else:                                # not the main thread: nothing installed
         out = []
         def worker():
@@ -237,13 +260,14 @@ print("restored", signal.getsignal(signal.SIGINT) is signal.default_int_handler)
 
 
 @pytest.mark.parametrize("mode, want", [("plain", "ran on"), ("deferred", "interrupted"), ("twice", "interrupted"),
-                                        ("unchecked", "interrupted"), ("thread", "thread [True]")])
+                                        ("unchecked", "interrupted"), ("thread", "thread [True]"),
+                                        ("bag", "interrupted"), ("model", "interrupted")])
 def test_a_ctrl_c_that_lands_in_a_finalizer_is_not_lost(tmp_path, mode, want):
     """SIGINT while a finalizer runs: Python's own handler raises KeyboardInterrupt inside it, where
     it is printed and dropped, and the wait runs on ("plain": what lost a Ctrl-C in a CI run);
     under DeferredInterrupt the wait's check raises it; a second SIGINT raises at once; one no check
     saw is raised as the context ends; the handler is restored afterwards; in another thread nothing
-    is installed."""
+    is installed.  The Session's short waits (a bag closed, a model applied) take it the same way."""
     import subprocess
     import sys
     script = tmp_path / "interrupt.py"

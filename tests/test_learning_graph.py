@@ -60,7 +60,7 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
 def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ros, tmp_path):
     """The campaign's payload_stale entry through the graph: identification in one session on the bare
     stage, the experiments in another on the loaded one with that model applied; learning beats it."""
-    from piezo_bringup.beyond import beyond_figures, beyond_markdown, run_beyond
+    from piezo_bringup.beyond import beyond_figures, beyond_markdown, learning_gain, run_beyond
     from piezo_bringup.campaign import load_campaign_config
     cfg = load_campaign_config()
     entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"] if isinstance(x, dict))
@@ -87,6 +87,12 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert any(entry["name"] in ln and "a stale model" in ln for ln in beyond_markdown(res))
     figs = beyond_figures(res, str(tmp_path), lambda fig, name: (fig.savefig(str(tmp_path / name)), name)[1])
     assert (tmp_path / figs["figB3"]).stat().st_size > 10000              # the loop as the mode moves
+    # what learning gained against the most it could: the floor is the part that does not repeat,
+    # about the sensor noise (the loop's response to it)
+    reached, most = learning_gain(comp, ilc[-1])
+    assert reached == pytest.approx(comp["e_rms_um"] / ilc[-1]["e_rms_um"], rel=1e-12) and most > reached
+    assert 0.8 * st["noise_std_um"] < ilc[-1]["e_nonrep_um"] < 1.5 * st["noise_std_um"]
+    assert (tmp_path / figs["figB4"]).stat().st_size > 10000
 
 
 def _first_mode_hz(path):

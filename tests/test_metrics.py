@@ -168,6 +168,13 @@ def test_repeatable_error_against_its_closed_form():
     assert k == 71 and rep["period_samples"] == P
     assert rep["e_rms_um"] == pytest.approx(np.sqrt(A ** 2 / 2 + sigma ** 2 / k), rel=0.02)
     assert rep["noise_um"] == pytest.approx(sigma / np.sqrt(k), rel=0.05)
+    # the part that does not repeat: sigma per sample (what no learned feed-forward removes), from
+    # a second implementation (each sample's deviation from its phase's mean, ddof 1 per phase)
+    assert rep["nonrep_um"] == pytest.approx(sigma, rel=0.02)
+    whole = e[1600:1600 + k * P].reshape(k, P)
+    dev = np.array([[whole[i, j] - np.mean(whole[:, j]) for j in range(P)] for i in range(k)])
+    assert rep["nonrep_um"] == pytest.approx(np.sqrt(np.sum(dev ** 2) / (P * (k - 1))), rel=1e-12)
+    assert rep["noise_um"] == pytest.approx(rep["nonrep_um"] / np.sqrt(k), rel=1e-12)
     mask = (t % P) < P // 2                       # the positive half of the sine: rms A / sqrt 2 too
     half = repeatable_error(e, 1234, P, mask)
     assert half["e_rms_um"] == pytest.approx(rep["e_rms_um"], rel=0.03)

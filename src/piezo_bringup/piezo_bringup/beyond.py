@@ -54,7 +54,9 @@ def _metrics(spec, reference_um, position_um, settle, fs):
     """Scan metrics over the window from sample ``settle`` (and the linear part of a raster), or step
     metrics; ``fs`` the sample rate, Hz.  Periodic references also get the repeatable error
     ``e_rep_um`` (rms of the period-averaged error, rasters on their linear part) and
-    ``e_rep_noise_um``, what the sensor noise leaves in that average."""
+    ``e_rep_noise_um``, what the sensor noise leaves in that average, and ``e_nonrep_um``, the rms of
+    the part that does not repeat from period to period (the floor of e_rms for any learned
+    feed-forward: :func:`piezo_core.metrics.repeatable_error`)."""
     from piezo_core.metrics import repeatable_error, scan_metrics, step_metrics
     from piezo_core.signals import make_signal
     from piezo_feedback.ilc import period_samples
@@ -79,7 +81,8 @@ def _metrics(spec, reference_um, position_um, settle, fs):
     P = period_samples(sig) if spec["kind"] in PERIODIC_KINDS else None
     rep = repeatable_error(y - r, settle, P, sig.linear_mask() if hasattr(sig, "linear_mask") else None) if P else None
     if rep:
-        out.update(e_rep_um=rep["e_rms_um"], e_rep_noise_um=rep["noise_um"], e_rep_periods=rep["periods"])
+        out.update(e_rep_um=rep["e_rms_um"], e_rep_noise_um=rep["noise_um"], e_nonrep_um=rep["nonrep_um"],
+                   e_rep_periods=rep["periods"])
     return out
 
 
@@ -242,6 +245,20 @@ def _main_e(row):
     return row.get("e_rms_linear_um", row["e_rms_um"])
 
 
+def learning_gain(composite, last):
+    """(reached, most): how many times below composite's e_rms learning's last trial came, and the
+    most it could -- composite's e_rms over the floor, the last trial's part that does not repeat
+    (``e_nonrep_um``; rasters on their linear part), which no feed-forward learned from period to
+    period can remove.  NaN where a row is missing or has no repeatable error."""
+    if not composite or not last:
+        return math.nan, math.nan
+    c, e = _main_e(composite), _main_e(last)
+    floor = last.get("e_nonrep_um", math.nan)
+    if not (math.isfinite(c) and math.isfinite(e) and e > 0):
+        return math.nan, math.nan
+    return c / e, c / floor if math.isfinite(floor) and floor > 0 else math.nan
+
+
 def beyond_markdown(result):
     """The report's "Beyond the paper" section (markdown lines)."""
     from piezo_feedback.loop_analysis import describe_tolerance
@@ -268,12 +285,15 @@ def beyond_markdown(result):
     lines += ["", "First-mode shift tolerated: from the identified model, how far the first mode may move (as a "
               "payload's mass moves it) before the loop with that controller's PI and notches goes unstable.", "",
               "Repeatable error: the rms of the error averaged period by period (what learning can remove; "
-              "the sensor noise averages out to the floor given, its rms over sqrt(periods)). Sines beyond twice "
-              "the identified first mode are outside the scan envelope (marked).", "",
-              "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last | "
-              "last / noise | composite / last | repeatable: composite -> ILC (floor) | repeatable: composite / ILC "
-              "| ILC bandwidth, margin |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "the sensor noise averages out to the floor given, its rms over sqrt(periods)). Floor: the rms of "
+              "the last trial's error that does not repeat from period to period (the loop's response to the "
+              "sensor noise), which no learned feed-forward removes; composite / floor is the most learning "
+              "could gain on e_rms. Sines beyond twice the identified first mode are outside the scan envelope "
+              "(marked).", "",
+              "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last (/ noise) | "
+              "composite / last | floor (composite / floor) | repeatable: composite -> ILC (its floor), composite / "
+              "ILC | ILC bandwidth, margin |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
     learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
     steps = []
@@ -294,15 +314,17 @@ def beyond_markdown(result):
         lr = learn.get((st, ref), {})
         last = ilc[-1] if ilc else None
         comp = by.get("composite")
-        ratio = _main_e(comp) / _main_e(last) if last and comp and math.isfinite(_main_e(comp)) else math.nan
-        rep, rep_ratio = "--", "--"
+        ratio, most = learning_gain(comp, last)
+        rep, floor = "--", "--"
         if last and comp and "e_rep_um" in last and "e_rep_um" in comp:
-            rep = "%.4f -> %.4f (%.4f)" % (comp["e_rep_um"], last["e_rep_um"], last["e_rep_noise_um"])
-            rep_ratio = "%.1f" % (comp["e_rep_um"] / last["e_rep_um"])
-        lines.append("| %s | %s%s | %s | %s | %s | %s | %s | %.2f | %.1f | %s | %s | %s |" % (
+            rep = "%.4f -> %.4f (%.4f), %.1f" % (
+                comp["e_rep_um"], last["e_rep_um"], last["e_rep_noise_um"], comp["e_rep_um"] / last["e_rep_um"])
+        if last and "e_nonrep_um" in last:
+            floor = "%.4f (%.1f)" % (last["e_nonrep_um"], most)
+        lines.append("| %s | %s%s | %s | %s | %s | %s | %s (%.2f) | %.1f | %s | %s | %s |" % (
             st, ref, "" if lr.get("within_envelope", True) else " (beyond 2 f1)", f(by.get("pi_notch")), f(comp),
             f(by.get("composite_tuned")), f(ilc[1] if len(ilc) > 1 else None),
-            f(last), _main_e(last) / noise[st] if last else math.nan, ratio, rep, rep_ratio,
+            f(last), _main_e(last) / noise[st] if last else math.nan, ratio, floor, rep,
             "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
             if "q_cutoff_hz" in lr else lr.get("status", "--")))
     warned = [x for x in result["learning"] if x.get("warnings")]
@@ -387,7 +409,52 @@ def beyond_figures(result, out, save):
     fig = mode_shift_figure(result, out)
     if fig is not None:
         figs["figB3"] = save(fig, "figB3_mode_shift_robustness.png")
+    fig = learning_gain_figure(result)
+    if fig is not None:
+        figs["figB4"] = save(fig, "figB4_learning_gain.png")
     return figs
+
+
+def learning_gain_figure(result, goal=5.0):
+    """figB4: per stage and periodic reference, how far below composite learning came against the
+    most it could (:func:`learning_gain`), log-log; the diagonal is learning down to its floor, the
+    dashed lines the ``goal`` (5x below composite).  None without a learned reference."""
+    import matplotlib.pyplot as plt
+    learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
+    pts = {}
+    for (st, ref), lr in learn.items():
+        rs = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref]
+        comp = next((r for r in rs if r["controller"] == "composite" and r["trial"] is None), None)
+        ilc = [r for r in rs if r["controller"] == "composite_ilc"]
+        reached, most = learning_gain(comp, ilc[-1] if ilc else None)
+        if math.isfinite(reached) and math.isfinite(most):
+            pts.setdefault(st, []).append((most, reached, ref, lr.get("within_envelope", True)))
+    if not pts:
+        return None
+    fig, ax = plt.subplots(figsize=(7.5, 6.0))
+    allv = [v for p in pts.values() for m, r, _, _ in p for v in (m, r)]
+    lo, hi = min(0.8, min(allv) / 1.3), max(2.0 * goal, max(allv) * 1.3)
+    ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, label="learning down to its floor")
+    ax.axhline(goal, color="k", lw=0.8, ls="--", label="%gx below composite" % goal)
+    ax.axvline(goal, color="k", lw=0.8, ls=":", label="the most learning could gain = %gx" % goal)
+    for st, p in pts.items():
+        inside = [(m, r) for m, r, _, w in p if w]
+        line, = ax.plot([m for m, _ in inside], [r for _, r in inside], "o", ms=5, label=st)
+        for m, r, ref, w in p:
+            if not w:
+                ax.plot([m], [r], "x", ms=8, color=line.get_color())
+            if m < 2.0 and w:               # the crowd near 1 (composite already at its floor) unlabelled
+                continue
+            ax.annotate(ref.replace("multisine_", "ms ").replace("raster_", "raster ").replace("sine_", ""), (m, r),
+                        textcoords="offset points", xytext=(4, -3), fontsize=6, color=line.get_color())
+    ax.set(xscale="log", yscale="log", xlim=(lo, hi), ylim=(lo, hi),
+           xlabel="the most learning could gain: composite e_rms / the last trial's non-repeating error",
+           ylabel="what it gained: composite e_rms / last trial's e_rms")
+    ax.set_title("ILC against its floor (x: beyond twice the first mode)", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig
 
 
 def mode_shift_figure(result, out, shifts_pct=np.linspace(-10.0, 10.0, 81)):

@@ -388,9 +388,12 @@ class Session:
         self._model_pub = node.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
 
     def _wait_model(self, version, timeout_s=10.0):
+        from piezo_ros.client import DeferredInterrupt
         end = time.monotonic() + timeout_s
-        while (self.model is None or self.model["model_version"] < version) and time.monotonic() < end:
-            time.sleep(0.02)
+        with DeferredInterrupt() as interrupt:            # as in _call: a Ctrl-C is raised here, never lost
+            while (self.model is None or self.model["model_version"] < version) and time.monotonic() < end:
+                interrupt.check()
+                time.sleep(0.02)
 
     def _call(self, action_type, name, goal, timeout_s, feedback):
         from piezo_ros.client import ActionCaller, DeferredInterrupt
@@ -418,12 +421,15 @@ class Session:
 
     def _wait_bag(self, path, timeout_s=30.0):
         """Until the recorder has closed the experiment's bag (its metadata.yaml is written)."""
+        from piezo_ros.client import DeferredInterrupt
         end = time.monotonic() + timeout_s
-        while not os.path.exists(os.path.join(path, "metadata.yaml")):
-            if time.monotonic() > end:
-                raise SessionError("bag %s not closed by the recorder within %.0f s (is a recorder_node running?)"
-                                   % (path, timeout_s))
-            time.sleep(0.05)
+        with DeferredInterrupt() as interrupt:
+            while not os.path.exists(os.path.join(path, "metadata.yaml")):
+                interrupt.check()
+                if time.monotonic() > end:
+                    raise SessionError("bag %s not closed by the recorder within %.0f s (is a recorder_node "
+                                       "running?)" % (path, timeout_s))
+                time.sleep(0.05)
 
     def _next(self):
         self._count += 1

@@ -205,8 +205,11 @@ def period_average(x, start, period):
 def repeatable_error(error_um, start, period, mask=None):
     """The error that repeats from period to period of a periodic reference -- what learning can
     remove and the sensor noise does not hide: e_rms of the period-averaged error from ``start``
-    (over the phases where the periodic ``mask`` is true, e.g. a raster's linear part), and
-    ``noise_um``, what the part that does not repeat leaves in that average (its rms over
+    (over the phases where the periodic ``mask`` is true, e.g. a raster's linear part);
+    ``nonrep_um``, the rms of the part that does not repeat (each period's deviation from the
+    average, unbiased): the floor of e_rms for any correction learned from period to period, since
+    a feed-forward change cannot remove what differs between periods (the loop's response to the
+    sensor noise); and ``noise_um``, what that part leaves in the average (``nonrep_um`` over
     sqrt(number of periods)).  None if fewer than two periods fit."""
     e = require_finite_array("error [um]", error_um)
     seg, first = period_average(e, start, period)
@@ -220,9 +223,9 @@ def repeatable_error(error_um, start, period, mask=None):
             raise PiezoValueError("the mask keeps no phase of the period")
         mean, resid = mean[m], resid[:, m]
     n_per = seg.shape[0]
-    return {"e_rms_um": float(np.sqrt(np.mean(mean ** 2))),
-            "noise_um": float(np.sqrt(np.mean(resid ** 2) * n_per / (n_per - 1)) / math.sqrt(n_per)),
-            "periods": int(n_per), "period_samples": int(period)}
+    nonrep = float(np.sqrt(np.mean(resid ** 2) * n_per / (n_per - 1)))
+    return {"e_rms_um": float(np.sqrt(np.mean(mean ** 2))), "nonrep_um": nonrep,
+            "noise_um": nonrep / math.sqrt(n_per), "periods": int(n_per), "period_samples": int(period)}
 
 
 @dataclass(frozen=True)

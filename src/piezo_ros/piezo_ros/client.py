@@ -99,14 +99,19 @@ def _feedback_after_result_client():
     """rclpy's ActionClient, but a goal's feedback callback is not dropped when its result arrives:
     :meth:`ActionCaller.call` drops it ``FEEDBACK_AFTER_RESULT_S`` later (see the module docstring).
     rclpy drops it in ``_remove_pending_result_request``, the done-callback of the result's future;
-    this class keeps the callbacks across it.  Nothing else differs, no DDS entity is added."""
+    this class keeps the callbacks across it.  Nothing else differs, no DDS entity is added.
+    Both names are rclpy's private ones (Jazzy): should a later rclpy lack the callbacks' dict,
+    the override steps aside and the result is handled as rclpy does (late feedback is dropped
+    again, which ``test_feedback_that_arrives_after_the_result_...`` then reports)."""
     from rclpy.action import ActionClient
 
     class _FeedbackAfterResult(ActionClient):
         def _remove_pending_result_request(self, future):
-            kept = dict(self._feedback_callbacks)
+            callbacks = getattr(self, "_feedback_callbacks", None)
+            kept = dict(callbacks) if isinstance(callbacks, dict) else None
             super()._remove_pending_result_request(future)
-            self._feedback_callbacks.update(kept)
+            if kept is not None:
+                callbacks.update(kept)
 
     return _FeedbackAfterResult
 
