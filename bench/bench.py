@@ -398,7 +398,8 @@ def bench_ilc(tmp, trials=10):
         k = next(i for i, e in enumerate(errs) if e <= 1.1 * best)
         return (k + 1) * per_trial_s
     with Session("sim", params={"loop_node": {"stage_profile": "play_hysteresis"},
-                                "learning_node": {"correction_dir": os.path.join(tmp, "learned")}},
+                                "learning_node": {"correction_dir": os.path.join(tmp, "learned"),
+                                                  "stop_at_floor": 0.0}},     # every trial, as in process
                  log_dir=os.path.join(tmp, "ilc-logs"), progress=False) as s:
         t = time.perf_counter()
         res = s.learn(ref, "composite", trials=trials, settle_s=settle, bag_prefix=os.path.join(tmp, "ilc", "t"))

@@ -51,7 +51,8 @@ def main(sample_grams="3"):
         if check["controllers"]["composite"]["within"]:
             res = s.learn(SINE, "composite", trials=10, settle_s=0.8, quiet=True)
             print("learned around the detuned model: trial e_rms_um " + " ".join("%.4f" % e for e in res.e_rms_um)
-                  + ("" if res.message == "ok" else " (%s)" % res.message))
+                  + ("" if res.message == "ok" else " (%s)" % res.message)
+                  + (" (ended %s)" % res.at_floor if res.at_floor else ""))
             again = s.run(SINE, "composite", settle_s=0.8, correction_id=res.correction_id, quiet=True)
             print("composite + learned correction %s: e_rms_um=%.4f" % (res.correction_id, again.metrics.e_rms_um))
 

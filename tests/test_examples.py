@@ -174,7 +174,9 @@ def test_a_session_brings_the_graph_up_with_the_loop_active(ros, tmp_path):
 def test_learn_a_raster_scan_example(tmp_path):
     out = _run([os.path.join(EXAMPLES, "learn_a_raster_scan.py")], tmp_path)
     errs = [float(x) for x in re.findall(r"trial \d+ e_rms_um=(\S+)", out)]
-    assert len(errs) == 6 and errs[-1] < errs[0] / 2
+    floors = [float(x) for x in re.findall(r"trial \d+ e_rms_um=\S+ floor_um=(\S+)", out)]
+    assert len(floors) == len(errs) and all(0.5 * 0.015 < f < 2 * 0.015 for f in floors), floors   # 15 nm noise
+    assert errs[-1] < errs[0] / 2 and (len(errs) == 6 or ("at its floor" in out and errs[-1] < 1.05 * floors[-1]))
     reused = float(re.search(r"reused: e_rms_um=(\S+)", out).group(1))
     assert reused < errs[0] / 2
     assert re.search(r"correction lc-[0-9a-f]{16} -> \S+\.npz", out)
@@ -196,12 +198,14 @@ def test_check_after_mounting_a_sample_example(tmp_path):
     assert re.search(r"with 3 g: first mode 93\.\d\d Hz \(-2\.[5-9]\d %\)", out), out
     assert out.count("100 Hz sine e_rms_um=") == 3 and "NOT" not in out and "detuned" in out
     errs, again = _learned(out)
-    assert len(errs) == 11 and errs[0] > 0.2 and errs[-1] < 0.02 and again < 0.02, (errs, again)
+    assert (len(errs) == 11 or "at its floor" in out) and errs[0] > 0.2 and errs[-1] < 0.02 and again < 0.02, \
+        (errs, again)
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "6"], tmp_path)
     assert re.search(r"composite_tuned +tolerates .* NOT: skipped", out), out
     assert out.count("100 Hz sine e_rms_um=") == 2 and "beyond what the loop of composite_tuned" in out
     errs, again = _learned(out)
-    assert len(errs) == 11 and errs[-1] < errs[0] / 5 and again < errs[0] / 5, (errs, again)
+    assert (len(errs) == 11 or "at its floor" in out) and errs[-1] < errs[0] / 5 and again < errs[0] / 5, \
+        (errs, again)
 
 
 def test_two_axes_example(tmp_path):

@@ -229,6 +229,48 @@ def test_learning_reaches_the_noise_floor_on_stages_the_model_does_not_describe(
         assert res.trials[-1].linear["fraction"] == pytest.approx(0.8, abs=0.01)
 
 
+def test_learning_measures_its_floor_and_ends_there():
+    """Each trial of a periodic reference measures its floor, the error that does not repeat from
+    period to period (repeatable_error of the trial's own samples); with ``stop_at_floor`` learning
+    ends once two trials in a row are within that factor of it -- the same trials as without, up to
+    there, and not stopped (nothing went wrong); without a period there is no floor and no end."""
+    from piezo_core.metrics import repeatable_error
+    from piezo_feedback.ilc import period_samples
+    model = _model()
+    noise = load_stage_profile("rate_dependent").noise_std_um
+    records = []
+
+    class Keep(LoopTrialRunner):
+        def run_trial(self, request):
+            records.append(super().run_trial(request))
+            return records[-1]
+    full = IterativeLearning(model, "composite", SINE, settle_s=0.25, settings=IlcSettings(trials=6)).run(
+        Keep(LoopRunner(SimulatedPlant("rate_dependent"), model)))
+    P = period_samples(IterativeLearning(model, "composite", SINE, settle_s=0.25).signal)
+    for t, rec in zip(full.trials, records):
+        want = repeatable_error(rec.position_um - rec.reference_um, 5000, P)["nonrep_um"]
+        assert t.floor_um == pytest.approx(want, rel=1e-12)
+        assert 0.8 * noise < t.floor_um < 1.5 * noise
+    ratios = [t.at_floor_ratio for t in full.trials]
+    assert ratios[0] > 1.2 and max(ratios[1:]) < 1.05, ratios      # composite above it, learning at it
+    assert full.at_floor == ""                                       # not asked to end there
+    end = IterativeLearning(model, "composite", SINE, settle_s=0.25,
+                            settings=IlcSettings(trials=6, stop_at_floor=1.05)).run(
+        LoopTrialRunner(LoopRunner(SimulatedPlant("rate_dependent"), model)))
+    k = next(i for i in range(1, 7) if ratios[i - 1] <= 1.05 and ratios[i] <= 1.05)
+    assert k < 6 and len(end.trials) == k + 1 and not end.stopped
+    assert [t.e_rms_um for t in end.trials] == [t.e_rms_um for t in full.trials[:k + 1]]
+    assert "at its floor" in end.at_floor and "trials %d and %d" % (k - 1, k) in end.at_floor
+    assert end.best_trial == int(np.argmin([t.e_rms_um for t in end.trials]))
+    step = json.dumps({"kind": "step", "amplitude": 1, "offset": 5, "duration_s": 0.3, "t_step_s": 0.1})
+    res = IterativeLearning(model, "composite", step, settle_s=0.05,
+                            settings=IlcSettings(trials=2, stop_at_floor=1.05)).run(
+        LoopTrialRunner(LoopRunner(SimulatedPlant("paper_stage"), model)))
+    assert len(res.trials) == 3 and res.at_floor == "" and all(math.isnan(t.floor_um) for t in res.trials)
+    with pytest.raises(ValueError):
+        IlcSettings(stop_at_floor=0.5)
+
+
 def test_periodic_averaging_keeps_what_repeats_faded_in_over_the_lead_in():
     from piezo_core.signals import make_signal
     from piezo_feedback.ilc import period_samples

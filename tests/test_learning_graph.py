@@ -43,6 +43,12 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
     # learning helped, and the feedback reported every trial
     assert a.e_rms_um[-1] < a.e_rms_um[0] / 2
     assert sum("learning trial" in ln for ln in lines_a) == 4
+    # each trial's floor (the error that does not repeat), in the result and in the feedback; on this
+    # stage learning does not come within the node's stop_at_floor of it in three trials
+    assert len(a.floor_um) == 4 and list(a.floor_um) == list(b.floor_um) and a.at_floor == ""
+    assert all(0.5 * 0.01 < f < 2 * 0.01 for f in a.floor_um), list(a.floor_um)
+    assert a.e_rms_um[0] > 2 * a.floor_um[0]
+    assert sum("x its floor" in ln for ln in lines_a) == 4
     # the trials' u_ff differ by exactly the corrections (trial 0: none)
     corr = load_correction(a.correction_path)
     assert corr.correction_id == a.correction_id and corr.trial == a.best_trial

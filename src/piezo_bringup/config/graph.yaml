@@ -46,6 +46,7 @@
     divergence_factor: 1.5         # a trial this much worse than the best stops learning
     saturation_patience: 2         # stage saturated at a harmonic: trials without a new best before it stops
     learn_lead_in: false           # periodic references: the lead-in learns the steady part's error, faded in
+    stop_at_floor: 1.05            # periodic references: two trials in a row within this of their floor end it (0: off)
     trial_timeout_s: 600.0
 /**/target_emulator:
   ros__parameters:

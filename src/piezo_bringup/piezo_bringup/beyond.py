@@ -217,6 +217,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                                  "convergence_basis": res.convergence_basis, "monotonic": bool(res.monotonic),
                                  "best_trial": int(res.best_trial), "correction_id": res.correction_id,
                                  "within_envelope": within, "envelope": why, "warnings": list(res.warnings),
+                                 "at_floor": res.at_floor, "last_trial": int(res.trial[-1]),
                                  "harmonic_estimate": {"f_hz": list(res.harmonic_f_hz),
                                                        "ratio_abs": list(res.harmonic_ratio_abs),
                                                        "ratio_deg": list(res.harmonic_ratio_deg),
@@ -235,7 +236,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s; repeatable %.4f -> %.4f um)%s%s%s" % (
                     sname, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
                     res.convergence_margin, res.convergence_basis, last[0].get("e_rep_um", math.nan),
-                    last[-1].get("e_rep_um", math.nan), "; " + res.message if res.message != "ok" else "",
+                    last[-1].get("e_rep_um", math.nan),
+                    "".join("; " + m for m in (res.message if res.message != "ok" else "", res.at_floor) if m),
                     "; " + why if why else "", "".join("; warning: " + w for w in res.warnings)))
     return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode}
@@ -335,6 +337,12 @@ def beyond_markdown(result):
     if stopped:
         lines += ["", "ILC stopped early, the best trial's correction kept (\"ILC last\" is the last trial run):", ""]
         lines += ["- %s, %s: %s" % (x["stage"], x["reference"], x["status"]) for x in stopped]
+    ended = [x for x in result["learning"] if x.get("at_floor")]
+    if ended:
+        lines += ["", "ILC ended at its floor before its last trial (two trials in a row within the learning node's "
+                  "`stop_at_floor` of the error that does not repeat): %s." % "; ".join(
+                      "%s %s after trial %d" % (x["stage"], x["reference"], x["last_trial"])
+                      for x in ended)]
     if steps:
         def ms(x):
             return "not settled" if x is None or not math.isfinite(x) else "%.1f ms" % (1e3 * x)

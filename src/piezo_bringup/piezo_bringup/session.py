@@ -306,10 +306,13 @@ class Session:
         """Iterative learning for ``reference`` (a Signal or a spec dict) through the learning node
         (LearnReference action): trial 0 with ``controller`` alone, then ``trials`` learning trials
         (0: the node's default), each a recorded experiment when ``bag_prefix`` is given
-        (``<bag_prefix>_trial<k>``).  Returns the action's result (per-trial e_rms, the best
+        (``<bag_prefix>_trial<k>``).  Returns the action's result (per-trial e_rms and, for a periodic
+        reference, floor -- the error that does not repeat, below which no learning goes; the best
         correction's id and file, the learning bandwidth and convergence margin, and for a periodic
-        reference the harmonics where the trials measured the loop with measured / model P_S); the best
-        correction is published, so later experiments can name it (:meth:`run` ``correction_id``)."""
+        reference the harmonics where the trials measured the loop with measured / model P_S;
+        ``at_floor`` says why learning ended before its last trial at its floor, the node's
+        ``stop_at_floor``); the best correction is published, so later experiments can name it
+        (:meth:`run` ``correction_id``)."""
         from piezo_msgs.action import LearnReference
         say = (lambda text: None) if quiet else self._say
         ref_json, samples = _reference(reference)
@@ -323,14 +326,17 @@ class Session:
 
         def fb(msg):
             f = msg.feedback
-            say("learning trial %2d: e_rms %.4f um (%.3f %% of the range), best trial %d%s"
-                % (f.trial, f.e_rms_um, f.e_rms_pct, f.best_trial, ", %d samples clipped" % f.n_clipped
-                   if f.n_clipped else ""))
+            say("learning trial %2d: e_rms %.4f um (%.3f %% of the range)%s, best trial %d%s"
+                % (f.trial, f.e_rms_um, f.e_rms_pct, ", %.2f x its floor" % (f.e_rms_um / f.floor_um)
+                   if f.floor_um > 0 else "", f.best_trial,
+                   ", %d samples clipped" % f.n_clipped if f.n_clipped else ""))
         res = self._call(LearnReference, ACTION_LEARN, goal, timeout_s, fb)
         if not res.success:
             raise SessionError("learning failed: %s" % res.message)
         for w in res.warnings:
             self._say("learning: warning: %s" % w)
+        if res.at_floor:
+            say("learning ended %s" % res.at_floor)
         if bag_prefix:
             for k in res.trial:
                 self._wait_bag("%s_trial%02d" % (os.path.abspath(bag_prefix), k))

@@ -39,7 +39,11 @@ model says learning acts (``|Q L P_S| >= 0.5``; below that, near DC where the re
 holds L back and above f_c, the factor is close to 1 by design).  The report gives both curves.
 
 At run time a trial whose error (rms over the metrics window) exceeds ``divergence_factor`` times
-the best so far stops the learning; the best correction is kept.  The learned command u_ff + u
+the best so far stops the learning; the best correction is kept.  Each trial of a periodic
+reference also measures its floor (``TrialMetrics.floor_um``): the rms of the error that does not
+repeat from period to period -- the loop's response to the sensor noise, which a correction
+learned from what repeats cannot remove.  With ``stop_at_floor`` learning ends once two trials in
+a row come within that factor of it (``IlcResult.at_floor`` says so).  The learned command u_ff + u
 never leaves the voltage range or the slew limit: it is clipped before it is stored (so nothing
 winds up), and the clipped samples are marked (flag ``LEARNED_CLIPPED`` in telemetry).
 """
@@ -51,7 +55,7 @@ import numpy as np
 import scipy.fft
 
 from piezo_core.learned import LearnedCorrection, canonical_reference
-from piezo_core.metrics import period_average, scan_metrics, whole_periods
+from piezo_core.metrics import period_average, repeatable_error, scan_metrics, whole_periods
 from piezo_core.model_file import validate_model
 from piezo_core.signals import make_signal
 from piezo_core.validation import PiezoValueError, require_in_range, require_int_in_range, require_positive
@@ -98,6 +102,10 @@ class IlcSettings:
     saturation_patience: int = 2      # with the stage found saturated at a harmonic (the warning of
     #                                   HarmonicEstimate), learning stops after this many trials without a
     #                                   new best (0: never stops for it)
+    stop_at_floor: float = 0.0        # periodic references: learning ends once two trials in a row have
+    #                                   e_rms within this factor of their floor, the error that does not
+    #                                   repeat from period to period (nothing left to learn; e.g. 1.05;
+    #                                   0: every trial runs)
 
     def __post_init__(self):
         require_int_in_range("ILC trials", self.trials, 1, 1000)
@@ -116,6 +124,8 @@ class IlcSettings:
         require_in_range("ILC harmonic_forgetting", self.harmonic_forgetting, 0.0, 1.0)
         require_int_in_range("ILC saturation_patience", self.saturation_patience, 0, 1000)
         require_in_range("ILC harmonic_max_phase_deg [deg]", self.harmonic_max_phase_deg, 0.0, 180.0)
+        if self.stop_at_floor != 0.0:
+            require_in_range("ILC stop_at_floor (0, or a factor >= 1)", self.stop_at_floor, 1.0, 10.0)
 
 
 # ---- frequency responses of the identified loop ---------------------------------------------------
@@ -620,6 +630,13 @@ class TrialMetrics:
     linear: dict                       # over a raster's linear part (None for other references)
     n_clipped: int
     experiment_id: str = ""
+    floor_um: float = math.nan         # periodic references: the rms of the window's error that does not
+    #                                    repeat from period to period, below which no learning goes
+
+    @property
+    def at_floor_ratio(self):
+        """e_rms over the floor (NaN where there is no floor)."""
+        return self.e_rms_um / self.floor_um if self.floor_um > 0 else math.nan
 
     def as_dict(self):
         return dict(self.__dict__)
@@ -635,6 +652,7 @@ class IlcResult:
     corrections: list = field(default_factory=list)   # the correction each trial ran with (None first)
     harmonic: dict = None              # HarmonicEstimate.as_dict() at the end (None: not periodic / off)
     warnings: list = field(default_factory=list)      # e.g. a stage that does not respond (saturated)
+    at_floor: str = ""                 # why learning ended at its floor before the last trial ("" if not)
 
 
 class IterativeLearning:
@@ -670,7 +688,8 @@ class IterativeLearning:
         self._limits = (lim["u_min_v"] + settings.u_margin_v, lim["u_max_v"] - settings.u_margin_v,
                         cfg.pi.slew_rate_v_per_s / self.model["sample_rate_hz"])
         self._mask = self.signal.linear_mask()[self.settle:] if hasattr(self.signal, "linear_mask") else None
-        self.period = period_samples(self.signal) if settings.periodic_average else None
+        self._period = period_samples(self.signal)          # of the reference, for the floor
+        self.period = self._period if settings.periodic_average else None
         self.harmonic = self._harmonic_estimate()
 
     def _harmonic_estimate(self):
@@ -688,11 +707,12 @@ class IterativeLearning:
         return self.filter.report
 
     def metrics(self, trial, record, n_clipped):
+        e_all = record.position_um - record.reference_um
         w = slice(self.settle, None)
-        e = (record.position_um - record.reference_um)[w]
-        m = scan_metrics(e, record.reference_um[w], self._mask)
+        m = scan_metrics(e_all[w], record.reference_um[w], self._mask)
+        rep = repeatable_error(e_all, self.settle, self._period) if self._period else None
         return TrialMetrics(trial, m["e_pv_um"], m["e_rms_um"], m["e_rms_pct"], m["e_pv_pct"], m.get("linear"),
-                            n_clipped, record.experiment_id)
+                            n_clipped, record.experiment_id, floor_um=rep["nonrep_um"] if rep else math.nan)
 
     def learning_error(self, e):
         """The error L learns from.
@@ -739,6 +759,8 @@ class IterativeLearning:
         """Trial 0 without correction, then up to ``trials`` learning trials; returns :class:`IlcResult`.
 
         ``progress(trial_metrics)`` after each trial; ``bag_path(trial)`` gives each trial's bag ("" none).
+        Learning ends early when a trial diverges or the stage is found saturated (``stopped``), or
+        when it has reached its floor (``at_floor``, with ``stop_at_floor``).
         Raises PiezoValueError before any trial if the convergence check fails and the settings
         require it.
         """
@@ -756,7 +778,7 @@ class IterativeLearning:
         prev = None
         self.harmonic = self._harmonic_estimate()          # what earlier runs measured does not carry over
         best = (math.inf, None, 0)
-        stopped = ""
+        stopped = at_floor = ""
         for k in range(trials + 1):
             req = TrialRequest(self.reference_json, self.controller, corr, self.settle_s,
                                experiment_id="%s-trial%02d" % (id_prefix, k) if id_prefix else "",
@@ -777,6 +799,12 @@ class IterativeLearning:
                 break
             if k == trials:
                 break
+            near = [t.at_floor_ratio <= s.stop_at_floor for t in history[-2:]]
+            if s.stop_at_floor and k >= 1 and all(near):
+                at_floor = ("trial %d: at its floor -- e_rms within %g x the error that does not repeat from period to "
+                            "period in trials %d and %d (%.4g um, %.2f x): nothing left to learn, the best correction "
+                            "kept" % (k, s.stop_at_floor, k - 1, k, met.floor_um, met.at_floor_ratio))
+                break
             if self.harmonic is not None and prev is not None:
                 self.harmonic.update(prev, rec)
                 sat = self.harmonic.unresponsive_hz()
@@ -794,4 +822,4 @@ class IterativeLearning:
                                   b.clipped, trial=best[2], e_rms_um=best[0], info=b.info)
         return IlcResult(trials=history, best=b, best_trial=best[2], stopped=stopped, report=self.report,
                          corrections=used, harmonic=self.harmonic.as_dict() if self.harmonic else None,
-                         warnings=self.harmonic.warnings() if self.harmonic else [])
+                         warnings=self.harmonic.warnings() if self.harmonic else [], at_floor=at_floor)

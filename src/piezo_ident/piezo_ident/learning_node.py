@@ -84,6 +84,10 @@ class LearningNode(Node):
                                          "learning stops (0: never)", (0, 1000)),
             "learn_lead_in": Param(False, "periodic references: the lead-in learns its own error (true) or the "
                                    "steady part's under the reference's fade-in (false: robust to a stale model)"),
+            "stop_at_floor": Param(1.05, "periodic references: learning ends once two trials in a row are within "
+                                   "this factor of their floor, the error that does not repeat from period to "
+                                   "period (0: every trial runs)", (0.0, 10.0),
+                                   validator=lambda v: None if v == 0.0 or v >= 1.0 else "0 (off) or a factor >= 1"),
             "trial_timeout_s": Param(600.0, "longest wait for one trial, s", (1.0, 1e6)),
         })
         self.cb = ReentrantCallbackGroup()
@@ -127,7 +131,8 @@ class LearningNode(Node):
                                 q_cutoff_hz=float(g.q_cutoff_hz) or None, margin=self.params["margin"],
                                 divergence_factor=self.params["divergence_factor"],
                                 saturation_patience=self.params["saturation_patience"],
-                                learn_lead_in=self.params["learn_lead_in"])
+                                learn_lead_in=self.params["learn_lead_in"],
+                                stop_at_floor=self.params["stop_at_floor"])
                 controller = g.controller or self.params["controller"]
                 ilc = IterativeLearning(model, controller, g.reference_json, float(g.settle_s), s)
                 rep = ilc.report
@@ -141,7 +146,8 @@ class LearningNode(Node):
                         best[0] = t.trial
                     done.append(t)
                     fb = LearnReference.Feedback(trial=t.trial, e_rms_um=t.e_rms_um, e_pv_um=t.e_pv_um,
-                                                 e_rms_pct=t.e_rms_pct, best_trial=best[0], n_clipped=t.n_clipped)
+                                                 e_rms_pct=t.e_rms_pct, best_trial=best[0], n_clipped=t.n_clipped,
+                                                 floor_um=t.floor_um)
                     if self.executor is None:
                         goal_handle.publish_feedback(fb)
                     else:                   # from the executor's thread, as every other action-server call
@@ -169,14 +175,15 @@ class LearningNode(Node):
         h = res.harmonic or {}
         msg = "ok" if not res.stopped else res.stopped
         self.get_logger().info("learned: e_rms %.4g -> %.4g um (best trial %d); %s"
-                               % (t[0].e_rms_um, t[res.best_trial].e_rms_um, res.best_trial, msg))
+                               % (t[0].e_rms_um, t[res.best_trial].e_rms_um, res.best_trial, res.at_floor or msg))
         for w in res.warnings:
             self.get_logger().warning("learning: %s" % w)
         return "succeeded", LearnReference.Result(
             success=True, message=msg, correction_id=res.best.correction_id if res.best else "",
             correction_path=os.path.abspath(path) if path else "", best_trial=res.best_trial,
             trial=[x.trial for x in t], e_rms_um=[x.e_rms_um for x in t], e_pv_um=[x.e_pv_um for x in t],
-            e_rms_pct=[x.e_rms_pct for x in t], q_cutoff_hz=rep.q_cutoff_hz, convergence_margin=rep.margin,
+            e_rms_pct=[x.e_rms_pct for x in t], floor_um=[x.floor_um for x in t], at_floor=res.at_floor,
+            q_cutoff_hz=rep.q_cutoff_hz, convergence_margin=rep.margin,
             convergence_basis=rep.basis, monotonic=rep.monotonic,
             harmonic_f_hz=list(h.get("f_hz", [])), harmonic_ratio_abs=list(h.get("ratio_abs", [])),
             harmonic_ratio_deg=list(h.get("ratio_deg", [])), harmonic_backoff_f_hz=list(h.get("backoff_f_hz", [])),
