@@ -30,7 +30,7 @@ class Telemetry:
         with self.lock:
             self.blocks.append((m.experiment_id, m.seq, m.first_sample, as_numpy(m.position_um).copy(),
                                 as_numpy(m.error).copy(), as_numpy(m.u_v).copy(), m.last,
-                                as_numpy(m.flags, np.uint32).copy()))
+                                as_numpy(m.flags, np.uint32).copy(), as_numpy(m.true_position_um).copy()))
 
     def of(self, exp_id):
         with self.lock:
@@ -127,6 +127,8 @@ def test_multi_process_equals_single_process_equals_kernel(ros, tmp_path):
     assert np.array_equal(pos_m, pos_s)
     rec = bare_kernel(SINE)
     assert np.array_equal(pos_s, rec.position_um)
+    for blocks in (blk_m, blk_s):      # the stage's truth in the telemetry, for evaluation
+        assert np.array_equal(np.concatenate([b[8] for b in blocks]), rec.true_position_um)
     ref = compute_metrics(rec.error_um, settle_samples=10000)
     for res, mon in ((res_m, mon_m), (res_s, mon_s)):
         for got in (res.metrics, mon):
@@ -236,6 +238,9 @@ def test_four_processes_in_lockstep_give_the_kernels_samples(ros, tmp_path):
     rec = bare_kernel(ref)
     assert pos.size == 2000
     assert np.array_equal(pos, rec.position_um) and np.array_equal(u, rec.u_v)
+    # the plant node's truth reaches the telemetry (for evaluation): the kernel's stage position
+    truth = np.concatenate([b[8] for b in blocks])
+    assert np.array_equal(truth, rec.true_position_um) and not np.array_equal(truth, pos)
 
 
 def test_an_id_run_again_after_a_loop_restart_is_a_new_experiment_to_every_node(ros, tmp_path):

@@ -38,8 +38,12 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
     # every trial's bag is complete and readable from its own stored definitions; the two paths agree
     for ta, tb in zip(bags_a, bags_b):
         assert ta["complete"] and tb["complete"]
-        for k in ("position_um", "u_ff_v", "u_v", "reference_um"):
+        for k in ("position_um", "u_ff_v", "u_v", "reference_um", "true_position_um"):
             assert np.array_equal(ta[k], tb[k]), k
+        # the simulated stage's truth is in the bag too (evaluation only): the measurement is it plus
+        # the sensor noise (play_hysteresis: 0.010 um rms) and the 24-bit ADC's rounding
+        d = ta["position_um"] - ta["true_position_um"]
+        assert abs(float(np.mean(d))) < 0.001 and 0.0095 < float(np.std(d)) < 0.0105
     # learning helped, and the feedback reported every trial
     assert a.e_rms_um[-1] < a.e_rms_um[0] / 2
     assert sum("learning trial" in ln for ln in lines_a) == 4
@@ -66,7 +70,7 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
 def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ros, tmp_path):
     """The campaign's payload_stale entry through the graph: identification in one session on the bare
     stage, the experiments in another on the loaded one with that model applied; learning beats it."""
-    from piezo_bringup.beyond import beyond_figures, beyond_markdown, learning_gain, run_beyond
+    from piezo_bringup.beyond import beyond_figures, beyond_markdown, learning_gain, run_beyond, true_gain
     from piezo_bringup.campaign import load_campaign_config
     cfg = load_campaign_config()
     entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"] if isinstance(x, dict))
@@ -99,6 +103,14 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert reached == pytest.approx(comp["e_rms_um"] / ilc[-1]["e_rms_um"], rel=1e-12) and most > reached
     assert 0.8 * st["noise_std_um"] < ilc[-1]["e_nonrep_um"] < 1.5 * st["noise_std_um"]
     assert (tmp_path / figs["figB4"]).stat().st_size > 10000
+    # on the stage's true position (from the bags; the sensor noise not in it) the errors are smaller
+    # and learning's gain larger: what the measurement's noise hides
+    for r in (comp, ilc[-1]):
+        assert r["e_true_rms_um"] ** 2 < r["e_rms_um"] ** 2 - (0.8 * st["noise_std_um"]) ** 2
+    assert true_gain(comp, ilc[-1]) == pytest.approx(comp["e_true_rms_um"] / ilc[-1]["e_true_rms_um"], rel=1e-12)
+    assert true_gain(comp, ilc[-1]) > reached
+    assert (tmp_path / figs["figB5"]).stat().st_size > 10000
+    assert any("the stage itself" in ln for ln in beyond_markdown(res))
 
 
 def _first_mode_hz(path):

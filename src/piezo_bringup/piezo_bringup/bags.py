@@ -102,6 +102,8 @@ def read_telemetry(path):
     """Telemetry of a bag (only its stored definitions are used) as concatenated numpy arrays.
 
     Returns a dict with ``reference_um, u_ff_v, u_fb_v, u_v, position_um, error_um, flags``,
+    ``true_position_um`` (a simulated stage's truth, for evaluation; None where the bag has none: from
+    hardware, or recorded before the field existed),
     ``first_sample`` per block, ``seq``, ``experiment_id`` and ``complete`` (no sequence gap,
     contiguous samples, last block present, sample count equal to total_samples).
     """
@@ -111,6 +113,7 @@ def read_telemetry(path):
     fields = {"reference_um": "reference_um", "u_ff_v": "u_ff_v", "u_fb_v": "u_fb_v", "u_v": "u_v",
               "position_um": "position_um", "error_um": "error", "flags": "flags"}     # key -> message field
     parts = {f: [] for f in fields}
+    truth = []
     seqs, firsts, total, last, exp_id = [], [], 0, False, ""
     with AnyReader([Path(path)]) as reader:
         conns = [c for c in reader.connections if c.topic == "/piezo/telemetry"]
@@ -118,11 +121,14 @@ def read_telemetry(path):
             m = reader.deserialize(raw, conn.msgtype)
             for f, field in fields.items():
                 parts[f].append(np.asarray(getattr(m, field)))
+            truth.append(np.asarray(getattr(m, "true_position_um", ())))
             seqs.append(int(m.seq))
             firsts.append(int(m.first_sample))
             total, last, exp_id = int(m.total_samples), bool(m.last), m.experiment_id
     out = {f: (np.concatenate(v) if v else np.zeros(0)) for f, v in parts.items()}
     n = out["position_um"].size
+    out["true_position_um"] = np.concatenate(truth) if truth and all(
+        t.size == p.size for t, p in zip(truth, parts["position_um"])) else None
     contiguous = all(b == a + len(p) for a, b, p in zip(firsts, firsts[1:], parts["position_um"]))
     out.update(seq=np.array(seqs), first_sample=np.array(firsts), experiment_id=exp_id,
                complete=bool(last and seqs == list(range(len(seqs))) and contiguous and n == total and

@@ -50,13 +50,23 @@ def beyond_reference_spec(cfg, ref):
     raise ValueError("beyond reference %r: unknown kind %r" % (ref.get("name"), kind))
 
 
-def _metrics(spec, reference_um, position_um, settle, fs):
+def _metrics(spec, reference_um, position_um, settle, fs, true_position_um=None):
     """Scan metrics over the window from sample ``settle`` (and the linear part of a raster), or step
     metrics; ``fs`` the sample rate, Hz.  Periodic references also get the repeatable error
     ``e_rep_um`` (rms of the period-averaged error, rasters on their linear part) and
     ``e_rep_noise_um``, what the sensor noise leaves in that average, and ``e_nonrep_um``, the rms of
     the part that does not repeat from period to period (the floor of e_rms for any learned
-    feed-forward: :func:`piezo_core.metrics.repeatable_error`)."""
+    feed-forward: :func:`piezo_core.metrics.repeatable_error`).  With a simulated stage's true
+    position, ``e_true_rms_um``: e_rms of the stage itself, the sensor noise not in it (rasters on
+    their linear part, the step from the step on) -- for evaluation, nothing in control sees it."""
+    out = _measured_metrics(spec, reference_um, position_um, settle, fs)
+    if true_position_um is not None:
+        t = _measured_metrics(spec, reference_um, true_position_um, settle, fs, repeatable=False)
+        out["e_true_rms_um"] = t.get("e_rms_linear_um", t["e_rms_um"])
+    return out
+
+
+def _measured_metrics(spec, reference_um, position_um, settle, fs, repeatable=True):
     from piezo_core.metrics import repeatable_error, scan_metrics, step_metrics
     from piezo_core.signals import make_signal
     from piezo_feedback.ilc import period_samples
@@ -78,7 +88,7 @@ def _metrics(spec, reference_um, position_um, settle, fs):
     if "linear" in m:
         out.update(e_rms_linear_um=m["linear"]["e_rms_um"], e_pv_linear_um=m["linear"]["e_pv_um"],
                    linear_fraction=m["linear"]["fraction"])
-    P = period_samples(sig) if spec["kind"] in PERIODIC_KINDS else None
+    P = period_samples(sig) if repeatable and spec["kind"] in PERIODIC_KINDS else None
     rep = repeatable_error(y - r, settle, P, sig.linear_mask() if hasattr(sig, "linear_mask") else None) if P else None
     if rep:
         out.update(e_rep_um=rep["e_rms_um"], e_rep_noise_um=rep["noise_um"], e_nonrep_um=rep["nonrep_um"],
@@ -190,7 +200,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                     try:
                         r = s.run(spec, ctrl, settle_s=settle_s, bag=os.path.join(base, "bags", exp),
                                   experiment_id="%s-%s" % (sname, exp), timeout_s=300, quiet=True)
-                        met = _metrics(spec, r.reference_um, r.position_um, settle, fs)
+                        met = _metrics(spec, r.reference_um, r.position_um, settle, fs, r.true_position_um)
                         status = "ok"
                         if ctrl == "composite":
                             records[(sname, ref["name"], "composite")] = r.error_um
@@ -225,7 +235,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                                                        "backoff": list(res.harmonic_backoff)}})
                 for k in res.trial:
                     t = read_telemetry("%s_trial%02d" % (prefix, k))
-                    met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs)
+                    met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs, t["true_position_um"])
                     rows.append(dict(stage=sname, reference=ref["name"], controller="composite_ilc", trial=int(k),
                                      status="ok", **met))
                     if k == res.trial[-1]:
@@ -261,6 +271,13 @@ def learning_gain(composite, last):
     return c / e, c / floor if math.isfinite(floor) and floor > 0 else math.nan
 
 
+def true_gain(composite, last):
+    """How many times below composite learning's last trial came on the stage's true position
+    (``e_true_rms_um``, a simulated stage's; the sensor noise is not in it).  NaN without it."""
+    c, e = (r.get("e_true_rms_um", math.nan) if r else math.nan for r in (composite, last))
+    return c / e if math.isfinite(c) and math.isfinite(e) and e > 0 else math.nan
+
+
 def beyond_markdown(result):
     """The report's "Beyond the paper" section (markdown lines)."""
     from piezo_feedback.loop_analysis import describe_tolerance
@@ -268,7 +285,9 @@ def beyond_markdown(result):
              "Mode `%s`. Each stage is identified through the graph (the order, notches and warnings come from the "
              "measurement); then every reference runs with each controller, and the periodic ones are learned by "
              "ILC under `composite` (each trial recorded). Rasters: e_rms over the linear part of each line. "
-             "e_rms includes the sensor noise, the floor no controller can go below." % result["mode"], "",
+             "e_rms includes the sensor noise, the floor no controller can go below; \"the stage itself\" is "
+             "e_rms of the simulated stage's true position, which nothing in control sees (the sensor noise is "
+             "not in it; the loop's response to it is)." % result["mode"], "",
              "| stage | noise rms | model order | notches | first mode truth / identified | first-mode shift "
              "composite tolerates | composite_tuned tolerates | warnings |",
              "|---|---|---|---|---|---|---|---|"]
@@ -294,8 +313,8 @@ def beyond_markdown(result):
               "(marked).", "",
               "| stage | reference | pi_notch | composite | composite_tuned | ILC trial 1 | ILC last (/ noise) | "
               "composite / last | floor (composite / floor) | repeatable: composite -> ILC (its floor), composite / "
-              "ILC | ILC bandwidth, margin |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "ILC | the stage itself: composite -> ILC, composite / ILC | ILC bandwidth, margin |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
     learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
     steps = []
@@ -323,10 +342,12 @@ def beyond_markdown(result):
                 comp["e_rep_um"], last["e_rep_um"], last["e_rep_noise_um"], comp["e_rep_um"] / last["e_rep_um"])
         if last and "e_nonrep_um" in last:
             floor = "%.4f (%.1f)" % (last["e_nonrep_um"], most)
-        lines.append("| %s | %s%s | %s | %s | %s | %s | %s (%.2f) | %.1f | %s | %s | %s |" % (
+        tg = true_gain(comp, last)
+        true = "%.4f -> %.4f, %.1f" % (comp["e_true_rms_um"], last["e_true_rms_um"], tg) if math.isfinite(tg) else "--"
+        lines.append("| %s | %s%s | %s | %s | %s | %s | %s (%.2f) | %.1f | %s | %s | %s | %s |" % (
             st, ref, "" if lr.get("within_envelope", True) else " (beyond 2 f1)", f(by.get("pi_notch")), f(comp),
             f(by.get("composite_tuned")), f(ilc[1] if len(ilc) > 1 else None),
-            f(last), _main_e(last) / noise[st] if last else math.nan, ratio, floor, rep,
+            f(last), _main_e(last) / noise[st] if last else math.nan, ratio, floor, rep, true,
             "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
             if "q_cutoff_hz" in lr else lr.get("status", "--")))
     warned = [x for x in result["learning"] if x.get("warnings")]
@@ -420,6 +441,9 @@ def beyond_figures(result, out, save):
     fig = learning_gain_figure(result)
     if fig is not None:
         figs["figB4"] = save(fig, "figB4_learning_gain.png")
+    fig = true_gain_figure(result)
+    if fig is not None:
+        figs["figB5"] = save(fig, "figB5_true_position_gain.png")
     return figs
 
 
@@ -427,42 +451,79 @@ def learning_gain_figure(result, goal=5.0):
     """figB4: per stage and periodic reference, how far below composite learning came against the
     most it could (:func:`learning_gain`), log-log; the diagonal is learning down to its floor, the
     dashed lines the ``goal`` (5x below composite).  None without a learned reference."""
-    import matplotlib.pyplot as plt
-    learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
+    return _gain_figure(
+        result, goal, lambda comp, last: learning_gain(comp, last)[::-1],
+        ("learning down to its floor", "the most learning could gain = %gx" % goal),
+        ("the most learning could gain: composite e_rms / the last trial's non-repeating error",
+         "what it gained: composite e_rms / last trial's e_rms"),
+        ("ILC against its floor (x: beyond twice the first mode)", 10))
+
+
+def true_gain_figure(result, goal=5.0):
+    """figB5: per stage and periodic reference, learning's gain over composite on the measurement
+    (e_rms, the sensor noise in it) against its gain on the simulated stage's true position
+    (:func:`true_gain`), log-log.  None without a learned reference that has the truth."""
+    return _gain_figure(
+        result, goal, lambda comp, last: (learning_gain(comp, last)[0], true_gain(comp, last)),
+        ("the same gain on both", "%gx on the measurement" % goal),
+        ("on the measurement: composite e_rms / ILC's last trial e_rms (the sensor noise in both)",
+         "on the stage itself: the same on the true position"),
+        ("ILC's gain over composite: measured and true (simulated stages; x: beyond twice the first mode)", 9))
+
+
+def _gain_figure(result, goal, point, lines, labels, title):
+    """A gain figure: ``point(composite row, last ILC row)`` -> (x, y) of each learned reference
+    (skipped where not finite), drawn by :func:`_gain_axes` with the diagonal and vertical ``lines``'
+    labels, the axes' ``labels`` and ``title`` (text, font size).  None without a point."""
     pts = {}
-    for (st, ref), lr in learn.items():
+    for st, ref, lr, comp, last in _learned(result):
+        x, y = point(comp, last)
+        if math.isfinite(x) and math.isfinite(y):
+            pts.setdefault(st, []).append((x, y, ref, lr.get("within_envelope", True)))
+    if not pts:
+        return None
+    fig, ax = _gain_axes(pts, goal, *lines)
+    ax.set(xlabel=labels[0], ylabel=labels[1])
+    ax.set_title(title[0], fontsize=title[1])
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+def _learned(result):
+    """(stage, reference, learning entry, composite's row, the last ILC trial's row) of every learned reference."""
+    for lr in result["learning"]:
+        st, ref = lr["stage"], lr["reference"]
         rs = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref]
         comp = next((r for r in rs if r["controller"] == "composite" and r["trial"] is None), None)
         ilc = [r for r in rs if r["controller"] == "composite_ilc"]
-        reached, most = learning_gain(comp, ilc[-1] if ilc else None)
-        if math.isfinite(reached) and math.isfinite(most):
-            pts.setdefault(st, []).append((most, reached, ref, lr.get("within_envelope", True)))
-    if not pts:
-        return None
+        yield st, ref, lr, comp, ilc[-1] if ilc else None
+
+
+def _gain_axes(pts, goal, diagonal, vertical):
+    """Log-log axes of ``pts`` {stage: [(x, y, reference, within envelope)]}: the diagonal and the
+    ``goal`` lines (labelled ``diagonal``, ``vertical``), references off the crowd near 1 labelled,
+    those beyond the envelope as x."""
+    import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7.5, 6.0))
     allv = [v for p in pts.values() for m, r, _, _ in p for v in (m, r)]
     lo, hi = min(0.8, min(allv) / 1.3), max(2.0 * goal, max(allv) * 1.3)
-    ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, label="learning down to its floor")
+    ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, label=diagonal)
     ax.axhline(goal, color="k", lw=0.8, ls="--", label="%gx below composite" % goal)
-    ax.axvline(goal, color="k", lw=0.8, ls=":", label="the most learning could gain = %gx" % goal)
+    ax.axvline(goal, color="k", lw=0.8, ls=":", label=vertical)
     for st, p in pts.items():
         inside = [(m, r) for m, r, _, w in p if w]
         line, = ax.plot([m for m, _ in inside], [r for _, r in inside], "o", ms=5, label=st)
         for m, r, ref, w in p:
             if not w:
                 ax.plot([m], [r], "x", ms=8, color=line.get_color())
-            if m < 2.0 and w:               # the crowd near 1 (composite already at its floor) unlabelled
+            if m < 2.0 and r < goal and w:  # the crowd near 1 (composite already at its floor) unlabelled
                 continue
             ax.annotate(ref.replace("multisine_", "ms ").replace("raster_", "raster ").replace("sine_", ""), (m, r),
                         textcoords="offset points", xytext=(4, -3), fontsize=6, color=line.get_color())
-    ax.set(xscale="log", yscale="log", xlim=(lo, hi), ylim=(lo, hi),
-           xlabel="the most learning could gain: composite e_rms / the last trial's non-repeating error",
-           ylabel="what it gained: composite e_rms / last trial's e_rms")
-    ax.set_title("ILC against its floor (x: beyond twice the first mode)", fontsize=10)
+    ax.set(xscale="log", yscale="log", xlim=(lo, hi), ylim=(lo, hi))
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    return fig
+    return fig, ax
 
 
 def mode_shift_figure(result, out, shifts_pct=np.linspace(-10.0, 10.0, 81)):

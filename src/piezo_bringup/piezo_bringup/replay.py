@@ -115,9 +115,29 @@ def reidentify(hysteresis_bag, frf_bag=None, seed=0, loop_delay_samples=2):
     return out
 
 
+def message_from(decoded, cls):
+    """A ``cls`` message from a message decoded with another definition of its type (rosbags): the
+    fields both have, by name, nested messages alike; the others keep their defaults."""
+    msg = cls()
+    for name in cls.get_fields_and_field_types():
+        if not hasattr(decoded, name):
+            continue
+        value, default = getattr(decoded, name), getattr(msg, name)
+        if hasattr(default, "get_fields_and_field_types"):
+            value = message_from(value, type(default))
+        elif hasattr(value, "tolist"):
+            value = value.tolist()
+        setattr(msg, name, value)
+    return msg
+
+
 def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_nodes=("monitor_node",),
          namespace=None):
     """Publish the bag's /piezo/experiment and /piezo/telemetry (serialized, as recorded) into the graph.
+
+    A bag recorded with another definition of a type than the one installed (an older piezo_msgs,
+    e.g. before TelemetryBlock's ``true_position_um``) is decoded with its stored definitions and
+    published field by field as the installed type (the fields it lacks keep their defaults).
 
     Waits until the nodes ``wait_for_nodes`` subscribe to the telemetry and every telemetry
     subscriber the graph knows of -- at least ``subscribers`` -- is matched to this publisher
@@ -130,6 +150,8 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
     from piezo_msgs.msg import ExperimentSpec, TelemetryBlock
     from piezo_ros.client import SpunNode
     from piezo_ros.common import BLOCK_QOS, SPEC_QOS, TOPIC_EXPERIMENT, TOPIC_TELEMETRY, bag_topic
+    from .bags import piezo_typestore
+    installed = piezo_typestore()
     own = node is None
     spun = SpunNode("piezo_replay", namespace) if own else None
     node = spun.node if own else node
@@ -154,13 +176,19 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
         time.sleep(0.1)
         n = 0
         with AnyReader([Path(path)]) as reader:
+            classes = {bag_topic(TOPIC_EXPERIMENT): ExperimentSpec, bag_topic(TOPIC_TELEMETRY): TelemetryBlock}
+
+            def as_installed(conn, raw):      # the bytes as recorded, or the message in today's definition
+                if conn.msgdef.data == installed.generate_msgdef(conn.msgtype)[0]:
+                    return bytes(raw)
+                return message_from(reader.deserialize(raw, conn.msgtype), classes[conn.topic])
             period = None
             # the announcement first (latched), then the blocks: the recorder stamps messages as they
             # arrive, and blocks that came before their announcement are stamped earlier than it
             spec_conns = [c for c in reader.connections if c.topic == bag_topic(TOPIC_EXPERIMENT)]
             for conn, _, raw in reader.messages(spec_conns):
                 period = reader.deserialize(raw, conn.msgtype).sample_period_s
-                pubs[TOPIC_EXPERIMENT].publish(bytes(raw))
+                pubs[TOPIC_EXPERIMENT].publish(as_installed(conn, raw))
             time.sleep(0.2)
             t0 = time.monotonic()
             block_conns = [c for c in reader.connections if c.topic == bag_topic(TOPIC_TELEMETRY)]
@@ -169,7 +197,7 @@ def play(path, node=None, rate=0.0, subscribers=1, timeout_s=20.0, wait_for_node
                     m = reader.deserialize(raw, conn.msgtype)
                     due = t0 + m.first_sample * period / rate
                     time.sleep(max(0.0, due - time.monotonic()))
-                pub.publish(bytes(raw))
+                pub.publish(as_installed(conn, raw))
                 n += 1
         # a reliable writer destroyed before its samples are acknowledged drops them
         from rclpy.duration import Duration

@@ -58,6 +58,7 @@ class ExperimentData:
     bag_path: str = ""
     frequencies_hz: list = field(default_factory=list)
     amplitude_um: float = 0.0
+    true_position_um: np.ndarray = None  # a simulated stage's true position (None from hardware): evaluation only
 
     @property
     def time_s(self):
@@ -67,7 +68,7 @@ class ExperimentData:
 class _Collector:
     """Telemetry blocks of the experiments a session runs, kept until they are taken."""
 
-    FIELDS = ("reference_um", "u_ff_v", "u_fb_v", "u_v", "position_um", "error")
+    FIELDS = ("reference_um", "u_ff_v", "u_fb_v", "u_v", "position_um", "error", "true_position_um")
 
     def __init__(self, node):
         from piezo_msgs.msg import TelemetryBlock
@@ -102,6 +103,8 @@ class _Collector:
         if not blocks:
             return None
         cols = [np.concatenate([b[3][i] for b in blocks]) for i in range(len(self.FIELDS))]
+        if cols[-1].size != cols[4].size:        # no truth (hardware), or not in every block
+            cols[-1] = None
         return 1.0 / blocks[0][1], cols, np.concatenate([b[4] for b in blocks])
 
     def publishers(self):
@@ -245,7 +248,7 @@ class Session:
             raise SessionError("experiment %s (%s) failed: %s" % (exp_id, controller, res.message))
         if got is None:
             raise SessionError("experiment %s: no telemetry reached this session" % exp_id)
-        fs, (r, uff, ufb, u, y, e), flags = got
+        fs, (r, uff, ufb, u, y, e, x), flags = got
         if y.size != res.n_samples:
             raise SessionError("experiment %s: %d of %d samples of telemetry arrived"
                                % (exp_id, y.size, res.n_samples))
@@ -258,7 +261,7 @@ class Session:
             self._wait_bag(bag_path)
             say("recorded: %s" % bag_path)
         return ExperimentData(exp_id, controller, True, res.message, fs, r, uff, ufb, u, y, e, flags, met,
-                              int(res.flags_seen), bag_path, list(m.frequencies_hz), float(m.amplitude_um))
+                              int(res.flags_seen), bag_path, list(m.frequencies_hz), float(m.amplitude_um), x)
 
     def identify(self, model_path=None, timeout_s=900.0, **settings):
         """The identification through the loop (Identify action of the ident node); returns the

@@ -87,14 +87,15 @@ class FeedbackNode(Node):
             if k in self.sent:
                 self.outbox.send(self.sent[k])
             return
-        self.waiting[k] = float(as_numpy(msg.position_um)[0])
+        x = as_numpy(msg.true_position_um)         # the stage's truth, if it sends it: telemetry only
+        self.waiting[k] = (float(as_numpy(msg.position_um)[0]), float(x[0]) if x.size else np.nan)
         self._advance()
 
     def _advance(self):
         for k in sorted(self.waiting):
             if np.isnan(self.uff[k]):
                 return            # its feed-forward has not arrived yet
-            y = self.waiting.pop(k)
+            y, x = self.waiting.pop(k)
             if self.closed:
                 u = self.pi.step(self.notch.step(self.r[k] - y), self.uff[k])
                 f = self.pi.last_flags
@@ -108,14 +109,15 @@ class FeedbackNode(Node):
             self.sent[k] = cmd
             self.sent.pop(k - 8, None)
             self.next_k = k + 1
-            self.acc.append((k, y, u, f))
+            self.acc.append((k, y, u, f, x))
             if len(self.acc) >= self.params["block_size"] or k + 1 >= self.total:
                 self._flush(k + 1 >= self.total)
 
     def _flush(self, last):
-        ks, ys, us, fs = (np.array(x) for x in zip(*self.acc))
+        ks, ys, us, fs, xs = (np.array(x) for x in zip(*self.acc))
         a = int(ks[0])
-        rec = LoopRecord(a, self.r[a:a + ks.size], self.uff[a:a + ks.size], us, ys, None, fs.astype(np.uint32))
+        rec = LoopRecord(a, self.r[a:a + ks.size], self.uff[a:a + ks.size], us, ys,
+                         None if np.isnan(xs).any() else xs, fs.astype(np.uint32))
         self.pub_tel.publish(telemetry_msg(rec, self.experiment, self.seq, self.total, self.period, last,
                                            stamp=self.get_clock().now().to_msg()))
         self.seq += 1

@@ -23,4 +23,6 @@ float64[] u_v                 # command written to the amplifier after limits, V
 float64[] position_um         # measured position x (strain gauge, after ADC), um
 float64[] error               # x - x_d, um (the paper's error(k))
 uint32[] flags                # per-sample FLAG_* bits
+float64[] true_position_um    # simulated stage only: its true position before sensor noise and ADC, um, for
+                              # evaluation (nothing in control reads it); empty from hardware
 bool last

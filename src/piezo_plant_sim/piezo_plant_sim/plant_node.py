@@ -4,7 +4,8 @@ For inspecting or replacing a stage, not for speed (one DDS exchange per sample)
 experiment is announced (``/piezo/experiment``) the stage is reset to rest and publishes the
 measurement y_0 on ``/piezo/lockstep/measurement``; each command u_k arriving on
 ``/piezo/lockstep/command`` is applied for one sample and answered with y_{k+1}.
-Messages are one-sample TelemetryBlocks (``first_sample`` = k).  A measurement that gets no
+Messages are one-sample TelemetryBlocks (``first_sample`` = k); a measurement carries the stage's
+true position too, which the feedback node only passes on to the telemetry (for evaluation).  A measurement that gets no
 command within ``resend_after_s`` is sent again (the feedback node answers a repeat with the
 same command): one lost message must not stall the lockstep for good.
 """
@@ -41,6 +42,7 @@ class PlantNode(Node):
                            first_sample=self.stage.sample_index, total_samples=self.total,
                            sample_period_s=self.stage.params.dt_s)
         m.position_um = to_array_d([y])
+        m.true_position_um = to_array_d([self.stage.true_position()])    # for the telemetry's evaluation only
         self.pub.publish(m)
         self.last_sent = (time.monotonic(), m)
 

@@ -115,6 +115,8 @@ def telemetry_msg(rec, experiment_id, seq, total, period_s, last, extra_flags=0,
     msg.position_um = to_array_d(rec.position_um)
     msg.error = to_array_d(rec.error_um)
     msg.flags = to_array_u32(np.asarray(rec.flags, dtype=np.uint32) | np.uint32(extra_flags))
+    if rec.true_position_um is not None:       # a simulated stage: its truth, for evaluation only
+        msg.true_position_um = to_array_d(rec.true_position_um)
     msg.last = bool(last)
     return msg
 
