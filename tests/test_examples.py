@@ -140,8 +140,17 @@ def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path
             assert r.success and r.position_um.size == 12000 and r.reference_um.size == 12000
             assert abs(r.metrics.e_rms_um - float((r.error_um[6000:] ** 2).mean() ** 0.5)) <= 1e-12
             assert list(r.frequencies_hz) == [40.0] and s.model["model_version"] == 0
-            with pytest.raises(SessionError, match="unknown controller"):
+            with pytest.raises(SessionError, match="unknown controller") as bad:
                 s.run(Sine(40.0, 2.0, 6.0, duration_s=0.1), "magic")
+            assert bad.value.status == "refused"
+            # the paper's PI without its notch is unstable: the following-error guard trips, latched
+            with pytest.raises(SessionError, match="following error at sample") as trip:
+                s.run(Sine(40.0, 2.0, 6.0, duration_s=1.0, ramp_s=0.1), "pi", experiment_id="unstable")
+            assert trip.value.status == "fault" and "servo off" in str(trip.value)
+            with pytest.raises(SessionError, match="fault latched") as latched:
+                s.run(Sine(40.0, 2.0, 6.0, duration_s=0.1), "composite")
+            assert latched.value.status == "refused"
+            assert "fault cleared (following error" in s.reset()        # then the servo on again
             # a model saved, loaded and applied: the next experiment runs it
             m = dict(s.model, model_version=7, pi=dict(s.model["pi"], ki=200.0))
             s.save_model(m, str(tmp_path / "m.yaml"))

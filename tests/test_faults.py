@@ -110,7 +110,9 @@ def test_fault_injection_profile_rejected_with_a_reason(bad):
        offset=st.floats(-5.0, 20.0), chunks=st.integers(1, 5))
 def test_property_any_sensor_fault_keeps_the_command_finite_limited_and_safe(kind, at, amp, offset, chunks):
     from piezo_core.signals import Sine
-    loop, cfg = _loop(kind, at_s=at / FS)
+    # the following-error check off: a reference beyond the travel (offset 15 um, from rest) would
+    # trip it first, before a stuck sensor is due (tested below)
+    loop, cfg = _loop(kind, at_s=at / FS, following_error_um=0.0)
     r = Sine(70.0, amp, offset, duration_s=0.2).evaluate()[0]
     rec = [loop.run(c) for c in np.array_split(r, chunks)]
     u = np.concatenate([x.u_v for x in rec])
@@ -134,20 +136,98 @@ def test_fault_soft_limits_clip_the_tracked_reference_and_flag_it():
     assert not np.any(free.run(r).flags & flags.SOFT_LIMIT)
 
 
+# ---- the following-error guard: an unstable loop trips, servo off, ramped to safe -----------------------
+def _following_reference(e, a, limit):
+    """First sample where the exponential mean of e^2 (weight ``a``) exceeds limit^2 -- scipy's lfilter,
+    not the kernel's recursion -- or None."""
+    import scipy.signal
+    fe = scipy.signal.lfilter([a], [1.0, -(1.0 - a)], np.asarray(e) ** 2)
+    over = np.flatnonzero(fe > limit ** 2)
+    return int(over[0]) if over.size else None
+
+
+def test_following_error_trips_the_unstable_no_notch_pi_where_an_independent_mean_says():
+    """The paper's PI without the notch limit-cycles in the discrete loop: the guard trips at the
+    sample where the 50 ms rms of r - y first exceeds 6 um (scipy's filter on the samples of the same
+    loop with the check off), identical up to it, then ramps to 0 V and holds it, latched."""
+    from piezo_feedback.guard import FAULT_NAMES
+    r = _sine(1.5)
+    adc = dict(y_min_um=-25.0, y_max_um=25.0)        # the whole ADC range, as the campaign: the rail is no fault
+    free, cfg = _loop(None, controller="pi", following_error_um=0.0, **adc)
+    a = free.run(r)
+    assert free.fault == 0 and np.ptp(a.position_um[-4000:]) > 15.0     # unguarded: rail to rail
+    k = _following_reference(-a.error_um, 1.0 / (0.05 * FS), 6.0)
+    assert k is not None and 0.05 * FS < k < 0.5 * FS
+    loop, _ = _loop(None, controller="pi", **adc)
+    b = loop.run(r)
+    assert FAULT_NAMES[loop.fault] == "following" and loop.guard.fault_sample == k
+    assert "following error at sample %d" % k in loop.guard.describe()
+    assert np.array_equal(a.u_v[:k], b.u_v[:k]) and not np.any(b.flags[:k] & (flags.FOLLOWING_ERROR | flags.SERVO_OFF))
+    assert np.all(b.flags[k:] & flags.FOLLOWING_ERROR) and np.all(b.flags[k:] & flags.SERVO_OFF)
+    assert not np.any(b.flags & flags.SENSOR_FAULT)
+    du = 2000.0 / FS
+    want = np.maximum(b.u_v[k - 1] - du * np.arange(1, r.size - k + 1), 0.0)
+    np.testing.assert_allclose(b.u_v[k:], want, rtol=0, atol=1e-12)
+    assert np.all(loop.run(r).u_v == 0.0) and loop.fault                 # latched
+    loop.reset()
+    assert loop.fault == 0 and loop.guard.following_error_rms == 0.0
+
+
+def test_following_error_state_is_chunk_invariant_and_open_loop_never_trips():
+    r = _sine(0.6)
+    whole, _ = _loop(None, controller="pi", following_error_um=2.0)
+    a = whole.run(r)
+    parts, _ = _loop(None, controller="pi", following_error_um=2.0)
+    b = [parts.run(c) for c in np.array_split(r, 9)]
+    assert whole.fault and whole.guard.fault_sample == parts.guard.fault_sample
+    assert np.array_equal(a.u_v, np.concatenate([x.u_v for x in b]))
+    from piezo_feedback.kernel import MODE_OPEN
+    ol, _ = _loop(None, following_error_um=0.5)
+    rec = ol.run(np.zeros(8000), np.full(8000, 9.0), MODE_OPEN)      # the "error" is 12 um: no servo, no check
+    assert ol.fault == 0 and not np.any(rec.flags & flags.FOLLOWING_ERROR)
+
+
+@pytest.mark.parametrize("controller, ref", [("composite", "sine"), ("pi_notch", "step")])
+def test_following_error_raises_no_false_alarm_on_what_the_loops_track(controller, ref):
+    """composite on a 40 Hz sine with its feed-forward; pi_notch on a 10 um step from rest (its 50 ms
+    rms peaks at 2.2 um): neither comes near 6 um."""
+    from piezo_core.model_file import default_model_dict
+    from piezo_core.signals import Sine, Step
+    from piezo_feedforward.feedforward import FeedForward
+    sig = Sine(40.0, 2.0, 6.0, duration_s=1.0, ramp_s=0.2, fade_s=0.1) if ref == "sine" else \
+        Step(10.0, offset=2.0, t_step_s=0.4, duration_s=0.8, ramp_s=0.2)
+    loop, cfg = _loop(None, controller=controller)
+    r, uff = FeedForward(default_model_dict()).compute(sig, 0, sig.n_samples) if cfg.feedforward else \
+        (sig.evaluate()[0], np.zeros(sig.n_samples))
+    peak = 0.0
+    for a, b in zip(np.array_split(r, 80), np.array_split(uff, 80)):
+        loop.run(a, b)
+        peak = max(peak, loop.guard.following_error_rms)
+    assert loop.fault == 0 and peak < 3.0, peak
+
+
+@pytest.mark.parametrize("bad", [dict(following_error_um=-1.0), dict(following_error_um=float("inf")),
+                                 dict(following_error_window_s=0.0), dict(following_error_window_s=1e-5)])
+def test_following_error_parameters_rejected_with_a_reason(bad):
+    from piezo_core.validation import PiezoValueError
+    from piezo_feedback.guard import GuardParams
+    with pytest.raises(PiezoValueError, match="guard following_error"):
+        GuardParams(**bad)
+
+
 # ---- on the bridge target: its own guard, real UDP on loopback ------------------------------------------
-def test_sensor_fault_on_the_bridge_target_ends_the_run_with_the_reason():
-    from piezo_core.stage import SimulatedStage, load_stage_profile
+def _on_the_bridge_target(stage_params, cfg, r):
+    """Run reference ``r`` with controller config ``cfg`` on a target emulator of ``stage_params``
+    over real UDP (protocol version 2); returns (the client's stats, the frames, the target)."""
+    from piezo_core.stage import SimulatedStage
     from piezo_feedback.bridge import BridgeClient
     from piezo_feedback.notch import notch_sos
     from conftest import BRIDGE_TEST_KEY
     from piezo_plant_sim.target import TargetEmulator
-    sp = load_stage_profile("paper_stage").with_changes(sensor_fault={"kind": "nan", "at_s": AT_S})
-    t = TargetEmulator(SimulatedStage(sp), port=0, key=BRIDGE_TEST_KEY)
+    t = TargetEmulator(SimulatedStage(stage_params), port=0, key=BRIDGE_TEST_KEY)
     stop = threading.Event()
     th = threading.Thread(target=t.serve, args=(stop,), daemon=True)
     th.start()
-    _, cfg = _loop(None)
-    r = _sine(1.0)
     cli = BridgeClient(port=t.address[1], key=BRIDGE_TEST_KEY)
     got = []
     try:
@@ -158,6 +238,15 @@ def test_sensor_fault_on_the_bridge_target_ends_the_run_with_the_reason():
         stop.set()
         th.join(2)
         t.close()
+    return stats, got, t
+
+
+def test_sensor_fault_on_the_bridge_target_ends_the_run_with_the_reason():
+    from piezo_core.stage import load_stage_profile
+    sp = load_stage_profile("paper_stage").with_changes(sensor_fault={"kind": "nan", "at_s": AT_S})
+    _, cfg = _loop(None)
+    r = _sine(1.0)
+    stats, got, _ = _on_the_bridge_target(sp, cfg, r)
     assert "sensor fault at sample %d" % AT in stats.fault and "ramped to 0 V" in stats.fault
     firsts = [g[0] for g in got]
     assert firsts == list(range(0, firsts[-1] + 1, 200))               # every frame up to the fault, in order
@@ -165,6 +254,25 @@ def test_sensor_fault_on_the_bridge_target_ends_the_run_with_the_reason():
     f = np.concatenate([g[3] for g in got])
     assert AT < u.size < r.size and u[-1] == 0.0 and np.all(f[AT:] & 8) and not np.any(f[:AT] & 8)
     assert np.all(np.isnan(np.concatenate([g[2] for g in got])[AT:]))
+
+
+def test_following_error_on_the_bridge_target_ends_the_run_with_fault_4():
+    """The target's own guard trips the unstable no-notch PI as the in-process loop does (same
+    sample), sends the frames up to the end of the ramp, flagged 512 | 16, then FAULT 4 -- once."""
+    from piezo_core import bridge_protocol as bp
+    from piezo_core.stage import load_stage_profile
+    here, cfg = _loop(None, controller="pi")
+    r = _sine(1.0)
+    here.run(r)
+    stats, got, t = _on_the_bridge_target(load_stage_profile("paper_stage"), cfg, r)
+    k = here.guard.fault_sample
+    assert "following error at sample %d" % k in stats.fault and "ramped to 0 V" in stats.fault, stats.fault
+    assert t.fault == bp.FAULT_FOLLOWING and t.counts["following_faults"] == 1
+    f = np.concatenate([g[3] for g in got])
+    u = np.concatenate([g[1] for g in got])
+    assert k < u.size < r.size and u[-1] == 0.0
+    assert np.all(f[k:] & (flags.FOLLOWING_ERROR | flags.SERVO_OFF) == flags.FOLLOWING_ERROR | flags.SERVO_OFF)
+    assert not np.any(f[:k] & flags.FOLLOWING_ERROR) and not np.any(f & flags.SENSOR_FAULT)
 
 
 # ---- through the graph: the loop aborts, latches, the monitor says ERROR, the bag keeps it all -----------

@@ -210,6 +210,38 @@ def test_learning_divergence_is_stopped_and_the_best_correction_kept():
         assert res.best.trial == res.best_trial and res.best.e_rms_um == min(errs)
 
 
+def test_a_trial_the_loop_guard_trips_stops_learning_and_keeps_the_best_correction(tmp_path):
+    """40 g mounted on the stage after trial 1 (the model is the bare stage's): composite's loop goes
+    unstable, the guard trips trial 2 (a latched fault: TrialFault), learning stops there with the
+    best correction of the trials before; the loop stays latched until reset."""
+    from piezo_core.stage import write_derived_profile
+    from piezo_feedback.ilc import TrialFault, TrialRunner
+    model = _model()
+    heavy = write_derived_profile("payload", str(tmp_path / "payload_40g.yaml"), "payload_40g",
+                                  {"payload": {"payload_kg": 0.040}})
+    loop = LoopRunner(SimulatedPlant("paper_stage"), model)
+    inner = LoopTrialRunner(loop)
+
+    class MountedAfterTrial1(TrialRunner):
+        model = inner.model
+        n = 0
+
+        def run_trial(self, request):
+            if self.n == 2:
+                loop.plant = SimulatedPlant(heavy)
+            self.n += 1
+            return inner.run_trial(request)
+    res = IterativeLearning(model, "composite", SINE, settle_s=0.25, settings=IlcSettings(trials=5)).run(
+        MountedAfterTrial1())
+    assert [t.trial for t in res.trials] == [0, 1] and "trial 2 tripped the loop's guard" in res.stopped
+    assert "fault stays latched" in res.stopped and loop.fault_reason
+    errs = [t.e_rms_um for t in res.trials]
+    assert res.best_trial == int(np.argmin(errs)) == 1 and res.best.trial == 1 and res.best.e_rms_um == errs[1]
+    with pytest.raises(TrialFault):               # trial 0 itself trips: nothing to learn, raised
+        IterativeLearning(model, "composite", SINE, settle_s=0.25, settings=IlcSettings(trials=2)).run(
+            LoopTrialRunner(LoopRunner(SimulatedPlant(heavy), model)))
+
+
 @pytest.mark.parametrize("stage, reference", [
     ("play_hysteresis", SINE),
     ("rate_dependent", json.dumps({"kind": "raster", "frequency_hz": 50, "amplitude": 2, "offset": 6,

@@ -185,6 +185,23 @@ def test_repeatable_error_against_its_closed_form():
         repeatable_error(e, 0, P, np.zeros(n, dtype=bool))
 
 
+@pytest.mark.parametrize("bit, kind", [(8, "sensor fault"), (512, "following error")])
+def test_the_monitors_tally_ends_its_metrics_at_a_latched_fault(bit, kind):
+    """From the first sample flagged SENSOR_FAULT or FOLLOWING_ERROR on nothing is measured, and the
+    tally names which it was (the monitor's alarm text)."""
+    from piezo_bringup.monitor_node import ExperimentTally
+    from piezo_core.metrics import e_pv, e_rms
+    rng = np.random.default_rng(5)
+    e = rng.normal(0.0, 0.01, 2000)
+    flags = np.zeros(2000, np.uint32)
+    flags[1234:] = bit | 16
+    t = ExperimentTally("x", 2000, 100)
+    t.add(0, 0, e[:1000], flags[:1000], False)
+    t.add(1, 1000, e[1000:], flags[1000:], True)
+    assert t.fault_sample == 1234 and t.fault_kind == kind and t.flag_counts[bit] == 766
+    assert t.metrics()[:2] == pytest.approx((e_pv(e[100:1234]), e_rms(e[100:1234])), rel=1e-12)
+
+
 def test_the_monitors_tally_counts_a_block_behind_as_a_gap_and_measures_on():
     """A block that comes again or belongs to another run is not measured (the accumulator refuses
     samples out of order); the tally says so and the node goes on (a monitor exited on it once)."""

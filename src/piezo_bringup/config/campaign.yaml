@@ -14,9 +14,12 @@ loop_node:                     # loop-node parameters of the campaign's graph
   # The sensor guard's range is the whole ADC range here (default: 0.4 % inside it): the paper's
   # no-notch `pi` limit-cycles in the discrete loop and drives the reading to the ADC rail; the
   # default guard trips on that (at about sample 14,800), as it would on hardware, and Table 1 needs
-  # the row.  NaN/inf and stuck readings still trip.
+  # the row.  NaN/inf and stuck readings still trip.  For the same row the following-error guard
+  # is off here (the loop node's default, 6 um rms over 50 ms, trips it 0.15 s into the 40 Hz sine);
+  # the beyond-the-paper graphs run with it on (beyond.loop_node).
   sensor_min_um: -25.0
   sensor_max_um: 25.0
+  following_error_um: 0.0
 references:
   - {name: sine_40hz, kind: sine, frequencies_hz: [40.0], table: 1}
   - {name: multisine_10_50hz, kind: multisine, frequencies_hz: [10.0, 20.0, 30.0, 40.0, 50.0], table: 1}
@@ -33,6 +36,8 @@ paper_loop_analysis:           # Figs. 10-11
   without_notch: {phase_margin_deg: 4.0, bandwidth_hz: 2.3}
   with_notch: {phase_margin_deg: 39.0, bandwidth_hz: 72.0}
 beyond:                        # beyond the paper (piezo_bringup.beyond)
+  loop_node:                   # over the campaign's loop_node parameters above
+    following_error_um: 6.0    # the loop node's default: an unstable loop trips, servo off, ramped to 0 V
   settle_s: 0.5                # after the lead-in; the metrics window is the rest
   measure_s: 1.0
   controllers: [pi_notch, composite, composite_tuned]

@@ -56,6 +56,7 @@
     heartbeat_timeout_s: 0.5
     safe_voltage_v: 0.0
     safe_slew_v_per_s: 2000.0
+    following_error_um: 6.0        # closed loop: rms over 50 ms that trips the servo off (FAULT 4); 0: off
     telemetry_samples: 200
     key_file: ""                   # the same key as loop_node.bridge_key_file
     allow_v1: false

@@ -168,7 +168,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
         os.makedirs(os.path.join(base, "bags"), exist_ok=True)
 
         def session(prof, logs):
-            return Session("sim", params={"loop_node": dict(cfg.get("loop_node", {}), stage_profile=prof),
+            return Session("sim", params={"loop_node": dict(cfg.get("loop_node", {}), **c.get("loop_node", {}),
+                                                            stage_profile=prof),
                                           "ident_node": {"model_path": os.path.join(base, "model.yaml")},
                                           "learning_node": {"correction_dir": os.path.join(base, "learned")}},
                            params_file=params_file, log_dir=os.path.join(base, logs), progress=say)
@@ -206,11 +207,14 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                             records[(sname, ref["name"], "composite")] = r.error_um
                     except Exception as exc:       # an unstable or unreachable combination is a result too
                         met, status = {"e_pv_um": math.nan, "e_rms_um": math.nan, "e_rms_pct": math.nan}, str(exc)
+                        if getattr(exc, "status", "") == "fault":
+                            _recover(s, say)
                     rows.append(dict(stage=sname, reference=ref["name"], controller=ctrl, trial=None, status=status,
                                      **met))
                     say("%-16s %-18s %-16s e_rms %8.4f um (%.3f %%)%s" % (
                         sname, ref["name"], ctrl, met["e_rms_um"], met["e_rms_pct"],
-                        "  linear part %.4f um" % met["e_rms_linear_um"] if "e_rms_linear_um" in met else ""))
+                        "  linear part %.4f um" % met["e_rms_linear_um"] if "e_rms_linear_um" in met else "")
+                        if status == "ok" else "%-16s %-18s %-16s %s" % (sname, ref["name"], ctrl, status))
                 if ref["kind"] not in PERIODIC_KINDS:
                     continue
                 prefix = os.path.join(base, "bags", "ilc_%s" % ref["name"])
@@ -220,7 +224,11 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 except Exception as exc:
                     learning.append({"stage": sname, "reference": ref["name"], "status": str(exc)})
                     say("%-16s %-18s ILC failed: %s" % (sname, ref["name"], exc))
+                    if "fault" in str(exc):       # trial 0 tripped (the loop alone is unstable) or another fault
+                        _recover(s, say)
                     continue
+                if "tripped the loop's guard" in res.message:
+                    _recover(s, say)
                 within, why = _envelope(ref, model)
                 learning.append({"stage": sname, "reference": ref["name"], "status": res.message,
                                  "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,
@@ -249,8 +257,26 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                     last[-1].get("e_rep_um", math.nan),
                     "".join("; " + m for m in (res.message if res.message != "ok" else "", res.at_floor) if m),
                     "; " + why if why else "", "".join("; warning: " + w for w in res.warnings)))
+    from piezo_feedback.loop_params import PARAMS
+    loop = dict(cfg.get("loop_node", {}), **c.get("loop_node", {}))
+    guard = {k: loop.get(k, PARAMS[k].default) for k in ("following_error_um", "following_error_window_s")}
     return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
-            "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode}
+            "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode,
+            "guard": guard}
+
+
+def _recover(session, say):
+    """After an experiment the loop's guard ended: reset the loop and switch its servo on again (the
+    latched fault -- a following-error trip -- would refuse every experiment after it)."""
+    try:
+        session.reset(servo_on=True)
+    except Exception as exc:                 # the next experiment says what is wrong
+        say("loop reset failed: %s" % exc)
+
+
+def tripped(row):
+    """Did this row's loop trip on its following error (the guard: servo off, output ramped)?"""
+    return "following error" in row.get("status", "")
 
 
 def _main_e(row):
@@ -328,6 +354,8 @@ def beyond_markdown(result):
         ilc = [r for r in rs if r["controller"] == "composite_ilc"]
 
         def f(r):
+            if r is not None and tripped(r):
+                return "tripped"
             return "%.4f" % _main_e(r) if r is not None and math.isfinite(_main_e(r)) else "--"
         if ref.startswith("step"):
             steps.extend(r for r in rs if r["trial"] is None)
@@ -350,6 +378,14 @@ def beyond_markdown(result):
             f(last), _main_e(last) / noise[st] if last else math.nan, ratio, floor, rep, true,
             "%.0f Hz, %.2f (%s)" % (lr["q_cutoff_hz"], lr["convergence_margin"], lr["convergence_basis"])
             if "q_cutoff_hz" in lr else lr.get("status", "--")))
+    trips = [r for r in result["beyond"] if tripped(r)]
+    if trips:
+        g = result.get("guard", {})
+        lines += ["", "Tripped: the loop's following-error guard (the rms of reference - measurement over %g ms above "
+                  "%g um) switched the servo off and ramped the output to the safe voltage; the loop was reset for "
+                  "the next experiment:" % (1e3 * g.get("following_error_window_s", math.nan),
+                                            g.get("following_error_um", math.nan)), ""]
+        lines += ["- %s, %s, %s: %s" % (r["stage"], r["reference"], r["controller"], r["status"]) for r in trips]
     warned = [x for x in result["learning"] if x.get("warnings")]
     if warned:
         lines += ["", "ILC warnings:", ""]

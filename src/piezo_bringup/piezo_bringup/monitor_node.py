@@ -5,11 +5,13 @@ blocks arrive with consecutive ``seq`` and contiguous ``first_sample`` -- a miss
 an alarm at once (log ERROR + diagnostics ERROR) -- accumulates ``error_um`` after the settle
 window, and on the last block publishes TrackingMetrics (e_pv, e_rms, max |e|) on
 ``/piezo/metrics``.  ``/diagnostics`` (1 Hz): telemetry completeness, saturation, slew
-limiting, feed-forward underruns, loop overruns (real-time mode), sensor faults.
+limiting, feed-forward underruns, loop overruns (real-time mode), sensor faults, following-error
+trips.
 
-A sensor fault (``FLAG_SENSOR_FAULT``) is an alarm at once (ERROR); the metrics then cover the
-samples before it only.  ``watch_nodes`` lists the nodes of the graph (the launcher sets it):
-one that was up and is gone is an ERROR on ``piezo/graph`` naming it, within one period.
+A sensor fault (``FLAG_SENSOR_FAULT``) or a following-error trip (``FLAG_FOLLOWING_ERROR``) is an
+alarm at once (ERROR); the metrics then cover the samples before it only.  ``watch_nodes`` lists
+the nodes of the graph (the launcher sets it): one that was up and is gone is an ERROR on
+``piezo/graph`` naming it, within one period.
 """
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -27,6 +29,7 @@ from piezo_ros.conversions import EARLIER, LATER, SAME, run_order, run_start_ns,
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
 
 F = TelemetryBlock
+FAULT_BITS = F.FLAG_SENSOR_FAULT | F.FLAG_FOLLOWING_ERROR     # the loop's guard latched a fault there
 KEEP_EXPERIMENTS = 256          # announcements and tallies kept (the oldest go)
 
 
@@ -44,8 +47,9 @@ class ExperimentTally:
         self.lost_blocks = 0
         self.accumulator = MetricsAccumulator(self.settle)      # constant memory, whatever the length
         self.flag_counts = {F.FLAG_SATURATED: 0, F.FLAG_SLEW_LIMITED: 0, F.FLAG_FF_UNDERRUN: 0, F.FLAG_SENSOR_FAULT: 0,
-                            F.FLAG_OVERRUN: 0}
-        self.fault_sample = None     # first sample flagged SENSOR_FAULT
+                            F.FLAG_OVERRUN: 0, F.FLAG_FOLLOWING_ERROR: 0}
+        self.fault_sample = None     # first sample flagged SENSOR_FAULT or FOLLOWING_ERROR
+        self.fault_kind = ""
         self.done = False
 
     def add(self, seq, first, error, flags, last):
@@ -64,9 +68,10 @@ class ExperimentTally:
         self.next_seq = seq + 1
         self.next_sample = first + error.size
         self.received += error.size
-        hit = np.flatnonzero((flags & F.FLAG_SENSOR_FAULT) | ~np.isfinite(error))
+        hit = np.flatnonzero((flags & FAULT_BITS) | ~np.isfinite(error))
         if hit.size and self.fault_sample is None:      # no metrics from a fault (or a non-finite error) on
             self.fault_sample = first + int(hit[0])
+            self.fault_kind = "following error" if flags[hit[0]] & F.FLAG_FOLLOWING_ERROR else "sensor fault"
         lo = max(self.settle - first, 0)
         hi = error.size if self.fault_sample is None else max(min(self.fault_sample - first, error.size), 0)
         if lo < hi:
@@ -158,8 +163,8 @@ class MonitorNode(Node):
         gap = t.add(int(msg.seq), int(msg.first_sample), as_numpy(msg.error), as_numpy(msg.flags, np.uint32),
                     msg.last)
         if t.fault_sample is not None and not had_fault:
-            self.alarm = ("experiment %s: sensor fault at sample %d: servo off, output ramped to the safe voltage"
-                          % (msg.experiment_id, t.fault_sample))
+            self.alarm = ("experiment %s: %s at sample %d: servo off, output ramped to the safe voltage"
+                          % (msg.experiment_id, t.fault_kind, t.fault_sample))
             self.get_logger().error(self.alarm)
             self._diagnostics()
         if gap:
@@ -211,6 +216,8 @@ class MonitorNode(Node):
                          KeyValue(key="slew_limited_samples", value=str(t.flag_counts[F.FLAG_SLEW_LIMITED])),
                          KeyValue(key="ff_underrun_samples", value=str(t.flag_counts[F.FLAG_FF_UNDERRUN])),
                          KeyValue(key="sensor_fault_samples", value=str(t.flag_counts[F.FLAG_SENSOR_FAULT])),
+                         KeyValue(key="following_error_samples",
+                                  value=str(t.flag_counts[F.FLAG_FOLLOWING_ERROR])),
                          KeyValue(key="loop_overrun_samples", value=str(t.flag_counts[F.FLAG_OVERRUN]))]
             if st.level == DiagnosticStatus.OK and (t.flag_counts[F.FLAG_SATURATED] or t.flag_counts[F.FLAG_FF_UNDERRUN]
                                                     or t.flag_counts[F.FLAG_OVERRUN]):

@@ -318,9 +318,10 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_
            "- `pi` (paper gains without the notch) is unstable in the discrete loop with delay (see above)%s."
            % ("" if not pi_row else "; its errors are those of a loop in a limit cycle at the voltage limits, which "
               "drives the reading to the ADC rail. The loop's sensor guard would trip on that (at about sample 14,800: "
-              "measurement out of the sensor range, output ramped to 0 V); the campaign widens the guard's "
-              "range to the "
-              "whole ADC range (campaign.yaml, loop_node) so that the row can be recorded"),
+              "measurement out of the sensor range, output ramped to 0 V), and its following-error check "
+              "earlier (0.15 s into the 40 Hz sine); the campaign widens the guard's range to the whole ADC range "
+              "and turns the following-error check off for this part (campaign.yaml, loop_node) so that the row "
+              "can be recorded"),
            "- Loop-analysis numbers with the notch differ from the paper's 39 deg / 72 Hz as explained above.", ""]
     if beyond is not None:
         from .beyond import beyond_figures, beyond_markdown

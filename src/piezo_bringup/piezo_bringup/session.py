@@ -34,7 +34,13 @@ __all__ = ["Session", "ExperimentData", "SessionError"]
 
 
 class SessionError(RuntimeError):
-    """An experiment or identification the graph refused or could not finish; says why."""
+    """An experiment or identification the graph refused or could not finish; says why.  ``status``:
+    the loop's verdict on an experiment (``fault``: its guard latched a fault -- :meth:`Session.reset`
+    -- ``refused``, ``failed``, ...; "" where it gave none)."""
+
+    def __init__(self, message, status=""):
+        super().__init__(message)
+        self.status = status
 
 
 @dataclass
@@ -148,6 +154,7 @@ class Session:
         self._owns_rclpy = False
         self._count = 0
         self._callers = {}
+        self._services = {}            # service clients by name (on the session's node)
         self.model = None              # the latest model on /piezo/model
 
     # ---- start and stop ---------------------------------------------------------------------------
@@ -204,6 +211,7 @@ class Session:
         for c in self._callers.values():
             c.close()
         self._callers = {}
+        self._services = {}            # destroyed with the session's node
         codes = {}
         if self.launcher is not None:
             codes = self.launcher.stop(check=False)
@@ -245,7 +253,8 @@ class Session:
                          self._experiment_progress(exp_id, say))
         got = self._collector.take(exp_id, 30.0 if res.success else 2.0)
         if not res.success:
-            raise SessionError("experiment %s (%s) failed: %s" % (exp_id, controller, res.message))
+            raise SessionError("experiment %s (%s) %s: %s" % (exp_id, controller, res.status or "failed", res.message),
+                               res.status)
         if got is None:
             raise SessionError("experiment %s: no telemetry reached this session" % exp_id)
         fs, (r, uff, ufb, u, y, e, x), flags = got
@@ -262,6 +271,33 @@ class Session:
             say("recorded: %s" % bag_path)
         return ExperimentData(exp_id, controller, True, res.message, fs, r, uff, ufb, u, y, e, flags, met,
                               int(res.flags_seen), bag_path, list(m.frequencies_hz), float(m.amplitude_um), x)
+
+    def reset(self, servo_on=True, timeout_s=30.0):
+        """Reset the loop (``/piezo/reset``: a latched fault cleared) and, with ``servo_on``, switch its
+        servo back on (``/piezo/set_servo``, bumpless) -- what a lab does once it has understood a
+        fault (the loop never does it by itself).  Returns the loop's answers; raises SessionError
+        if it refuses (an experiment running, the node not active)."""
+        from piezo_msgs.srv import ResetLoop, SetServo
+        from piezo_ros.common import SERVICE_RESET, SERVICE_SERVO
+        res = self._service(ResetLoop, SERVICE_RESET, ResetLoop.Request(clear_fault=True), timeout_s)
+        text = [res.message]
+        if res.success and servo_on:
+            res = self._service(SetServo, SERVICE_SERVO, SetServo.Request(enable=True), timeout_s)
+            text.append(res.message)
+        if not res.success:
+            raise SessionError("loop reset refused: %s" % res.message)
+        self._say("; ".join(text))
+        return "; ".join(text)
+
+    def set_servo(self, enable, timeout_s=30.0):
+        """Switch the loop's servo on (bumpless, refused while a fault is latched) or off; returns the
+        loop's answer, raises SessionError if refused."""
+        from piezo_msgs.srv import SetServo
+        from piezo_ros.common import SERVICE_SERVO
+        res = self._service(SetServo, SERVICE_SERVO, SetServo.Request(enable=bool(enable)), timeout_s)
+        if not res.success:
+            raise SessionError("servo %s refused: %s" % ("on" if enable else "off", res.message))
+        return res.message
 
     def identify(self, model_path=None, timeout_s=900.0, **settings):
         """The identification through the loop (Identify action of the ident node); returns the
@@ -416,6 +452,16 @@ class Session:
             self._say("interrupted: canceling the running goal")
             caller.cancel()
             raise
+
+    def _service(self, srv_type, name, request, timeout_s):
+        from piezo_ros.client import DeferredInterrupt, call_service
+        if name not in self._services:
+            self._services[name] = self._spun.node.create_client(srv_type, name)
+        with DeferredInterrupt():                   # a Ctrl-C during the call is raised after its answer
+            try:
+                return call_service(self._services[name], request, timeout_s)
+            except TimeoutError as exc:
+                raise SessionError("%s: %s" % (name, exc)) from None
 
     def _experiment_progress(self, exp_id, say):
         last = [-1.0]

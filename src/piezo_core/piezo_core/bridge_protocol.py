@@ -52,7 +52,8 @@ __all__ = ["MAGIC", "VERSION", "VERSION_1", "VERSION_2", "CONFIG", "START", "STR
            "welcome_payload", "parse_welcome", "load_key", "write_key", "is_loopback", "NONCE_BYTES", "TAG_BYTES",
            "config_payload", "parse_config", "start_payload", "parse_start", "stream_payload", "parse_stream",
            "telemetry_payload", "parse_telemetry", "MAX_FRAME_BYTES", "FAULT_HEARTBEAT_LOST", "FAULT_SENSOR",
-           "FAULT_UNDERRUN", "PI_FIELDS", "STATUS_FIELDS", "STATUS_FIELDS_V2", "status_payload", "parse_status"]
+           "FAULT_UNDERRUN", "FAULT_FOLLOWING", "PI_FIELDS", "STATUS_FIELDS", "STATUS_FIELDS_V2", "status_payload",
+           "parse_status"]
 
 MAGIC = 0x505A4252
 VERSION_1, VERSION_2 = 1, 2
@@ -69,7 +70,7 @@ TAG_BYTES = 32
 NONCE_BYTES = 16
 MIN_KEY_BYTES = 16
 MAX_FRAME_BYTES = 60000
-FAULT_HEARTBEAT_LOST, FAULT_SENSOR, FAULT_UNDERRUN = 1, 2, 3
+FAULT_HEARTBEAT_LOST, FAULT_SENSOR, FAULT_UNDERRUN, FAULT_FOLLOWING = 1, 2, 3, 4
 # the PI section of CONFIG, in wire order (the protocol's own layout, not any program's)
 PI_FIELDS = ("kp", "ki", "dt_s", "u_min_v", "u_max_v", "du_max_v", "anti_windup", "kb")
 # STATUS, in wire order; version 2 appends the counts of refused frames

@@ -15,11 +15,24 @@ fault              condition                                      detected
                    has
 =================  =============================================  ==============================
 
+In closed loop the guard also watches the loop itself:
+
+=================  =============================================  ==============================
+``following``      the rms tracking error r_k - y_k over the      when the exponentially
+                   last ``following_error_window_s`` (an          weighted mean of (r - y)^2
+                   exponential window) exceeds                    crosses the limit squared
+                   ``following_error_um``: an unstable loop (a
+                   limit cycle at the voltage limits), a stage
+                   that no longer responds as its model says;
+                   0 disables the check
+=================  =============================================  ==============================
+
 From the faulty sample on the fault is latched (until the loop is reset; :meth:`SensorGuard.trip`
 latches a stop from outside the same way): feedback and
 feed-forward are ignored and the command ramps from its last value to ``safe_voltage_v`` at
 ``safe_slew_v_per_s`` (bounded, and inside the command range), then stays there.  Those samples
-carry ``SENSOR_FAULT | SERVO_OFF`` and, while ramping, ``SAFE_RAMP``.  Digital piezo controllers
+carry ``SENSOR_FAULT | SERVO_OFF`` (a following error: ``FOLLOWING_ERROR | SERVO_OFF``; a stop:
+``SERVO_OFF``) and, while ramping, ``SAFE_RAMP``.  Digital piezo controllers
 behave so: high voltage goes to a safe level on a fatal error and never comes back by itself.
 """
 import math
@@ -34,21 +47,23 @@ from piezo_core.validation import (PiezoValueError, require_finite, require_int_
 
 __all__ = ["GuardParams", "SensorGuard", "GuardArrays", "guard_check", "guard_state_load", "guard_state_store",
            "safe_ramp", "soft_limit", "FAULT_NAMES", "FAULT_NONE", "FAULT_NONFINITE", "FAULT_RANGE", "FAULT_STUCK",
-           "FAULT_STOP", "describe_fault"]
+           "FAULT_STOP", "FAULT_FOLLOWING", "describe_fault", "following_check"]
 
-FAULT_NONE, FAULT_NONFINITE, FAULT_RANGE, FAULT_STUCK, FAULT_STOP = 0, 1, 2, 3, 4
+FAULT_NONE, FAULT_NONFINITE, FAULT_RANGE, FAULT_STUCK, FAULT_STOP, FAULT_FOLLOWING = 0, 1, 2, 3, 4, 5
 FAULT_NAMES = {FAULT_NONE: "none", FAULT_NONFINITE: "nonfinite", FAULT_RANGE: "range", FAULT_STUCK: "stuck",
-               FAULT_STOP: "stop"}
+               FAULT_STOP: "stop", FAULT_FOLLOWING: "following"}
 _FAULT_TEXT = {FAULT_NONFINITE: "measurement not finite (NaN/inf)",
                FAULT_RANGE: "measurement out of the sensor range",
                FAULT_STUCK: "measurement stuck (identical samples)"}
 
-# parameter vector layout
-GP_YMIN, GP_YMAX, GP_STUCK, GP_SAFE_V, GP_SAFE_DU, GP_XMIN, GP_XMAX = range(7)
-GP_LEN = 7
-# state vector layout: latched fault code, its sample index, run of identical samples, last sample
-GS_FAULT, GS_AT, GS_COUNT, GS_YLAST = range(4)
-GS_LEN = 4
+# parameter vector layout (GP_FE_LIM2: the following-error limit squared, 0 = off; GP_FE_A: the
+# weight of a new sample in its exponential mean)
+GP_YMIN, GP_YMAX, GP_STUCK, GP_SAFE_V, GP_SAFE_DU, GP_XMIN, GP_XMAX, GP_FE_LIM2, GP_FE_A = range(9)
+GP_LEN = 9
+# state vector layout: latched fault code, its sample index, run of identical samples, last sample,
+# exponential mean of the squared following error
+GS_FAULT, GS_AT, GS_COUNT, GS_YLAST, GS_FE = range(5)
+GS_LEN = 5
 
 # What the compiled loops take of a guard, as one argument: parameter vector and state.
 GuardArrays = namedtuple("GuardArrays", ["params", "state"])
@@ -74,6 +89,15 @@ class GuardParams:
     soft_min_um, soft_max_um : float
         Position soft limits: the reference the feedback tracks is clipped to them, those samples
         flagged SOFT_LIMIT (default +-inf: none).
+    following_error_um : float
+        Closed loop: the rms following error (reference - measurement) that trips the servo off, um
+        (0: no check).  The default, 6 um, is 40 % of the paper stage's travel: the worst loop of
+        the full campaign that is stable (``pi_notch`` on ``realistic``'s 150 Hz sine of 2 um,
+        beyond its bandwidth) has 3.8 um rms, a limit cycle at the voltage limits over 20 um.
+    following_error_window_s : float
+        The time constant of the exponential window the rms is taken over, s (default 50 ms: on
+        ``paper_stage`` a 10 um step under ``pi_notch`` peaks at 2.2 um rms, while the paper's
+        no-notch PI trips 0.15 s into a 40 Hz sine, as its limit cycle builds up).
     """
 
     y_min_um: float = -24.9
@@ -84,6 +108,8 @@ class GuardParams:
     sample_rate_hz: float = 20000.0
     soft_min_um: float = -math.inf
     soft_max_um: float = math.inf
+    following_error_um: float = 6.0
+    following_error_window_s: float = 0.05
 
     def __post_init__(self):
         f = object.__setattr__
@@ -102,6 +128,14 @@ class GuardParams:
             raise PiezoValueError("guard soft limits need soft_min < soft_max, got [%r, %r] um" % (lo, hi))
         f(self, "soft_min_um", lo)
         f(self, "soft_max_um", hi)
+        fe = require_finite("guard following_error [um]", self.following_error_um)
+        if fe < 0:
+            raise PiezoValueError("guard following_error must be >= 0 um (0: off), got %r" % fe)
+        f(self, "following_error_um", fe)
+        w = require_positive("guard following_error_window [s]", self.following_error_window_s)
+        if w * self.sample_rate_hz < 1.0:
+            raise PiezoValueError("guard following_error_window %g s is shorter than one sample" % w)
+        f(self, "following_error_window_s", w)
 
     @classmethod
     def for_stage(cls, stage_params, **changes):
@@ -121,6 +155,8 @@ class GuardParams:
         p[GP_SAFE_V] = self.safe_voltage_v
         p[GP_SAFE_DU] = self.safe_slew_v_per_s / self.sample_rate_hz
         p[GP_XMIN], p[GP_XMAX] = self.soft_min_um, self.soft_max_um
+        p[GP_FE_LIM2] = self.following_error_um ** 2
+        p[GP_FE_A] = 1.0 / (self.following_error_window_s * self.sample_rate_hz)
         return p
 
 
@@ -130,6 +166,9 @@ def describe_fault(code, at_sample):
         return "no fault"
     if code == FAULT_STOP:
         return "stopped at sample %d" % at_sample
+    if code == FAULT_FOLLOWING:
+        return ("following error at sample %d: the rms tracking error exceeded the guard's limit (an unstable "
+                "loop, or a stage that no longer responds as its model says)" % at_sample)
     return "sensor fault at sample %d: %s" % (at_sample, _FAULT_TEXT.get(int(code), "code %d" % code))
 
 
@@ -146,7 +185,7 @@ class SensorGuard:
         self.reset()
 
     def reset(self):
-        """Clear a latched fault and the stuck counter."""
+        """Clear a latched fault, the stuck counter and the following-error mean."""
         self.gs[:] = 0.0
         self.gs[GS_YLAST] = math.nan
 
@@ -159,6 +198,8 @@ class SensorGuard:
 
     fault = StateField("gs", GS_FAULT, "latched fault code (0: none)", int)
     fault_sample = StateField("gs", GS_AT, "sample at which the fault latched", int)
+    following_error_rms = property(lambda self: math.sqrt(self.gs[GS_FE]),
+                                   doc="the rms following error over the window now, um (closed loop)")
 
     def describe(self):
         return describe_fault(self.fault, self.fault_sample)
@@ -191,15 +232,24 @@ def guard_check(gp, fault, count, ylast, y):
 
 
 @hot
-def guard_state_load(gs):
-    """(fault, count, ylast) of a guard state vector (the fault's sample is written when it latches)."""
-    return int(gs[GS_FAULT]), gs[GS_COUNT], gs[GS_YLAST]
+def following_check(gp, fe, e):
+    """The following-error mean after error ``e`` (um) and its fault code (FAULT_FOLLOWING or 0)."""
+    fe += gp[GP_FE_A] * (e * e - fe)
+    if gp[GP_FE_LIM2] > 0.0 and fe > gp[GP_FE_LIM2]:
+        return fe, FAULT_FOLLOWING
+    return fe, FAULT_NONE
 
 
 @hot
-def guard_state_store(gs, fault, count, ylast, fault_sample):
+def guard_state_load(gs):
+    """(fault, count, ylast, fe) of a guard state vector (the fault's sample is written when it latches)."""
+    return int(gs[GS_FAULT]), gs[GS_COUNT], gs[GS_YLAST], gs[GS_FE]
+
+
+@hot
+def guard_state_store(gs, fault, count, ylast, fe, fault_sample):
     """Write the scalar state back; ``fault_sample`` is where a fault latched (-1: keep)."""
-    gs[GS_FAULT], gs[GS_COUNT], gs[GS_YLAST] = fault, count, ylast
+    gs[GS_FAULT], gs[GS_COUNT], gs[GS_YLAST], gs[GS_FE] = fault, count, ylast, fe
     if fault_sample >= 0:
         gs[GS_AT] = fault_sample
 
@@ -218,8 +268,14 @@ def soft_limit(gp, r):
 def safe_ramp(gp, u_min, u_max, u_prev, fault):
     """One sample of the ramp to the safe voltage after latched ``fault``: (u, flags).
 
-    Flags: SERVO_OFF, SENSOR_FAULT unless the fault is a stop from outside, SAFE_RAMP while ramping."""
-    f = flags.SERVO_OFF if fault == FAULT_STOP else _FAULT_FLAGS
+    Flags: SERVO_OFF; SENSOR_FAULT after a sensor fault, FOLLOWING_ERROR after a following error
+    (none more after a stop from outside); SAFE_RAMP while ramping."""
+    if fault == FAULT_STOP:
+        f = flags.SERVO_OFF
+    elif fault == FAULT_FOLLOWING:
+        f = flags.SERVO_OFF | flags.FOLLOWING_ERROR
+    else:
+        f = _FAULT_FLAGS
     target = min(max(gp[GP_SAFE_V], u_min), u_max)
     du = gp[GP_SAFE_DU]
     d = target - u_prev

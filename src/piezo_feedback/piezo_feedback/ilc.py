@@ -65,8 +65,8 @@ from .loop_analysis import zoh_tf
 from .notch import notch_sos
 
 __all__ = ["IlcSettings", "LearningFilter", "HarmonicEstimate", "ConvergenceReport", "TrialRequest", "TrialRecord",
-           "TrialRunner", "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics", "plant_response",
-           "period_samples", "controller_parts", "process_sensitivity", "model_slope_um_per_v",
+           "TrialRunner", "TrialFault", "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics",
+           "plant_response", "period_samples", "controller_parts", "process_sensitivity", "model_slope_um_per_v",
            "measured_plant_response", "clip_learned_command", "coherent_band_top"]
 
 
@@ -574,15 +574,23 @@ class TrialRunner:
     added to the feed-forward, the stage starting at rest; return its :class:`TrialRecord`.
 
     Implementations: :class:`LoopTrialRunner` (in process, any :class:`piezo_feedback.runner.Plant`)
-    and ``piezo_ros.client.ActionTrialRunner`` (through the loop node of a running graph).  Any
+    and ``piezo_ident.learning_node.GraphTrialRunner`` (through the loop node of a running graph).  Any
     other stage works through a class with these two members.
     """
 
     model = None                 # the identified model the loop runs (dict)
 
     def run_trial(self, request):
-        """Raise RuntimeError when the trial does not succeed (the message says why)."""
+        """Raise RuntimeError when the trial does not succeed (the message says why); :class:`TrialFault`
+        when the loop's guard ended it."""
         raise NotImplementedError
+
+
+class TrialFault(RuntimeError):
+    """A trial the loop's guard ended: a latched fault (a following-error trip, a sensor fault), the
+    servo off and the output at the safe voltage until the loop is reset.  A :class:`TrialRunner`
+    raises it (not a plain RuntimeError) for such a trial, so that learning stops and keeps the best
+    correction."""
 
 
 class LoopTrialRunner(TrialRunner):
@@ -613,7 +621,8 @@ class LoopTrialRunner(TrialRunner):
                                                 experiment_id=request.experiment_id, bag_path=request.bag_path,
                                                 correction_id=cid), io=Collect(), options=self.options)
         if not res.success:
-            raise RuntimeError("trial %s %s: %s" % (res.experiment_id, res.status, res.message))
+            raise (TrialFault if res.status == "fault" else RuntimeError)(
+                "trial %s %s: %s" % (res.experiment_id, res.status, res.message))
         n = res.n_samples
         cat = {k: np.concatenate([getattr(b, k) for b in blocks])[:n]
                for k in ("reference_um", "position_um", "u_ff_v", "u_v", "flags")}
@@ -759,8 +768,9 @@ class IterativeLearning:
         """Trial 0 without correction, then up to ``trials`` learning trials; returns :class:`IlcResult`.
 
         ``progress(trial_metrics)`` after each trial; ``bag_path(trial)`` gives each trial's bag ("" none).
-        Learning ends early when a trial diverges or the stage is found saturated (``stopped``), or
-        when it has reached its floor (``at_floor``, with ``stop_at_floor``).
+        Learning ends early when a trial diverges, trips the loop's guard (:class:`TrialFault`) or
+        the stage is found saturated (``stopped``), or when it has reached its floor (``at_floor``,
+        with ``stop_at_floor``).
         Raises PiezoValueError before any trial if the convergence check fails and the settings
         require it.
         """
@@ -783,7 +793,14 @@ class IterativeLearning:
             req = TrialRequest(self.reference_json, self.controller, corr, self.settle_s,
                                experiment_id="%s-trial%02d" % (id_prefix, k) if id_prefix else "",
                                bag_path=bag_path(k) if bag_path else "")
-            rec = runner.run_trial(req)
+            try:
+                rec = runner.run_trial(req)
+            except TrialFault as exc:
+                if k == 0:                     # the loop trips without any correction: nothing to learn
+                    raise
+                stopped = ("trial %d tripped the loop's guard (%s): learning stopped, the best correction (trial %d) "
+                           "kept; the fault stays latched until the loop is reset" % (k, exc, best[2]))
+                break
             if rec.position_um.size != n:
                 raise RuntimeError("trial %d returned %d samples, expected %d" % (k, rec.position_um.size, n))
             met = self.metrics(k, rec, corr.n_clipped if corr is not None else 0)

@@ -5,6 +5,7 @@ Per sample k, in the order of the paper's Fig. 2 and of a real digital controlle
     y_k  = stage measurement (strain gauge + ADC)
     guard: y_k NaN/inf, out of range or stuck -> latched fault: u ramps to the safe voltage
     e_k  = sat(y_r,k) - y_k       (sat: optional position soft limits; telemetry error = y_k - y_r,k)
+    guard (closed loop): rms of y_r,k - y_k over its window above the limit -> latched fault, as above
     u_k  = limits(u_ff,k + PI(N_f(e_k)))            (closed loop)
     u_k  = limits(u_ff,k)                           (open loop: a voltage waveform to the stage)
     stage advances one sample with u_k
@@ -24,7 +25,8 @@ from piezo_core.stage import (SimulatedStage, block_noise, stage_measure, stage_
                               stage_state_store, stage_step)
 from piezo_core.validation import PiezoValueError, require_finite_array
 
-from .guard import GuardParams, SensorGuard, guard_check, guard_state_load, guard_state_store, safe_ramp, soft_limit
+from .guard import (GuardParams, SensorGuard, following_check, guard_check, guard_state_load, guard_state_store,
+                    safe_ramp, soft_limit)
 from .notch import NotchFilter
 from .pi import (PIController, PIParams, limit_command, pi_integral_next, pi_params_load, pi_state_load,
                  pi_state_store)
@@ -50,8 +52,8 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
     (``piezo_core.stage.StageArrays``); each module alone knows its vectors' layout.
 
     Scalar state (PI integral and last command, stage hysteresis, amplifier voltage, creep,
-    delay-line head, sample index, guard counters) lives in locals and is written back once per
-    call; vector state (notch ``zi``, stage linear state and delay line) is updated in place.
+    delay-line head, sample index, guard counters and following-error mean) lives in locals and
+    is written back once per call; vector state (notch ``zi``, stage linear state and delay line) is updated in place.
     ``noise`` is scratch of r's length (the block's sensor noise is drawn before the sample
     loop).  Nothing is allocated.
     """
@@ -61,7 +63,7 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
     x, ring, hs, k, h, vp, c, head = stage_state_load(stage)
     kp, ki, dt, kb, u_min, u_max, du, aw = pi_params_load(pi.params)
     integral, u_prev = pi_state_load(pi.state)
-    fault, count, ylast = guard_state_load(gs)
+    fault, count, ylast, fe = guard_state_load(gs)
     fault_at = -1
     u_out, y_out, x_out, flags_out = out.u, out.y, out.x, out.flags
     n = r.shape[0]
@@ -73,10 +75,14 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
             fault, count, ylast = guard_check(gp, fault, count, ylast, y)
             if fault != 0:
                 fault_at = k
+        ri, fs = soft_limit(gp, r[i])
+        if fault == 0 and mode == MODE_CLOSED:
+            fe, fault = following_check(gp, fe, ri - y)
+            if fault != 0:
+                fault_at = k
         if fault != 0:
             u, f = safe_ramp(gp, u_min, u_max, u_prev, fault)
         elif mode == MODE_CLOSED:
-            ri, fs = soft_limit(gp, r[i])
             e = sos_step(sos, z, ri - y)
             u_unsat = uff[i] + kp * e + integral
             u, f = limit_command(u_min, u_max, du, u_prev, u_unsat)
@@ -85,6 +91,7 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
         else:
             u, f = limit_command(u_min, u_max, du, u_prev, uff[i])
             f |= FLAG_SERVO_OFF
+            fe = 0.0                                # no servo, nothing followed: the window starts again
         u_prev = u
         u_out[i] = u
         y_out[i] = y
@@ -94,7 +101,7 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
         k += 1
         xpos = stage_position(C, x)
     pi_state_store(pi.state, integral, u_prev)
-    guard_state_store(gs, fault, count, ylast, fault_at)
+    guard_state_store(gs, fault, count, ylast, fe, fault_at)
     stage_state_store(stage.s, k, h, vp, c, head)
 
 

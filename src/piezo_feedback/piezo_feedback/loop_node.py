@@ -262,7 +262,7 @@ class LoopNode(LifecycleNode):
     def _execute_blocking(self, goal_handle):
         why = self._inactive()
         if why:
-            return "refused", RunExperiment.Result(success=False, message=why)
+            return "refused", RunExperiment.Result(success=False, status="refused", message=why)
         g = goal_handle.request
         options = RunOptions(block_size=self.params["block_size"], realtime=self.params["realtime"],
                              feedforward_timeout_s=self.params["feedforward_timeout_s"],

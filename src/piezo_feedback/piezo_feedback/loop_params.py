@@ -55,6 +55,10 @@ PARAMS = {
     "soft_min_um": Param(-1000.0, "position soft limit, um: a reference below is refused (the kernel clips and "
                                   "flags SOFT_LIMIT as a last line)", (-1e6, 1e6)),
     "soft_max_um": Param(1000.0, "position soft limit, um: a reference above is refused", (-1e6, 1e6)),
+    "following_error_um": Param(6.0, "closed loop: the rms following error (reference - measurement) that latches a "
+                                     "fault, servo off and output ramped to the safe voltage, um (0: off)",
+                                (0.0, 1e6)),
+    "following_error_window_s": Param(0.05, "time constant of the exponential window of that rms, s", (0.001, 60.0)),
 }
 
 
@@ -65,4 +69,5 @@ def guard_from(values, stage):
                        stuck_samples=GuardParams.for_stage(stage).stuck_samples if stuck < 0 else stuck,
                        safe_voltage_v=values["safe_voltage_v"], safe_slew_v_per_s=values["safe_slew_v_per_s"],
                        sample_rate_hz=stage.sample_rate_hz, soft_min_um=values["soft_min_um"],
-                       soft_max_um=values["soft_max_um"])
+                       soft_max_um=values["soft_max_um"], following_error_um=values["following_error_um"],
+                       following_error_window_s=values["following_error_window_s"])

@@ -21,7 +21,7 @@ from rclpy.action import ActionServer, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
-from piezo_feedback.ilc import IlcSettings, IterativeLearning, TrialRecord, TrialRunner
+from piezo_feedback.ilc import IlcSettings, IterativeLearning, TrialFault, TrialRecord, TrialRunner
 from piezo_feedforward.experiment import ExperimentFeedForward
 from piezo_ros.client import ActionCaller
 from piezo_ros.common import (ACTION_EXPERIMENT, ACTION_LEARN, CORRECTION_QOS, LATCHED_QOS, TOPIC_CORRECTION,
@@ -56,7 +56,8 @@ class GraphTrialRunner(TrialRunner):
                 break
             time.sleep(0.05)
         if not res.success:
-            raise RuntimeError("trial %s failed: %s" % (request.experiment_id, res.message))
+            raise (TrialFault if res.status == "fault" else RuntimeError)(
+                "trial %s %s: %s" % (request.experiment_id, res.status or "failed", res.message))
         y = as_numpy(res.position_um).copy()
         spec = {"experiment_id": request.experiment_id, "controller": request.controller,
                 "reference_json": request.reference_json, "samples": np.zeros(0),

@@ -9,6 +9,7 @@ uint32 FLAG_SOFT_LIMIT = 32      # position soft limit reached
 uint32 FLAG_SAFE_RAMP = 64       # output ramping to the safe voltage after a fault
 uint32 FLAG_OVERRUN = 128        # real-time mode: this block finished later than one block behind its time
 uint32 FLAG_LEARNED_CLIPPED = 256  # the learned feed-forward correction (ILC) was clipped here at the range or slew
+uint32 FLAG_FOLLOWING_ERROR = 512  # servo off: the rms following error exceeded the loop guard's limit
 
 std_msgs/Header header
 string experiment_id

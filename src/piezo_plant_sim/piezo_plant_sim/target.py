@@ -36,7 +36,7 @@ from piezo_core.flags import FF_UNDERRUN, SAFE_RAMP
 from piezo_core.validation import PiezoValueError
 from piezo_core.sos import SosFilter
 from piezo_core.stage import SimulatedStage
-from piezo_feedback.guard import FAULT_STOP, GuardParams
+from piezo_feedback.guard import FAULT_FOLLOWING, FAULT_STOP, GuardParams
 from piezo_feedback.kernel import MODE_OPEN, ClosedLoop
 from piezo_feedback.pi import PIController, PIParams
 
@@ -57,7 +57,7 @@ class TargetEmulator:
 
     def __init__(self, stage="paper_stage", host="127.0.0.1", port=0, telemetry_samples=200,
                  heartbeat_timeout_s=0.5, safe_voltage_v=0.0, safe_slew_v_per_s=2000.0, chunk_samples=20,
-                 guard=None, key=None, allow_v1=False):
+                 guard=None, key=None, allow_v1=False, following_error_um=None):
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError("the target emulator binds to loopback only, got host %r" % host)
         if key is None and not allow_v1:
@@ -77,8 +77,9 @@ class TargetEmulator:
         self.telemetry_samples = int(telemetry_samples)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.chunk = int(chunk_samples)
+        fe = {} if following_error_um is None else {"following_error_um": following_error_um}
         self.guard = guard or GuardParams.for_stage(self.stage.params, safe_voltage_v=safe_voltage_v,
-                                                    safe_slew_v_per_s=safe_slew_v_per_s)
+                                                    safe_slew_v_per_s=safe_slew_v_per_s, **fe)
         self.client = None
         self.loop = None
         self.running = False
@@ -265,7 +266,7 @@ class TargetEmulator:
         self.pending.append((rec.u_v, rec.position_um, rec.flags | extra))
         self.done += n
         at_safe = self.loop.fault != 0 and not (int(rec.flags[-1]) & SAFE_RAMP)   # faulted/stopped, ramp done
-        sensor_fault = at_safe and self.loop.fault != FAULT_STOP
+        guard_fault = at_safe and self.loop.fault != FAULT_STOP       # a sensor fault or a following error
         if at_safe:
             self.total = self.done          # the experiment ends here; what was run is sent
         buffered = sum(p[0].size for p in self.pending)
@@ -278,9 +279,9 @@ class TargetEmulator:
                 b = min(a + m, cut)
                 self._send(bp.TELEMETRY, bp.telemetry_payload(self.experiment, first + a, u[a:b], y[a:b], f[a:b]))
             self.pending = [(u[cut:], y[cut:], f[cut:])] if cut < u.size else []
-        if sensor_fault:
-            self.fault = bp.FAULT_SENSOR
-            self.counts["sensor_faults"] += 1
+        if guard_fault:
+            self.fault = bp.FAULT_FOLLOWING if self.loop.fault == FAULT_FOLLOWING else bp.FAULT_SENSOR
+            self.counts["following_faults" if self.fault == bp.FAULT_FOLLOWING else "sensor_faults"] += 1
             self._send(bp.FAULT, struct.pack("<I", self.fault) + (
                 "%s; output ramped to %g V" % (self.loop.guard.describe(), self.guard.safe_voltage_v)).encode())
         if self.done >= self.total:
@@ -319,7 +320,7 @@ class TargetEmulator:
                     self._safe_ramp()
                     continue
                 due = min(int((now - self.t_start) * self.fs), self.total) - self.done
-                while due > 0:
+                while due > 0 and self.running:      # a fault ends the experiment within a chunk: nothing after it
                     n = min(self.chunk, due)
                     self._run_chunk(n)
                     due -= n

@@ -17,7 +17,8 @@ from piezo_core import bridge_protocol as bp
 from .target import TargetEmulator, warm_up_kernel
 
 FAULT_TEXT = {bp.FAULT_HEARTBEAT_LOST: "heartbeat lost: output ramped to the safe voltage",
-              bp.FAULT_SENSOR: "sensor fault: output ramped to the safe voltage", bp.FAULT_UNDERRUN: "underrun"}
+              bp.FAULT_SENSOR: "sensor fault: output ramped to the safe voltage", bp.FAULT_UNDERRUN: "underrun",
+              bp.FAULT_FOLLOWING: "following error: output ramped to the safe voltage"}
 
 __all__ = ["TargetEmulatorNode", "main"]
 
@@ -33,6 +34,8 @@ class TargetEmulatorNode(Node):
             "safe_voltage_v": Param(0.0, "safe output voltage after a fault, V", (-1000.0, 1000.0), read_only=True),
             "safe_slew_v_per_s": Param(2000.0, "slew of the ramp to the safe voltage, V/s", (1.0, 1e6),
                                        read_only=True),
+            "following_error_um": Param(6.0, "closed loop: the rms following error over 50 ms that trips the servo "
+                                             "off (FAULT 4), um (0: off)", (0.0, 1e6), read_only=True),
             "telemetry_samples": Param(200, "samples per telemetry frame", (10, 2000), read_only=True),
             "key_file": Param("", "file holding the bridge's pre-shared key (hex, mode 600; protocol version 2)",
                               read_only=True),
@@ -46,6 +49,7 @@ class TargetEmulatorNode(Node):
                                      heartbeat_timeout_s=self.params["heartbeat_timeout_s"],
                                      safe_voltage_v=self.params["safe_voltage_v"],
                                      safe_slew_v_per_s=self.params["safe_slew_v_per_s"],
+                                     following_error_um=self.params["following_error_um"],
                                      key=bp.load_key(self.params["key_file"]) if self.params["key_file"] else None,
                                      allow_v1=self.params["allow_v1"])
         self.stop = threading.Event()

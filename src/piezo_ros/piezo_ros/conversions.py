@@ -181,8 +181,8 @@ def msg_to_correction(msg):
 def experiment_result_msg(res, stamp=None, run_start_ns=None):
     """RunExperiment.Result of a ``piezo_feedback.runner.ExperimentResult``: the one place results are
     built.  ``stamp``: the metrics' header stamp; ``run_start_ns``: when the run's sample 0 was taken."""
-    out = RunExperiment.Result(success=res.success, message=res.message, n_samples=res.n_samples,
-                               lost_blocks=res.lost_blocks, flags_seen=res.flags_seen)
+    out = RunExperiment.Result(success=res.success, status=res.status, message=res.message,
+                               n_samples=res.n_samples, lost_blocks=res.lost_blocks, flags_seen=res.flags_seen)
     if res.metrics is not None:
         m = res.metrics
         out.metrics = TrackingMetrics(experiment_id=res.experiment_id, controller=res.controller,
