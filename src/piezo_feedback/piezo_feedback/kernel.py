@@ -75,19 +75,21 @@ def run_loop(mode, r, uff, notch, pi, guard, stage, noise, out):
             fault, count, ylast = guard_check(gp, fault, count, ylast, y)
             if fault != 0:
                 fault_at = k
-        ri, fs = soft_limit(gp, r[i])
-        if fault == 0 and mode == MODE_CLOSED:
-            fe, fault = following_check(gp, fe, ri - y)
-            if fault != 0:
-                fault_at = k
         if fault != 0:
             u, f = safe_ramp(gp, u_min, u_max, u_prev, fault)
         elif mode == MODE_CLOSED:
-            e = sos_step(sos, z, ri - y)
-            u_unsat = uff[i] + kp * e + integral
-            u, f = limit_command(u_min, u_max, du, u_prev, u_unsat)
-            f |= fs
-            integral = pi_integral_next(integral, e, u, u_unsat, ki, kb, dt, aw)
+            ri, fs = soft_limit(gp, r[i])
+            d = ri - y
+            fe, fault = following_check(gp, fe, d)
+            if fault != 0:                          # the loop itself is the fault: ramp from this sample
+                fault_at = k
+                u, f = safe_ramp(gp, u_min, u_max, u_prev, fault)
+            else:
+                e = sos_step(sos, z, d)
+                u_unsat = uff[i] + kp * e + integral
+                u, f = limit_command(u_min, u_max, du, u_prev, u_unsat)
+                f |= fs
+                integral = pi_integral_next(integral, e, u, u_unsat, ki, kb, dt, aw)
         else:
             u, f = limit_command(u_min, u_max, du, u_prev, uff[i])
             f |= FLAG_SERVO_OFF
