@@ -2,6 +2,7 @@
 reports each as feedback, records each into a bag, hands the correction to the feed-forward path;
 the in-process and topic feed-forward paths give the same samples, bit for bit."""
 import json
+import math
 import os
 
 import numpy as np
@@ -111,6 +112,32 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert true_gain(comp, ilc[-1]) > reached
     assert (tmp_path / figs["figB5"]).stat().st_size > 10000
     assert any("the stage itself" in ln for ln in beyond_markdown(res))
+
+
+def test_a_loop_past_its_tolerance_trips_and_the_campaign_goes_on(ros, tmp_path):
+    """payload_stale_5g through the graph: composite_tuned's loop is past its tolerance, its
+    following-error guard trips it on the 100 Hz sine; the campaign resets the loop, learning under
+    composite runs next, and the report marks the row and lists its reason."""
+    from piezo_bringup.beyond import beyond_markdown, run_beyond, tripped
+    from piezo_bringup.campaign import load_campaign_config
+    cfg = load_campaign_config()
+    entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"]
+                 if isinstance(x, dict) and x["name"] == "payload_stale_5g")
+    cfg["beyond"]["controllers"] = ["composite_tuned", "composite"]
+    cfg["beyond"]["modes"]["mini"] = {"stages": [entry], "references": ["sine_100hz"], "trials": 1,
+                                      "identify": {"swarm_size": 20, "iterations": 25, "noise_duration_s": 4.0,
+                                                   "nperseg": 16384}}
+    lines = []
+    res = run_beyond(str(tmp_path), cfg, "mini", say=lines.append)
+    by = {r["controller"]: r for r in res["beyond"] if r["trial"] is None}
+    tuned = by["composite_tuned"]
+    assert tripped(tuned) and "following error at sample" in tuned["status"], tuned["status"]
+    assert not math.isfinite(tuned["e_rms_um"]) and any("fault cleared (following error" in ln for ln in lines)
+    assert by["composite"]["status"] == "ok" and not tripped(by["composite"])       # after the reset
+    assert [r["trial"] for r in res["beyond"] if r["controller"] == "composite_ilc"] == [0, 1]
+    md = beyond_markdown(res)
+    assert any("| tripped |" in ln for ln in md)
+    assert any(ln.startswith("- payload_stale_5g, sine_100hz, composite_tuned: ") for ln in md)
 
 
 def _first_mode_hz(path):

@@ -207,7 +207,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                             records[(sname, ref["name"], "composite")] = r.error_um
                     except Exception as exc:       # an unstable or unreachable combination is a result too
                         met, status = {"e_pv_um": math.nan, "e_rms_um": math.nan, "e_rms_pct": math.nan}, str(exc)
-                        if getattr(exc, "status", "") == "fault":
+                        met["loop_status"] = getattr(exc, "status", "")       # "fault": the loop's guard ended it
+                        if met["loop_status"] == "fault":
                             _recover(s, say)
                     rows.append(dict(stage=sname, reference=ref["name"], controller=ctrl, trial=None, status=status,
                                      **met))
@@ -224,10 +225,9 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 except Exception as exc:
                     learning.append({"stage": sname, "reference": ref["name"], "status": str(exc)})
                     say("%-16s %-18s ILC failed: %s" % (sname, ref["name"], exc))
-                    if "fault" in str(exc):       # trial 0 tripped (the loop alone is unstable) or another fault
-                        _recover(s, say)
+                    _recover(s, say)              # trial 0 may have tripped the guard (the loop alone unstable)
                     continue
-                if "tripped the loop's guard" in res.message:
+                if res.message != "ok":           # stopped early: a tripped trial leaves the fault latched
                     _recover(s, say)
                 within, why = _envelope(ref, model)
                 learning.append({"stage": sname, "reference": ref["name"], "status": res.message,
@@ -266,8 +266,9 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
 
 
 def _recover(session, say):
-    """After an experiment the loop's guard ended: reset the loop and switch its servo on again (the
-    latched fault -- a following-error trip -- would refuse every experiment after it)."""
+    """After an experiment the loop's guard may have ended: reset the loop and switch its servo on
+    again (a latched fault -- a following-error trip -- would refuse every experiment after it; without
+    one the reset changes nothing)."""
     try:
         session.reset(servo_on=True)
     except Exception as exc:                 # the next experiment says what is wrong
@@ -275,8 +276,8 @@ def _recover(session, say):
 
 
 def tripped(row):
-    """Did this row's loop trip on its following error (the guard: servo off, output ramped)?"""
-    return "following error" in row.get("status", "")
+    """Did the loop's guard end this row's experiment (a latched fault: servo off, output ramped)?"""
+    return row.get("loop_status") == "fault"
 
 
 def _main_e(row):
@@ -381,10 +382,10 @@ def beyond_markdown(result):
     trips = [r for r in result["beyond"] if tripped(r)]
     if trips:
         g = result.get("guard", {})
-        lines += ["", "Tripped: the loop's following-error guard (the rms of reference - measurement over %g ms above "
-                  "%g um) switched the servo off and ramped the output to the safe voltage; the loop was reset for "
-                  "the next experiment:" % (1e3 * g.get("following_error_window_s", math.nan),
-                                            g.get("following_error_um", math.nan)), ""]
+        lines += ["", "Tripped: the loop's guard (its following-error check: the rms of reference - measurement over "
+                  "%g ms above %g um; or a sensor fault) switched the servo off and ramped the output to the safe "
+                  "voltage; the loop was reset for the next experiment:" % (
+                      1e3 * g.get("following_error_window_s", math.nan), g.get("following_error_um", math.nan)), ""]
         lines += ["- %s, %s, %s: %s" % (r["stage"], r["reference"], r["controller"], r["status"]) for r in trips]
     warned = [x for x in result["learning"] if x.get("warnings")]
     if warned:
