@@ -11,7 +11,8 @@ that and goes unstable past it.  This script plays it on the simulated stage:
    model applied to it -- nothing re-identified;
 3. ``Session.check_model`` measures the first mode in open loop (safe whatever the loop would do)
    and says which controllers' loops still tolerate the shift;
-4. a 100 Hz sine runs with every controller whose loop does;
+4. a 100 Hz sine runs with every controller whose loop does; the session refuses the others (it
+   would close an unstable loop) and says why;
 5. iterative learning (the learning node, 10 trials) learns that sine under ``composite`` around
    the detuned model -- still nothing re-identified -- and the learned correction is run once more.
 """
@@ -19,7 +20,7 @@ import os
 import sys
 import tempfile
 
-from piezo_bringup.session import Session
+from piezo_bringup.session import Session, SessionError
 from piezo_core.signals import Sine
 from piezo_core.stage import write_derived_profile
 
@@ -41,13 +42,16 @@ def main(sample_grams="3"):
         check = s.check_model()
         print("with %g g: first mode %.2f Hz (%+.2f %%)" % (grams, check["f_measured_hz"], check["shift_pct"]))
         for ctrl, c in check["controllers"].items():
-            print("  %-16s tolerates %-22s %s" % (ctrl, c["tolerance"], "ok" if c["within"] else "NOT: skipped"))
+            print("  %-16s tolerates %-22s %s" % (ctrl, c["tolerance"], "ok" if c["within"] else "NOT"))
         for w in check["warnings"]:
             print("warning:", w)
-        for ctrl, c in check["controllers"].items():
-            if c["within"]:
+        for ctrl in check["controllers"]:
+            try:
                 r = s.run(SINE, ctrl, settle_s=0.8, quiet=True)
-                print("%-16s 100 Hz sine e_rms_um=%.4f" % (ctrl, r.metrics.e_rms_um))
+            except SessionError as exc:          # status "refused": the check found this loop unstable
+                print("%-16s %s" % (ctrl, exc))
+                continue
+            print("%-16s 100 Hz sine e_rms_um=%.4f" % (ctrl, r.metrics.e_rms_um))
         if check["controllers"]["composite"]["within"]:
             res = s.learn(SINE, "composite", trials=10, settle_s=0.8, quiet=True)
             print("learned around the detuned model: trial e_rms_um " + " ".join("%.4f" % e for e in res.e_rms_um)

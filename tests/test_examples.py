@@ -150,6 +150,12 @@ def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path
             with pytest.raises(SessionError, match="fault latched") as latched:
                 s.run(Sine(40.0, 2.0, 6.0, duration_s=0.1), "composite")
             assert latched.value.status == "refused"
+            from piezo_msgs.srv import ResetLoop
+            from piezo_ros.common import SERVICE_RESET
+            kept = s._service(ResetLoop, SERVICE_RESET, ResetLoop.Request(clear_fault=False), 30.0)
+            assert kept.success and "fault still latched (following error at sample" in kept.message, kept.message
+            with pytest.raises(SessionError, match="fault latched"):
+                s.set_servo(True)
             assert "fault cleared (following error" in s.reset()        # then the servo on again
             # a model saved, loaded and applied: the next experiment runs it
             m = dict(s.model, model_version=7, pi=dict(s.model["pi"], ki=200.0))
@@ -201,8 +207,8 @@ def _learned(out):
 def test_check_after_mounting_a_sample_example(tmp_path):
     """3 g: every loop tolerates it (a detuned warning), all three controllers run, and learning
     around the detuned model takes composite's 100 Hz error to the noise floor (the stage's 10 nm,
-    within 2x); 6 g: composite_tuned's loop does not, so it is skipped, the other two run, and
-    learning still removes most of composite's error."""
+    within 2x); 6 g: composite_tuned's loop does not, so the session refuses it and says why, the
+    other two run, and learning still removes most of composite's error."""
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "3"], tmp_path)
     assert re.search(r"with 3 g: first mode 93\.\d\d Hz \(-2\.[5-9]\d %\)", out), out
     assert out.count("100 Hz sine e_rms_um=") == 3 and "NOT" not in out and "detuned" in out
@@ -210,8 +216,10 @@ def test_check_after_mounting_a_sample_example(tmp_path):
     assert (len(errs) == 11 or "at its floor" in out) and errs[0] > 0.2 and errs[-1] < 0.02 and again < 0.02, \
         (errs, again)
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "6"], tmp_path)
-    assert re.search(r"composite_tuned +tolerates .* NOT: skipped", out), out
+    assert re.search(r"composite_tuned +tolerates .* NOT$", out, re.M), out
     assert out.count("100 Hz sine e_rms_um=") == 2 and "beyond what the loop of composite_tuned" in out
+    assert re.search(r"^composite_tuned +composite_tuned refused: the model check measured the first mode at "
+                     r"9[01]\.\d\d Hz, -[4-6]\.\d % from model v\d+'s 95\.\d\d Hz", out, re.M), out
     errs, again = _learned(out)
     assert (len(errs) == 11 or "at its floor" in out) and errs[-1] < errs[0] / 5 and again < errs[0] / 5, \
         (errs, again)

@@ -313,7 +313,7 @@ def test_sensor_fault_through_the_graph_aborts_latches_and_records(ros, tmp_path
         cli_s = ros.create_client(SetServo, "/piezo/set_servo")
         cli_r = ros.create_client(ResetLoop, "/piezo/reset")
         assert not call_service(cli_s, SetServo.Request(enable=True)).success
-        assert call_service(cli_r, ResetLoop.Request()).success
+        assert call_service(cli_r, ResetLoop.Request(clear_fault=True)).success
         assert call_service(cli_s, SetServo.Request(enable=True)).success
         assert wait_for(lambda: (bag / "metadata.yaml").exists(), 30)
     finally:

@@ -114,30 +114,46 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert any("the stage itself" in ln for ln in beyond_markdown(res))
 
 
-def test_a_loop_past_its_tolerance_trips_and_the_campaign_goes_on(ros, tmp_path):
-    """payload_stale_5g through the graph: composite_tuned's loop is past its tolerance, its
-    following-error guard trips it on the 100 Hz sine; the campaign resets the loop, learning under
-    composite runs next, and the report marks the row and lists its reason."""
-    from piezo_bringup.beyond import beyond_markdown, run_beyond, tripped
+@pytest.mark.parametrize("policy", ["refuse", "warn"])
+def test_a_loop_past_its_tolerance_is_refused_or_trips_and_the_campaign_goes_on(ros, tmp_path, policy):
+    """payload_stale_5g through the graph: the model check finds composite_tuned's loop past its
+    tolerance. The campaign refuses it (model_check: refuse, the default); or runs it (warn) and its
+    following-error guard trips it on the 100 Hz sine, and the campaign resets the loop. Either way
+    composite and learning under it run next, and the report marks the row and lists its reason."""
+    from piezo_bringup.beyond import beyond_markdown, refused, run_beyond, tripped
     from piezo_bringup.campaign import load_campaign_config
     cfg = load_campaign_config()
+    assert cfg["beyond"]["model_check"] == "refuse"
     entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"]
                  if isinstance(x, dict) and x["name"] == "payload_stale_5g")
     cfg["beyond"]["controllers"] = ["composite_tuned", "composite"]
+    cfg["beyond"]["model_check"] = policy
     cfg["beyond"]["modes"]["mini"] = {"stages": [entry], "references": ["sine_100hz"], "trials": 1,
                                       "identify": {"swarm_size": 20, "iterations": 25, "noise_duration_s": 4.0,
                                                    "nperseg": 16384}}
     lines = []
     res = run_beyond(str(tmp_path), cfg, "mini", say=lines.append)
+    chk = res["stages"][0]["model_check"]
+    assert not chk["controllers"]["composite_tuned"]["within"] and chk["controllers"]["composite"]["within"]
     by = {r["controller"]: r for r in res["beyond"] if r["trial"] is None}
     tuned = by["composite_tuned"]
-    assert tripped(tuned) and "following error at sample" in tuned["status"], tuned["status"]
-    assert not math.isfinite(tuned["e_rms_um"]) and any("fault cleared (following error" in ln for ln in lines)
-    assert by["composite"]["status"] == "ok" and not tripped(by["composite"])       # after the reset
-    assert [r["trial"] for r in res["beyond"] if r["controller"] == "composite_ilc"] == [0, 1]
+    assert not math.isfinite(tuned["e_rms_um"])
     md = beyond_markdown(res)
-    assert any("| tripped |" in ln for ln in md)
-    assert any(ln.startswith("- payload_stale_5g, sine_100hz, composite_tuned: ") for ln in md)
+    if policy == "refuse":
+        assert refused(tuned) and not tripped(tuned), tuned
+        assert tuned["status"].startswith("composite_tuned refused: the model check measured the first mode at 91.")
+        assert "beyond what composite_tuned's loop tolerates" in tuned["status"]
+        assert not any("fault cleared" in ln for ln in lines)             # nothing ran, nothing to reset
+        assert any("| refused |" in ln for ln in md)
+        assert any(ln.startswith("- payload_stale_5g, composite_tuned (sine_100hz): composite_tuned refused")
+                   for ln in md)
+    else:
+        assert tripped(tuned) and "following error at sample" in tuned["status"], tuned["status"]
+        assert any("fault cleared (following error" in ln for ln in lines)
+        assert any("| tripped |" in ln for ln in md)
+        assert any(ln.startswith("- payload_stale_5g, sine_100hz, composite_tuned: ") for ln in md)
+    assert by["composite"]["status"] == "ok" and not tripped(by["composite"])
+    assert [r["trial"] for r in res["beyond"] if r["controller"] == "composite_ilc"] == [0, 1]
 
 
 def _first_mode_hz(path):

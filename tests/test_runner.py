@@ -133,6 +133,9 @@ def test_sensor_fault_ramps_to_safe_latches_and_needs_reset_and_servo():
     assert again.status == "refused" and "fault latched" in again.message
     ok, msg = runner.set_servo(True)
     assert not ok and "reset" in msg
+    ok, msg = runner.reset(clear_fault=False)                       # ResetLoop without clear_fault
+    assert ok and "fault still latched (sensor fault at sample 5000" in msg and runner.fault_reason
+    assert not runner.set_servo(True)[0] and runner.run(_request(), Recording()).status == "refused"
     assert runner.reset()[0] and runner.set_servo(True)[0]
     assert runner.run(_request("feedforward"), Recording()).status == "fault"             # the stage is still broken
 

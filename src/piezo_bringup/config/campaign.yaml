@@ -38,6 +38,10 @@ paper_loop_analysis:           # Figs. 10-11
 beyond:                        # beyond the paper (piezo_bringup.beyond)
   loop_node:                   # over the campaign's loop_node parameters above
     following_error_um: 6.0    # the loop node's default: an unstable loop trips, servo off, ramped to 0 V
+  # A stage run on a model identified in another state is checked first (Session.check_model, in
+  # open loop); a controller whose loop the check finds beyond its tolerance is refused there
+  # (refuse), or run anyway, for its guard to trip (warn).
+  model_check: refuse
   settle_s: 0.5                # after the lead-in; the metrics window is the rest
   measure_s: 1.0
   controllers: [pi_notch, composite, composite_tuned]
@@ -77,9 +81,10 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
           identified_with: {payload: {payload_kg: 0.0}}
           runs_with: {payload: {payload_kg: 0.003}}
           why: "a 3 g sample mounted after identification (first mode -2.9 %)"
-        # 5 g: the first mode -4.7 % (91.3 Hz), composite_tuned's loop past its tolerance (its sensor
-        # guard trips), composite's within: what learning had diverged on before it learnt the
-        # lead-in from what repeats (README, "Learning from a stale model").
+        # 5 g: the first mode -4.7 % (91.3 Hz), composite_tuned's loop past its tolerance (the model
+        # check refuses it; with model_check: warn its following-error guard trips it), composite's
+        # within: what learning had diverged on before it learnt the lead-in from what repeats
+        # (README, "Learning from a stale model").
         - name: payload_stale_5g
           profile: payload
           identified_with: {payload: {payload_kg: 0.0}}

@@ -160,6 +160,9 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
     plan = c["modes"][mode]
     refs = [r for r in c["references"] if plan["references"] == "all" or r["name"] in plan["references"]]
     settle_s = cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]
+    policy = c.get("model_check", "refuse")
+    if policy not in ("refuse", "warn"):
+        raise ValueError("beyond.model_check must be refuse or warn, got %r" % (policy,))
     fs = None
     stages, rows, learning, records = [], [], [], {}
     for entry in plan["stages"]:
@@ -200,7 +203,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                     exp = "%s_%s" % (ctrl, ref["name"])
                     try:
                         r = s.run(spec, ctrl, settle_s=settle_s, bag=os.path.join(base, "bags", exp),
-                                  experiment_id="%s-%s" % (sname, exp), timeout_s=300, quiet=True)
+                                  experiment_id="%s-%s" % (sname, exp), timeout_s=300, quiet=True,
+                                  ignore_model_check=policy == "warn")
                         met = _metrics(spec, r.reference_um, r.position_um, settle, fs, r.true_position_um)
                         status = "ok"
                         if ctrl == "composite":
@@ -221,7 +225,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                 prefix = os.path.join(base, "bags", "ilc_%s" % ref["name"])
                 try:
                     res = s.learn(spec, "composite", trials=plan["trials"], settle_s=settle_s, bag_prefix=prefix,
-                                  quiet=True)
+                                  quiet=True, ignore_model_check=policy == "warn")
                 except Exception as exc:
                     learning.append({"stage": sname, "reference": ref["name"], "status": str(exc)})
                     say("%-16s %-18s ILC failed: %s" % (sname, ref["name"], exc))
@@ -262,7 +266,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
     guard = {k: loop.get(k, PARAMS[k].default) for k in ("following_error_um", "following_error_window_s")}
     return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode,
-            "guard": guard}
+            "guard": guard, "model_check": policy}
 
 
 def _recover(session, say):
@@ -278,6 +282,11 @@ def _recover(session, say):
 def tripped(row):
     """Did the loop's guard end this row's experiment (a latched fault: servo off, output ramped)?"""
     return row.get("loop_status") == "fault"
+
+
+def refused(row):
+    """Was this row's experiment not run: refused by the model check (or by the loop node)?"""
+    return row.get("loop_status") == "refused"
 
 
 def _main_e(row):
@@ -355,8 +364,8 @@ def beyond_markdown(result):
         ilc = [r for r in rs if r["controller"] == "composite_ilc"]
 
         def f(r):
-            if r is not None and tripped(r):
-                return "tripped"
+            if r is not None and (tripped(r) or refused(r)):
+                return "tripped" if tripped(r) else "refused"
             return "%.4f" % _main_e(r) if r is not None and math.isfinite(_main_e(r)) else "--"
         if ref.startswith("step"):
             steps.extend(r for r in rs if r["trial"] is None)
@@ -387,6 +396,16 @@ def beyond_markdown(result):
                   "voltage; the loop was reset for the next experiment:" % (
                       1e3 * g.get("following_error_window_s", math.nan), g.get("following_error_um", math.nan)), ""]
         lines += ["- %s, %s, %s: %s" % (r["stage"], r["reference"], r["controller"], r["status"]) for r in trips]
+    refusals = {}
+    for r in result["beyond"]:
+        if refused(r):
+            refusals.setdefault((r["stage"], r["controller"], r["status"]), []).append(r["reference"])
+    if refusals:
+        lines += ["", "Refused, not run. A model check (made before a stale model's experiments) that finds the first "
+                  "mode moved beyond what a controller's loop tolerates refuses that controller: closing its loop "
+                  "would be unstable (the campaign's `beyond.model_check: warn` runs it anyway, for its guard to "
+                  "trip):", ""]
+        lines += ["- %s, %s (%s): %s" % (st, ctrl, ", ".join(refs), why) for (st, ctrl, why), refs in refusals.items()]
     warned = [x for x in result["learning"] if x.get("warnings")]
     if warned:
         lines += ["", "ILC warnings:", ""]
@@ -410,7 +429,8 @@ def beyond_markdown(result):
                   "|---|---|---|---|---|---|---|"]
         for r in steps:
             if "rise_time_s" not in r:
-                lines.append("| %s | %s | %s | | | | |" % (r["stage"], r["controller"], r.get("status", "failed")))
+                lines.append("| %s | %s | %s | | | | |" % (r["stage"], r["controller"], "tripped" if tripped(r) else
+                                                           "refused" if refused(r) else r.get("status", "failed")))
                 continue
             lines.append("| %s | %s | %s | %.1f %% | %s | %s | %.4f um |" % (
                 r["stage"], r["controller"], ms(r["rise_time_s"]), r["overshoot_pct"], ms(r["settling_time_1pct_s"]),

@@ -156,6 +156,7 @@ class Session:
         self._callers = {}
         self._services = {}            # service clients by name (on the session's node)
         self.model = None              # the latest model on /piezo/model
+        self.last_check = None         # (model_version, check_model's dict): the latest check of the graph's model
 
     # ---- start and stop ---------------------------------------------------------------------------
     def __enter__(self):
@@ -230,15 +231,18 @@ class Session:
 
     # ---- experiments ------------------------------------------------------------------------------
     def run(self, reference, controller="composite", settle_s=0.0, bag=None, experiment_id=None, timeout_s=600.0,
-            quiet=False, correction_id=""):
+            quiet=False, correction_id="", ignore_model_check=False):
         """Run one experiment; returns :class:`ExperimentData` (raises SessionError if it fails).
 
         ``reference``: a ``piezo_core.signals.Signal`` (the samples it describes), a JSON signal
         spec as a dict, or an array of samples (um; V for ``open_loop``).  ``bag``: a folder to
         record the experiment into (the recorder of the graph writes it; the call returns once it
         is closed).  ``quiet``: no progress lines for this call.  ``correction_id``: a learned
-        correction (see :meth:`learn`) added to the feed-forward.
+        correction (see :meth:`learn`) added to the feed-forward.  A controller whose loop the
+        latest :meth:`check_model` of the graph's model found beyond its tolerance is refused
+        (SessionError, status ``refused``) unless ``ignore_model_check``.
         """
+        self._refuse_if_checked_out(controller, ignore_model_check)
         say = (lambda text: None) if quiet else self._say
         from piezo_msgs.action import RunExperiment
         from piezo_ros.common import to_array_d
@@ -338,10 +342,36 @@ class Session:
                   % (res["f_measured_hz"], res["f_model_hz"], res["shift_pct"]))
         for w in res["warnings"]:
             self._say("model check: " + w)
+        if self.model is not None and m["model_version"] == self.model["model_version"]:
+            self.last_check = (m["model_version"], res)       # run and learn refuse what it found unstable
         return res
 
+    def model_check_refusal(self, controller):
+        """Why :meth:`run` and :meth:`learn` refuse ``controller`` now: the latest :meth:`check_model`
+        of the model the graph runs found the first mode moved beyond what that controller's loop
+        tolerates (closing it would be unstable); "" if it did not, or no check of this model was
+        made (a new model clears the verdict)."""
+        if self.last_check is None or self.model is None or self.last_check[0] != self.model["model_version"]:
+            return ""
+        chk = self.last_check[1]
+        c = chk["controllers"].get(controller)
+        if c is None or c["within"]:
+            return ""
+        return ("the model check measured the first mode at %.2f Hz, %+.1f %% from model v%d's %.2f Hz, beyond what "
+                "%s's loop tolerates (%s): identify again, or learn under a controller whose loop tolerates it"
+                % (chk["f_measured_hz"], chk["shift_pct"], self.last_check[0], chk["f_model_hz"], controller,
+                   c["tolerance"]))
+
+    def _refuse_if_checked_out(self, controller, ignore):
+        why = self.model_check_refusal(controller)
+        if why and not ignore:
+            raise SessionError("%s refused: %s (ignore_model_check=True runs it anyway)" % (controller, why),
+                               "refused")
+        if why:
+            self._say("%s run against the model check: %s" % (controller, why))
+
     def learn(self, reference, controller="composite", trials=0, settle_s=0.0, bag_prefix=None, correction_path="",
-              gain=0.0, q_cutoff_hz=0.0, timeout_s=1800.0, quiet=False):
+              gain=0.0, q_cutoff_hz=0.0, timeout_s=1800.0, quiet=False, ignore_model_check=False):
         """Iterative learning for ``reference`` (a Signal or a spec dict) through the learning node
         (LearnReference action): trial 0 with ``controller`` alone, then ``trials`` learning trials
         (0: the node's default), each a recorded experiment when ``bag_prefix`` is given
@@ -351,7 +381,9 @@ class Session:
         reference the harmonics where the trials measured the loop with measured / model P_S;
         ``at_floor`` says why learning ended before its last trial at its floor, the node's
         ``stop_at_floor``); the best correction is published, so later experiments can name it
-        (:meth:`run` ``correction_id``)."""
+        (:meth:`run` ``correction_id``).  Refused, as :meth:`run` refuses, for a controller the
+        latest model check found beyond its loop's tolerance, unless ``ignore_model_check``."""
+        self._refuse_if_checked_out(controller, ignore_model_check)
         from piezo_msgs.action import LearnReference
         say = (lambda text: None) if quiet else self._say
         ref_json, samples = _reference(reference)

@@ -242,7 +242,7 @@ class LoopNode(LifecycleNode):
 
     def _on_reset(self, req, res):
         why = self._inactive()
-        res.success, res.message = (False, why) if why else self.runner.reset()
+        res.success, res.message = (False, why) if why else self.runner.reset(bool(req.clear_fault))
         return res
 
     def _on_goal(self, goal):
@@ -272,7 +272,7 @@ class LoopNode(LifecycleNode):
         io = GoalIO(self, goal_handle)
         res = self.runner.run(req, io, self.feedforward, options)
         if res.status == "fault":
-            self.get_logger().error("FAULT: %s; servo off, output at %g V; /piezo/reset clears it"
+            self.get_logger().error("FAULT: %s; servo off, output at %g V; /piezo/reset (clear_fault) clears it"
                                     % (self.runner.fault_reason, self.runner.guard.safe_voltage_v))
         if not res.success:
             self.get_logger().error("experiment %s: %s" % (res.status, res.message))

@@ -789,10 +789,14 @@ class LoopRunner:
         self.servo_on = bool(enable)
         return True, "servo %s" % ("on (bumpless from the next experiment)" if self.servo_on else "off")
 
-    def reset(self):
-        """(success, message): clears a latched fault (the servo stays off); refused while running."""
+    def reset(self, clear_fault=True):
+        """(success, message): clears a latched fault if ``clear_fault`` (the servo stays off);
+        refused while running."""
         if self.busy.locked():
             return False, "an experiment is running: reset refused"
+        if self.fault_reason and not clear_fault:
+            return True, "loop reset: stage at rest, filters and integrator zero; fault still latched (%s)" % (
+                self.fault_reason)
         cleared, self.fault_reason = self.fault_reason, ""
         return True, "loop reset: stage at rest, filters and integrator zero" + (
             "; fault cleared (%s); servo stays off until set_servo" % cleared if cleared else "")
