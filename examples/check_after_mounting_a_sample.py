@@ -49,7 +49,7 @@ def main(sample_grams="3"):
             try:
                 r = s.run(SINE, ctrl, settle_s=0.8, quiet=True)
             except SessionError as exc:          # status "refused": the check found this loop unstable
-                print("%-16s %s" % (ctrl, exc))
+                print("%-16s %s: %s" % (ctrl, exc.status, exc.reason or exc))
                 continue
             print("%-16s 100 Hz sine e_rms_um=%.4f" % (ctrl, r.metrics.e_rms_um))
         if check["controllers"]["composite"]["within"]:

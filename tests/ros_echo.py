@@ -18,7 +18,7 @@ from piezo_ros.common import BLOCK_QOS
 
 MSGS = sorted(n for n in dir(M) if not n.startswith("_") and hasattr(getattr(M, n), "get_fields_and_field_types"))
 SRVS = ["SetServo", "ResetLoop"]
-ACTIONS = ["RunExperiment", "Identify", "LearnReference"]
+ACTIONS = ["RunExperiment", "Identify", "LearnReference", "CheckModel"]
 
 
 def copy_fields(src, dst):

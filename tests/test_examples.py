@@ -218,7 +218,7 @@ def test_check_after_mounting_a_sample_example(tmp_path):
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "6"], tmp_path)
     assert re.search(r"composite_tuned +tolerates .* NOT$", out, re.M), out
     assert out.count("100 Hz sine e_rms_um=") == 2 and "beyond what the loop of composite_tuned" in out
-    assert re.search(r"^composite_tuned +composite_tuned refused: the model check measured the first mode at "
+    assert re.search(r"^composite_tuned +refused: the model check measured the first mode at "
                      r"9[01]\.\d\d Hz, -[4-6]\.\d % from model v\d+'s 95\.\d\d Hz", out, re.M), out
     errs, again = _learned(out)
     assert (len(errs) == 11 or "at its floor" in out) and errs[-1] < errs[0] / 5 and again < errs[0] / 5, \

@@ -266,3 +266,25 @@ def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still
     assert again["controllers"] == six and again["warnings"] == res[6]["warnings"]
     with pytest.raises(ValueError, match="no resonance"):
         check_first_mode(SimulatedRunner(bare), dict(model, linear=dict(model["linear"], den=[1.0, 3.0, 2.0])))
+    # the verdict as the ident node publishes it (ModelCheck), and the loop that runs the 6 g stage
+    # on that model refuses composite_tuned by it, before a sample
+    import json
+    import math
+    from piezo_feedback.runner import ExperimentRequest, LoopRunner, SimulatedPlant
+    from piezo_ros.conversions import check_to_msg, msg_to_check
+    msg = check_to_msg(res[6], model["model_version"])
+    assert msg_to_check(msg) == dict(res[6], model_version=model["model_version"])
+    runner = LoopRunner(SimulatedPlant(load_stage_profile(str(tmp_path / "p6.yaml"))), model)
+    runner.set_model_check(msg_to_check(msg))
+    sine = json.dumps({"kind": "sine", "frequency_hz": 40.0, "amplitude": 2.0, "offset": 6.0, "duration_s": 0.3})
+    refused = runner.run(ExperimentRequest("composite_tuned", sine))
+    assert refused.status == "refused" and refused.message.startswith(
+        "the model check measured the first mode at %.2f Hz" % res[6]["f_measured_hz"]), refused.message
+    assert runner.run(ExperimentRequest("composite", sine)).success
+    for bad, words in ((dict(within=[True]), "3 controllers, 1 within"),
+                       (dict(f_measured_hz=math.nan), "first modes"), (dict(f_model_hz=0.0), "first modes")):
+        m = check_to_msg(res[6], model["model_version"])
+        for k, v in bad.items():
+            setattr(m, k, v)
+        with pytest.raises(ValueError, match=words):
+            msg_to_check(m)

@@ -141,11 +141,12 @@ def test_a_loop_past_its_tolerance_is_refused_or_trips_and_the_campaign_goes_on(
     md = beyond_markdown(res)
     if policy == "refuse":
         assert refused(tuned) and not tripped(tuned), tuned
-        assert tuned["status"].startswith("composite_tuned refused: the model check measured the first mode at 91.")
-        assert "beyond what composite_tuned's loop tolerates" in tuned["status"]
+        assert "(composite_tuned) refused: the model check measured the first mode at 91." in tuned["status"]
+        assert tuned["loop_message"].startswith("the model check measured the first mode at 91.")
+        assert "beyond what composite_tuned's loop tolerates" in tuned["loop_message"]
         assert not any("fault cleared" in ln for ln in lines)             # nothing ran, nothing to reset
         assert any("| refused |" in ln for ln in md)
-        assert any(ln.startswith("- payload_stale_5g, composite_tuned (sine_100hz): composite_tuned refused")
+        assert any(ln.startswith("- payload_stale_5g, composite_tuned (sine_100hz): the model check measured")
                    for ln in md)
     else:
         assert tripped(tuned) and "following error at sample" in tuned["status"], tuned["status"]

@@ -32,6 +32,8 @@ def fill(msg, rng, depth=0):
             v = "s%d" % rng.integers(0, 10 ** 6)
         elif ty == "sequence<double>":
             v = to_array_d(rng.standard_normal(int(rng.integers(1, 2000))))
+        elif ty == "sequence<string>":
+            v = ["s%d" % x for x in rng.integers(0, 10 ** 6, int(rng.integers(1, 6)))]
         elif ty == "sequence<boolean>":
             v = [bool(x) for x in rng.integers(0, 2, int(rng.integers(1, 2000)))]
         elif ty == "sequence<uint32>":
@@ -63,7 +65,7 @@ def echo():
 
 MSGS = ["ReferenceBlock", "FeedForwardBlock", "TelemetryBlock", "BoucWenParams", "LinearModel", "NotchParams",
         "PIParams", "PiezoModel", "TrackingMetrics", "ExperimentSpec", "LoopSample", "BlockAck",
-        "LearnedCorrection"]   # every one
+        "LearnedCorrection", "ModelCheck"]   # every one
 
 
 @pytest.mark.parametrize("name", MSGS)
@@ -103,7 +105,7 @@ def test_service_round_trip(ros, echo, name):
         ros.destroy_client(cli)
 
 
-@pytest.mark.parametrize("name", ["RunExperiment", "Identify", "LearnReference"])
+@pytest.mark.parametrize("name", ["RunExperiment", "Identify", "LearnReference", "CheckModel"])
 def test_action_round_trip(ros, echo, name):
     import piezo_msgs.action as A
     cls = getattr(A, name)

@@ -140,6 +140,29 @@ def test_sensor_fault_ramps_to_safe_latches_and_needs_reset_and_servo():
     assert runner.run(_request("feedforward"), Recording()).status == "fault"             # the stage is still broken
 
 
+def test_a_model_checks_verdict_refuses_the_loops_it_found_unstable_on_that_model_only():
+    """The verdict (as the ident node's CheckModel publishes it) refuses pi_notch, whose loop it found
+    beyond its tolerance, before a sample; the others run, ignore_model_check runs it, and a new
+    model ends the verdict."""
+    runner = _runner()
+    v = runner.model["model_version"]
+    runner.set_model_check({"model_version": v, "f_model_hz": 95.75, "f_measured_hz": 91.31, "zeta_measured": 0.03,
+                            "shift_pct": -4.637, "order": 2, "warnings": [],
+                            "controllers": {"pi_notch": {"within": False, "tolerance": "-3.9 % to +39.7 %"},
+                                            "composite": {"within": True, "tolerance": "-6.3 % to > +100 %"}}})
+    io = Recording()
+    res = runner.run(_request("pi_notch"), io)
+    assert res.status == "refused" and not io.blocks and not io.specs
+    assert res.message == ("the model check measured the first mode at 91.31 Hz, -4.6 % from model v{}'s 95.75 Hz, "
+                           "beyond what pi_notch's loop tolerates (-3.9 % to +39.7 %): identify again, or use a "
+                           "controller whose loop tolerates it (ignore_model_check runs it anyway)".format(v)), \
+        res.message
+    assert runner.run(_request("composite")).success and runner.run(_request("feedforward")).success
+    assert runner.run(_request("pi_notch", ignore_model_check=True)).success
+    assert runner.offer_model(dict(runner.model, model_version=v + 1))
+    assert runner.run(_request("pi_notch")).success                      # the verdict was on model v
+
+
 @pytest.mark.parametrize("canceled", [True, False])
 def test_cancel_and_shutdown_ramp_to_safe_and_say_where(canceled):
     io = Recording(cancel_after=3) if canceled else Recording(stop_after=3)

@@ -20,11 +20,13 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/LoopSample.msg"
   "msg/BlockAck.msg"
   "msg/LearnedCorrection.msg"
+  "msg/ModelCheck.msg"
   "srv/SetServo.srv"
   "srv/ResetLoop.srv"
   "action/RunExperiment.action"
   "action/Identify.action"
   "action/LearnReference.action"
+  "action/CheckModel.action"
   DEPENDENCIES std_msgs builtin_interfaces
 )
 

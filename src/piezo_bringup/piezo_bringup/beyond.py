@@ -191,7 +191,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
             srow = _stage_row(profile, model, mounted)
             srow["model_file"] = os.path.join("beyond", sname, "model.yaml")      # relative to the run's folder
             if mounted:                     # what a lab would do first: has the first mode moved?
-                srow["model_check"] = s.check_model(model)
+                srow["model_check"] = s.check_model()
             stages.append(srow)
             say("%s: identified order %d, first mode %.2f Hz (truth %.2f Hz), %d notch(es)%s"
                 % (sname, srow["model_order"], srow["first_mode_identified"]["f_n_hz"],
@@ -212,6 +212,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                     except Exception as exc:       # an unstable or unreachable combination is a result too
                         met, status = {"e_pv_um": math.nan, "e_rms_um": math.nan, "e_rms_pct": math.nan}, str(exc)
                         met["loop_status"] = getattr(exc, "status", "")       # "fault": the loop's guard ended it
+                        met["loop_message"] = getattr(exc, "reason", "")
                         if met["loop_status"] == "fault":
                             _recover(s, say)
                     rows.append(dict(stage=sname, reference=ref["name"], controller=ctrl, trial=None, status=status,
@@ -399,7 +400,8 @@ def beyond_markdown(result):
     refusals = {}
     for r in result["beyond"]:
         if refused(r):
-            refusals.setdefault((r["stage"], r["controller"], r["status"]), []).append(r["reference"])
+            refusals.setdefault((r["stage"], r["controller"], r.get("loop_message") or r["status"]),
+                                []).append(r["reference"])
     if refusals:
         lines += ["", "Refused, not run. A model check (made before a stale model's experiments) that finds the first "
                   "mode moved beyond what a controller's loop tolerates refuses that controller: closing its loop "

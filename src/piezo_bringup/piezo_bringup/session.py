@@ -36,11 +36,12 @@ __all__ = ["Session", "ExperimentData", "SessionError"]
 class SessionError(RuntimeError):
     """An experiment or identification the graph refused or could not finish; says why.  ``status``:
     the loop's verdict on an experiment (``fault``: its guard latched a fault -- :meth:`Session.reset`
-    -- ``refused``, ``failed``, ...; "" where it gave none)."""
+    -- ``refused``, ``failed``, ...; "" where it gave none); ``reason``: the loop's own message."""
 
-    def __init__(self, message, status=""):
+    def __init__(self, message, status="", reason=""):
         super().__init__(message)
         self.status = status
+        self.reason = reason
 
 
 @dataclass
@@ -156,7 +157,6 @@ class Session:
         self._callers = {}
         self._services = {}            # service clients by name (on the session's node)
         self.model = None              # the latest model on /piezo/model
-        self.last_check = None         # (model_version, check_model's dict): the latest check of the graph's model
 
     # ---- start and stop ---------------------------------------------------------------------------
     def __enter__(self):
@@ -239,10 +239,9 @@ class Session:
         record the experiment into (the recorder of the graph writes it; the call returns once it
         is closed).  ``quiet``: no progress lines for this call.  ``correction_id``: a learned
         correction (see :meth:`learn`) added to the feed-forward.  A controller whose loop the
-        latest :meth:`check_model` of the graph's model found beyond its tolerance is refused
-        (SessionError, status ``refused``) unless ``ignore_model_check``.
+        latest :meth:`check_model` of the graph's model found beyond its tolerance is refused by
+        the loop (SessionError, status ``refused``) unless ``ignore_model_check``.
         """
-        self._refuse_if_checked_out(controller, ignore_model_check)
         say = (lambda text: None) if quiet else self._say
         from piezo_msgs.action import RunExperiment
         from piezo_ros.common import to_array_d
@@ -251,14 +250,14 @@ class Session:
         bag_path = os.path.abspath(bag) if bag else ""
         goal = RunExperiment.Goal(experiment_id=exp_id, controller=controller, reference_json=ref_json,
                                   samples=to_array_d(samples), settle_s=float(settle_s), bag_path=bag_path,
-                                  correction_id=correction_id)
+                                  correction_id=correction_id, ignore_model_check=bool(ignore_model_check))
         self._collector.expect(exp_id)
         res = self._call(RunExperiment, ACTION_EXPERIMENT, goal, timeout_s,
                          self._experiment_progress(exp_id, say))
         got = self._collector.take(exp_id, 30.0 if res.success else 2.0)
         if not res.success:
             raise SessionError("experiment %s (%s) %s: %s" % (exp_id, controller, res.status or "failed", res.message),
-                               res.status)
+                               res.status, res.message)
         if got is None:
             raise SessionError("experiment %s: no telemetry reached this session" % exp_id)
         fs, (r, uff, ufb, u, y, e, x), flags = got
@@ -325,50 +324,30 @@ class Session:
         self._wait_model(model["model_version"])
         return model
 
-    def check_model(self, model=None, timeout_s=600.0, **settings):
-        """Has the stage's first mode moved since ``model`` (default: the one the graph runs) was
-        identified?  One open-loop noise experiment through the loop node (safe whatever the loop
-        would do), fitted as identification fits; returns :func:`piezo_ident.check.check_first_mode`'s
-        dict (shift in %, which controllers' loops still tolerate it, warnings, each also printed).
-        ``settings``: fields of ``IdentificationSettings`` (default ``check_settings``: a 4 s record)."""
-        from piezo_ident.check import check_first_mode, check_settings
-        from piezo_ident.identify import IdentificationSettings
-        m = model if model is not None else self.model
-        if m is None:
-            raise SessionError("no model to check: identify first, or pass one")
-        s = IdentificationSettings(**dict(check_settings(m), **settings))
-        res = check_first_mode(_SessionRunner(self, timeout_s), m, s)
-        self._say("model check: first mode %.2f Hz, model %.2f Hz (%+.2f %%)"
-                  % (res["f_measured_hz"], res["f_model_hz"], res["shift_pct"]))
-        for w in res["warnings"]:
+    def check_model(self, timeout_s=600.0, **settings):
+        """Has the stage's first mode moved since the model the graph runs was identified?  The
+        ident node's CheckModel action: one open-loop noise experiment through the loop node (safe
+        whatever the loop would do), fitted as identification fits.  Returns
+        :func:`piezo_ident.check.check_first_mode`'s dict plus ``model_version`` (shift in %, which
+        controllers' loops still tolerate it, warnings, each also printed).  From then on, the loop
+        refuses on that model the controllers whose loop does not (until another model is applied;
+        ``ignore_model_check`` of :meth:`run` and :meth:`learn` overrides).  ``settings``: fields of
+        the goal (``noise_duration_s``, default 4 s; ``seed``; ``nperseg``)."""
+        from piezo_msgs.action import CheckModel
+        from piezo_ros.common import ACTION_CHECK_MODEL
+        from piezo_ros.conversions import msg_to_check
+
+        def fb(msg):
+            self._say("model check: %s" % msg.feedback.stage)
+        res = self._call(CheckModel, ACTION_CHECK_MODEL, CheckModel.Goal(**settings), timeout_s, fb)
+        if not res.success:
+            raise SessionError("model check failed: %s" % res.message)
+        chk = msg_to_check(res.check)
+        self._say("model check of model v%d: first mode %.2f Hz, model %.2f Hz (%+.2f %%)"
+                  % (chk["model_version"], chk["f_measured_hz"], chk["f_model_hz"], chk["shift_pct"]))
+        for w in chk["warnings"]:
             self._say("model check: " + w)
-        if self.model is not None and m["model_version"] == self.model["model_version"]:
-            self.last_check = (m["model_version"], res)       # run and learn refuse what it found unstable
-        return res
-
-    def model_check_refusal(self, controller):
-        """Why :meth:`run` and :meth:`learn` refuse ``controller`` now: the latest :meth:`check_model`
-        of the model the graph runs found the first mode moved beyond what that controller's loop
-        tolerates (closing it would be unstable); "" if it did not, or no check of this model was
-        made (a new model clears the verdict)."""
-        if self.last_check is None or self.model is None or self.last_check[0] != self.model["model_version"]:
-            return ""
-        chk = self.last_check[1]
-        c = chk["controllers"].get(controller)
-        if c is None or c["within"]:
-            return ""
-        return ("the model check measured the first mode at %.2f Hz, %+.1f %% from model v%d's %.2f Hz, beyond what "
-                "%s's loop tolerates (%s): identify again, or learn under a controller whose loop tolerates it"
-                % (chk["f_measured_hz"], chk["shift_pct"], self.last_check[0], chk["f_model_hz"], controller,
-                   c["tolerance"]))
-
-    def _refuse_if_checked_out(self, controller, ignore):
-        why = self.model_check_refusal(controller)
-        if why and not ignore:
-            raise SessionError("%s refused: %s (ignore_model_check=True runs it anyway)" % (controller, why),
-                               "refused")
-        if why:
-            self._say("%s run against the model check: %s" % (controller, why))
+        return chk
 
     def learn(self, reference, controller="composite", trials=0, settle_s=0.0, bag_prefix=None, correction_path="",
               gain=0.0, q_cutoff_hz=0.0, timeout_s=1800.0, quiet=False, ignore_model_check=False):
@@ -381,9 +360,8 @@ class Session:
         reference the harmonics where the trials measured the loop with measured / model P_S;
         ``at_floor`` says why learning ended before its last trial at its floor, the node's
         ``stop_at_floor``); the best correction is published, so later experiments can name it
-        (:meth:`run` ``correction_id``).  Refused, as :meth:`run` refuses, for a controller the
-        latest model check found beyond its loop's tolerance, unless ``ignore_model_check``."""
-        self._refuse_if_checked_out(controller, ignore_model_check)
+        (:meth:`run` ``correction_id``).  The loop refuses the trials of a controller the latest
+        model check found beyond its loop's tolerance (learning fails), unless ``ignore_model_check``."""
         from piezo_msgs.action import LearnReference
         say = (lambda text: None) if quiet else self._say
         ref_json, samples = _reference(reference)
@@ -393,7 +371,8 @@ class Session:
                                    settle_s=float(settle_s),
                                    bag_prefix=os.path.abspath(bag_prefix) if bag_prefix else "",
                                    correction_path=os.path.abspath(correction_path) if correction_path else "",
-                                   gain=float(gain), q_cutoff_hz=float(q_cutoff_hz))
+                                   gain=float(gain), q_cutoff_hz=float(q_cutoff_hz),
+                                   ignore_model_check=bool(ignore_model_check))
 
         def fb(msg):
             f = msg.feedback
@@ -527,17 +506,6 @@ class Session:
             self.progress(text)
         elif self.progress:
             print("session: %s" % text, file=sys.stderr, flush=True)
-
-
-class _SessionRunner:
-    """``piezo_ident.identify.ExperimentRunner`` over a session: open-loop experiments of the loop node."""
-
-    def __init__(self, session, timeout_s):
-        self.session, self.timeout_s = session, timeout_s
-
-    def run_voltage(self, v):
-        return self.session.run(np.asarray(v, dtype=float), "open_loop", timeout_s=self.timeout_s,
-                                quiet=True).position_um
 
 
 def _reference(reference):

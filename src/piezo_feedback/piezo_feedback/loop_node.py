@@ -17,8 +17,8 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from piezo_msgs.action import RunExperiment
-from piezo_msgs.msg import (BlockAck, ExperimentSpec, FeedForwardBlock, LearnedCorrection, LoopSample, PiezoModel,
-                            TelemetryBlock)
+from piezo_msgs.msg import (BlockAck, ExperimentSpec, FeedForwardBlock, LearnedCorrection, LoopSample, ModelCheck,
+                            PiezoModel, TelemetryBlock)
 from piezo_msgs.srv import ResetLoop, SetServo
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -27,10 +27,11 @@ from rosgraph_msgs.msg import Clock
 
 from piezo_ros.common import (ACK_QOS, ACTION_EXPERIMENT, BLOCK_QOS, CORRECTION_QOS, LATCHED_QOS, SAMPLE_QOS,
                               SERVICE_RESET, SERVICE_SERVO, SPEC_QOS, TOPIC_CORRECTION, TOPIC_EXPERIMENT,
-                              TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_SAMPLES, TOPIC_BLOCK_ACK, TOPIC_TELEMETRY,
+                              TOPIC_FEEDFORWARD, TOPIC_MODEL, TOPIC_MODEL_CHECK, TOPIC_SAMPLES, TOPIC_BLOCK_ACK,
+                              TOPIC_TELEMETRY,
                               TOPIC_DIAGNOSTICS, ParameterSet, as_numpy, model_from_params, block_acker,
                               diagnostic_name, nodes_up, stage_from_params)
-from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_correction, msg_to_model
+from piezo_ros.conversions import experiment_result_msg, model_to_msg, msg_to_check, msg_to_correction, msg_to_model
 from piezo_ros.flow import ConsumerWindow
 from piezo_ros.lifecycle import guard_change_state
 from piezo_ros.node_main import Worker
@@ -59,6 +60,7 @@ class LoopNode(LifecycleNode):
         self.active = False
         self.deactivating = threading.Event()
         self._model_msg = None                       # a model that came before configure
+        self._check = None                           # a model check's verdict that came before configure
         self.worker = Worker(self, "experiment")     # experiments block; the executor keeps serving
         self.pub_tel = self.create_publisher(TelemetryBlock, TOPIC_TELEMETRY, BLOCK_QOS)
         self.pub_spec = self.create_publisher(ExperimentSpec, TOPIC_EXPERIMENT, SPEC_QOS)
@@ -70,6 +72,7 @@ class LoopNode(LifecycleNode):
         self.create_timer(self.params["diagnostics_period_s"], self._diagnostics)
         io = ReentrantCallbackGroup()
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=io)
+        self.create_subscription(ModelCheck, TOPIC_MODEL_CHECK, self._on_check, LATCHED_QOS, callback_group=io)
         self.consumers = ConsumerWindow(self.params["flow_window_blocks"], self.params["consumer_timeout_s"])
         self.create_subscription(BlockAck, TOPIC_BLOCK_ACK, self._on_ack, ACK_QOS, callback_group=io)
         self._corrections = []                       # corrections that came before configure
@@ -114,6 +117,8 @@ class LoopNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         if self._model_msg is not None:
             self._on_model(self._model_msg)
+        if self._check is not None:
+            self.runner.set_model_check(self._check)
         for c in self._corrections:
             self.runner.offer_correction(c)
         self._corrections = []
@@ -219,6 +224,19 @@ class LoopNode(LifecycleNode):
         except ValueError as exc:
             self.get_logger().error("rejected model message: %s" % exc)
 
+    def _on_check(self, msg):
+        try:
+            chk = msg_to_check(msg)
+        except ValueError as exc:
+            self.get_logger().error("rejected model check: %s" % exc)
+            return
+        refused = [c for c, v in chk["controllers"].items() if not v["within"]]
+        self.get_logger().info("model check of model v%d: first mode %+.2f %%%s" % (
+            chk["model_version"], chk["shift_pct"], "; refused on it: " + ", ".join(refused) if refused else ""))
+        self._check = chk
+        if self.runner is not None:
+            self.runner.set_model_check(chk)
+
     def _on_correction(self, msg):
         try:
             c = msg_to_correction(msg)
@@ -268,7 +286,7 @@ class LoopNode(LifecycleNode):
                              feedforward_timeout_s=self.params["feedforward_timeout_s"],
                              max_experiment_s=self.params["max_experiment_s"])
         req = ExperimentRequest(g.controller, g.reference_json, as_numpy(g.samples), g.settle_s, g.experiment_id,
-                                g.bag_path, g.correction_id, bool(g.return_samples))
+                                g.bag_path, g.correction_id, bool(g.return_samples), bool(g.ignore_model_check))
         io = GoalIO(self, goal_handle)
         res = self.runner.run(req, io, self.feedforward, options)
         if res.status == "fault":

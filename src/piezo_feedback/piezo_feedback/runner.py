@@ -122,6 +122,9 @@ class ExperimentRequest:
     return_samples : bool
         Keep the measured position for the result whatever the reference (learning trials); at
         most ``RETURN_SAMPLES_MAX_S`` long.
+    ignore_model_check : bool
+        Run even a controller the latest model check found unstable on this model
+        (:meth:`LoopRunner.set_model_check`).
     """
 
     controller: str
@@ -132,6 +135,7 @@ class ExperimentRequest:
     bag_path: str = ""
     correction_id: str = ""
     return_samples: bool = False
+    ignore_model_check: bool = False
 
 
 @dataclass(frozen=True)
@@ -734,6 +738,7 @@ class LoopRunner:
         self._counter = itertools.count(1)
         self._used_ids = collections.OrderedDict()   # experiment ids run so far (the newest USED_IDS_KEPT)
         self.corrections = CorrectionStore()   # learned corrections experiments may name
+        self.model_check = None              # the latest model check's verdict (set_model_check)
 
     @property
     def sample_rate_hz(self):
@@ -771,6 +776,26 @@ class LoopRunner:
     def offer_correction(self, correction):
         """Make a learned correction available to experiments (by its id); returns the id."""
         return self.corrections.put(correction)
+
+    def set_model_check(self, check):
+        """The verdict of a model check (``piezo_ident.check.check_first_mode``'s dict with the
+        ``model_version`` it checked; any thread): while that model runs, a controller whose loop it
+        found beyond its tolerance is refused (unless the request ignores the check).  A new model
+        ends the verdict."""
+        self.model_check = check
+
+    def model_check_refusal(self, controller):
+        """Why ``controller`` is refused on the model in use ("" if it is not)."""
+        chk = self.model_check
+        if chk is None or chk["model_version"] != self.model["model_version"]:
+            return ""
+        c = chk["controllers"].get(controller)
+        if c is None or c["within"]:
+            return ""
+        return ("the model check measured the first mode at %.2f Hz, %+.1f %% from model v%d's %.2f Hz, beyond what "
+                "%s's loop tolerates (%s): identify again, or use a controller whose loop tolerates it"
+                % (chk["f_measured_hz"], chk["shift_pct"], chk["model_version"], chk["f_model_hz"], controller,
+                   c["tolerance"]))
 
     def set_guard(self, guard):
         """New guard settings (from the next experiment on)."""
@@ -891,6 +916,9 @@ class LoopRunner:
                     raise PiezoValueError("fault latched (%s): call reset, then set_servo" % self.fault_reason)
                 if exp.config.feedback and not self.servo_on:
                     raise PiezoValueError("servo is off: controller %r needs feedback" % request.controller)
+                why = self.model_check_refusal(request.controller)
+                if why and not request.ignore_model_check:
+                    raise PiezoValueError("%s (ignore_model_check runs it anyway)" % why)
                 if source is not None and self.plant.kind == "bridge":
                     raise PiezoValueError("a bridge streams the feed-forward computed in process")
                 if exp.experiment_id in self._used_ids:

@@ -1,29 +1,35 @@
-"""Identification node: the paper's identification through the graph (Identify action).
+"""Identification node: the paper's identification through the graph (Identify action), and the
+check of a model against the stage as it is now (CheckModel action).
 
 Each excitation (the 1 Hz voltage sine; band-limited white noise through H^-1) runs as an
 open-loop experiment of the loop node (RunExperiment, controller ``open_loop``, the waveform
 in the goal's samples); :func:`piezo_ident.identify.identify` fits the models.  The model
 is written to YAML (its records and fits beside it, ``<model>_records.npz``) and published latched on
 ``/piezo/model`` with the next model version;
-the loop and feed-forward nodes apply it from their next experiment on.
+the loop and feed-forward nodes apply it from their next experiment on.  A check
+(:func:`piezo_ident.check.check_first_mode`: one open-loop noise record of the model the graph runs)
+is answered and published latched on ``/piezo/model_check``; the loop node refuses, on that model,
+the controllers whose loop the check found beyond its tolerance.
 """
 import os
 import threading
 
-from piezo_msgs.action import Identify, RunExperiment
-from piezo_msgs.msg import PiezoModel
+from piezo_msgs.action import CheckModel, Identify, RunExperiment
+from piezo_msgs.msg import ModelCheck, PiezoModel
 from rclpy.action import ActionServer, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.duration import Duration
 from rclpy.node import Node
 
 from piezo_core.model_file import save_model
 from piezo_feedback.loop_analysis import describe_tolerance
 from piezo_ros.client import ActionCaller
-from piezo_ros.common import (ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL, Param, ParameterSet,
-                              as_numpy, to_array_d)
-from piezo_ros.conversions import model_to_msg, msg_to_model
+from piezo_ros.common import (ACTION_CHECK_MODEL, ACTION_EXPERIMENT, ACTION_IDENTIFY, LATCHED_QOS, TOPIC_MODEL,
+                              TOPIC_MODEL_CHECK, Param, ParameterSet, as_numpy, to_array_d)
+from piezo_ros.conversions import check_to_msg, model_to_msg, msg_to_model
 from piezo_ros.node_main import Worker
 
+from .check import check_first_mode, check_settings
 from .identify import ExperimentRunner, IdentificationSettings, identify, save_report
 
 __all__ = ["IdentNode", "GraphRunner", "main"]
@@ -67,18 +73,27 @@ class IdentNode(Node):
         self.cb = ReentrantCallbackGroup()
         self.pub_model = self.create_publisher(PiezoModel, TOPIC_MODEL, LATCHED_QOS)
         self.create_subscription(PiezoModel, TOPIC_MODEL, self._on_model, LATCHED_QOS, callback_group=self.cb)
+        self.pub_check = self.create_publisher(ModelCheck, TOPIC_MODEL_CHECK, LATCHED_QOS)
         self.latest_version = 0
-        self.busy = threading.Lock()
+        self.latest_model = None          # the newest model on /piezo/model: the one a check checks
+        self.busy = threading.Lock()      # one identification or check at a time
         self.worker = Worker(self, "identification")
+
+        def accept(goal):
+            return GoalResponse.REJECT if self.busy.locked() or self.worker.stopping.is_set() else GoalResponse.ACCEPT
         ActionServer(self, Identify, ACTION_IDENTIFY, execute_callback=self._execute, callback_group=self.cb,
-                     goal_callback=lambda g: GoalResponse.REJECT if self.busy.locked() or self.worker.stopping.is_set()
-                     else GoalResponse.ACCEPT)
+                     goal_callback=accept)
+        ActionServer(self, CheckModel, ACTION_CHECK_MODEL, execute_callback=self._execute_check,
+                     callback_group=self.cb, goal_callback=accept)
 
     def _on_model(self, msg):
         try:
-            self.latest_version = max(self.latest_version, msg_to_model(msg)["model_version"])
+            m = msg_to_model(msg)
         except ValueError:
-            pass
+            return
+        if self.latest_model is None or m["model_version"] >= self.latest_model["model_version"]:
+            self.latest_model = m
+        self.latest_version = max(self.latest_version, m["model_version"])
 
     def settings(self, goal):
         kw = dict(loop_delay_samples=self.params["loop_delay_samples"],
@@ -138,6 +153,62 @@ class IdentNode(Node):
             for w in idn.get("warnings", []):
                 self.get_logger().warning("identification: %s" % w)
             return Identify.Result(success=True, message="ok", model=msg, model_path=os.path.abspath(path))
+
+    async def _execute_check(self, goal_handle):
+        # the check runs in the worker thread; the goal's end state and its feedback are set in the
+        # executor's thread (rclpy's action server is not thread-safe)
+        ok, result = await self.worker.run(self._check_blocking, goal_handle)
+        (goal_handle.succeed if ok else goal_handle.abort)()
+        return result
+
+    def _check_blocking(self, goal_handle):
+        def feedback(stage, progress):
+            self.worker.check()                   # shutting down: stop before the record
+            fb = CheckModel.Feedback(stage=stage, progress=float(progress))
+            if self.executor is not None:
+                self.executor.create_task(goal_handle.publish_feedback, fb)
+        with self.busy:
+            goal, model = goal_handle.request, self.latest_model
+            try:
+                if model is None:
+                    raise ValueError("no model on /piezo/model to check")
+                kw = check_settings(model)
+                for field in ("noise_duration_s", "seed", "nperseg"):
+                    if getattr(goal, field):
+                        kw[field] = getattr(goal, field)
+                s = IdentificationSettings(**kw)
+                caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "ident_node_client")
+                try:
+                    chk = check_first_mode(_Reporting(GraphRunner(caller), feedback), model, s)
+                finally:
+                    caller.close()
+                msg = check_to_msg(chk, model["model_version"], self.get_clock().now().to_msg())
+            except (ValueError, RuntimeError, TimeoutError) as exc:
+                self.get_logger().error("model check failed: %s" % exc)
+                return False, CheckModel.Result(success=False, message=str(exc))
+            self.pub_check.publish(msg)
+            # the loop node holds the verdict before the client's next goal can reach it
+            if not self.pub_check.wait_for_all_acked(Duration(seconds=10.0)):
+                self.get_logger().warning("model check: not every subscriber acknowledged the verdict within 10 s")
+            self.get_logger().info("model check of model v%d: first mode %.2f Hz, model %.2f Hz (%+.2f %%)"
+                                   % (model["model_version"], chk["f_measured_hz"], chk["f_model_hz"],
+                                      chk["shift_pct"]))
+            for w in chk["warnings"]:
+                self.get_logger().warning("model check: %s" % w)
+            return True, CheckModel.Result(success=True, message="ok", check=msg)
+
+
+class _Reporting(ExperimentRunner):
+    """A runner that reports (``feedback(stage, progress)``) when the record is measured and fitted."""
+
+    def __init__(self, runner, feedback):
+        self.runner, self.feedback = runner, feedback
+
+    def run_voltage(self, v):
+        self.feedback("measuring", 0.0)
+        y = self.runner.run_voltage(v)
+        self.feedback("fitting", 0.9)
+        return y
 
 
 def main(args=None):

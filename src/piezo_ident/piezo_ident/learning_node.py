@@ -34,12 +34,14 @@ __all__ = ["LearningNode", "GraphTrialRunner", "main"]
 
 class GraphTrialRunner(TrialRunner):
     """Trials as RunExperiment goals of the loop node (``return_samples``); the correction is published
-    on ``/piezo/learned_correction`` before the goal that names it."""
+    on ``/piezo/learned_correction`` before the goal that names it.  ``ignore_model_check``: the
+    trials run even a controller the latest model check found unstable."""
 
     UNKNOWN_RETRY_S = 5.0      # a goal may reach the loop before the correction's message does
 
-    def __init__(self, caller, publish_correction, model, timeout_s=600.0):
+    def __init__(self, caller, publish_correction, model, timeout_s=600.0, ignore_model_check=False):
         self.caller, self.publish, self.model, self.timeout = caller, publish_correction, model, timeout_s
+        self.ignore_model_check = bool(ignore_model_check)
 
     def run_trial(self, request):
         c = request.correction
@@ -48,7 +50,7 @@ class GraphTrialRunner(TrialRunner):
         goal = RunExperiment.Goal(experiment_id=request.experiment_id, controller=request.controller,
                                   reference_json=request.reference_json, settle_s=float(request.settle_s),
                                   bag_path=request.bag_path, correction_id=c.correction_id if c else "",
-                                  return_samples=True)
+                                  return_samples=True, ignore_model_check=self.ignore_model_check)
         end = time.monotonic() + self.UNKNOWN_RETRY_S
         while True:
             res = self.caller.call(goal, self.timeout)
@@ -157,7 +159,8 @@ class LearningNode(Node):
                 prefix = g.bag_prefix
                 caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "learning_node_client")
                 try:
-                    res = ilc.run(GraphTrialRunner(caller, self._publish, model, self.params["trial_timeout_s"]),
+                    res = ilc.run(GraphTrialRunner(caller, self._publish, model, self.params["trial_timeout_s"],
+                                                   g.ignore_model_check),
                                   progress=progress, bag_path=(lambda k: "%s_trial%02d" % (prefix, k)) if prefix
                                   else None, id_prefix="learn%s.%d-%s" % (self.token, self.count, hashlib.sha256(
                                       ilc.reference_json.encode()).hexdigest()[:8]))

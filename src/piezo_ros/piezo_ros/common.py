@@ -12,7 +12,8 @@ __all__ = ["TOPIC_REFERENCE", "TOPIC_FEEDFORWARD", "TOPIC_TELEMETRY", "TOPIC_MOD
            "TOPIC_METRICS", "TOPIC_SAMPLES", "TOPIC_BLOCK_ACK", "ACK_QOS", "block_acker",
            "SAMPLE_TOPIC_RATE_HZ", "SAMPLE_QOS", "TOPIC_LOCKSTEP_MEASUREMENT",
            "TOPIC_LOCKSTEP_COMMAND", "ACTION_EXPERIMENT",
-           "ACTION_IDENTIFY", "ACTION_LEARN", "TOPIC_CORRECTION", "CORRECTION_QOS", "SERVICE_SERVO", "SERVICE_RESET",
+           "ACTION_IDENTIFY", "ACTION_LEARN", "ACTION_CHECK_MODEL", "TOPIC_MODEL_CHECK", "TOPIC_CORRECTION",
+           "CORRECTION_QOS", "SERVICE_SERVO", "SERVICE_RESET",
            "BLOCK_QOS", "LATCHED_QOS", "SPEC_QOS", "to_array_d", "to_array_u32", "as_numpy", "Param", "ParameterSet",
            "STAGE_PARAMS", "stage_from_params", "MODEL_PARAMS", "model_from_params", "Outbox",
            "EarlyMessages", "TOPIC_DIAGNOSTICS", "normalize_namespace", "qualified", "bag_topic", "live_topic",
@@ -35,6 +36,8 @@ TOPIC_LOCKSTEP_COMMAND = "piezo/lockstep/command"           # feedback -> plant,
 ACTION_EXPERIMENT = "piezo/run_experiment"
 ACTION_IDENTIFY = "piezo/identify"
 ACTION_LEARN = "piezo/learn_reference"
+ACTION_CHECK_MODEL = "piezo/check_model"
+TOPIC_MODEL_CHECK = "piezo/model_check"          # ModelCheck, latched: the loop refuses what it found unstable
 TOPIC_CORRECTION = "piezo/learned_correction"   # LearnedCorrection, latched: experiments name them by id
 SERVICE_SERVO = "piezo/set_servo"
 SERVICE_RESET = "piezo/reset"

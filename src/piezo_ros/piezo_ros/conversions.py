@@ -7,6 +7,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from piezo_msgs.action import RunExperiment
 from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LearnedCorrection as LearnedCorrectionMsg, LinearModel,
+                            ModelCheck,
                             LoopSample, NotchParams, PIParams, PiezoModel, TelemetryBlock, TrackingMetrics)
 
 from piezo_core.learned import LearnedCorrection
@@ -15,8 +16,8 @@ from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from .common import as_numpy, to_array_d, to_array_u32
 
 __all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg", "experiment_result_msg",
-           "time_msg", "stamp_ns", "sample_time_ns", "run_start_ns", "run_order", "decimation", "loop_sample_msgs",
-           "loop_samples_cdr"]
+           "check_to_msg", "msg_to_check", "time_msg", "stamp_ns", "sample_time_ns", "run_start_ns", "run_order",
+           "decimation", "loop_sample_msgs", "loop_samples_cdr"]
 
 
 def _pi_msg(m, key):
@@ -176,6 +177,38 @@ def msg_to_correction(msg):
     if c.correction_id != msg.correction_id:
         raise ValueError("LearnedCorrection %r: its content hashes to %s" % (msg.correction_id, c.correction_id))
     return c
+
+
+def check_to_msg(check, model_version, stamp=None):
+    """ModelCheck message of ``piezo_ident.check.check_first_mode``'s dict for model ``model_version``."""
+    names = list(check["controllers"])
+    msg = ModelCheck(model_version=int(model_version), f_model_hz=float(check["f_model_hz"]),
+                     f_measured_hz=float(check["f_measured_hz"]), zeta_measured=float(check["zeta_measured"]),
+                     shift_pct=float(check["shift_pct"]), order=int(check["order"]), controllers=names,
+                     within=[bool(check["controllers"][n]["within"]) for n in names],
+                     tolerance=[str(check["controllers"][n]["tolerance"]) for n in names],
+                     warnings=[str(w) for w in check["warnings"]])
+    if stamp is not None:
+        msg.stamp = stamp
+    return msg
+
+
+def msg_to_check(msg):
+    """The check's dict (as ``check_first_mode`` returns it, plus ``model_version``) of a ModelCheck
+    message; ValueError if it is malformed."""
+    n = len(msg.controllers)
+    if len(msg.within) != n or len(msg.tolerance) != n:
+        raise ValueError("ModelCheck: %d controllers, %d within, %d tolerance" % (n, len(msg.within),
+                                                                                  len(msg.tolerance)))
+    vals = (msg.f_model_hz, msg.f_measured_hz, msg.shift_pct)
+    if not all(np.isfinite(v) for v in vals) or msg.f_model_hz <= 0 or msg.f_measured_hz <= 0:
+        raise ValueError("ModelCheck of model v%d: first modes %r Hz, shift %r %%"
+                         % (msg.model_version, (msg.f_model_hz, msg.f_measured_hz), msg.shift_pct))
+    return {"model_version": int(msg.model_version), "f_model_hz": msg.f_model_hz, "f_measured_hz": msg.f_measured_hz,
+            "zeta_measured": msg.zeta_measured, "shift_pct": msg.shift_pct, "order": int(msg.order),
+            "controllers": {c: {"within": bool(w), "tolerance": t}
+                            for c, w, t in zip(msg.controllers, msg.within, msg.tolerance)},
+            "warnings": list(msg.warnings)}
 
 
 def experiment_result_msg(res, stamp=None, run_start_ns=None):
