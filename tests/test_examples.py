@@ -127,6 +127,39 @@ def _alive(pid):
     return not open("/proc/%d/stat" % pid).read().split()[2] == "Z"
 
 
+def _a_model_checks_verdict_refuses_through_the_graph(ros, s):
+    """A verdict on /piezo/model_check (as the ident node's CheckModel publishes it) for the model the
+    graph runs: the loop refuses pi_notch before a sample and says so in its diagnostics (WARN);
+    ignore_model_check runs it; a malformed verdict is rejected and the one before stays."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from piezo_bringup.session import SessionError
+    from piezo_core.signals import Sine
+    from piezo_msgs.msg import ModelCheck
+    from piezo_ros.common import LATCHED_QOS
+    diags = []
+    sub = ros.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diags.extend(m.status), 50)
+    pub = ros.create_publisher(ModelCheck, "/piezo/model_check", LATCHED_QOS)
+    try:
+        verdict = ModelCheck(model_version=s.model["model_version"], f_model_hz=95.75, f_measured_hz=91.31,
+                             zeta_measured=0.03, shift_pct=-4.637, order=2, controllers=["pi_notch", "composite"],
+                             within=[False, True], tolerance=["-3.9 % to +39.7 %", "-6.3 % to > +100 %"])
+        pub.publish(verdict)
+        assert wait_for(lambda: any(d.name == "piezo/loop" and d.level == DiagnosticStatus.WARN
+                                    and "the model check refuses pi_notch on model v7" in d.message for d in diags), 30)
+        pub.publish(ModelCheck(model_version=s.model["model_version"], controllers=["pi_notch"], within=[]))
+        sine = Sine(40.0, 2.0, 6.0, duration_s=0.3)
+        with pytest.raises(SessionError) as no:
+            s.run(sine, "pi_notch", quiet=True)
+        assert no.value.status == "refused" and no.value.reason.startswith(
+            "the model check measured the first mode at 91.31 Hz, -4.6 % from model v7's 95.75 Hz, beyond what "
+            "pi_notch's loop tolerates (-3.9 % to +39.7 %)"), no.value.reason
+        assert s.run(sine, "composite", quiet=True).success
+        assert s.run(sine, "pi_notch", quiet=True, ignore_model_check=True).success
+    finally:
+        ros.destroy_publisher(pub)
+        ros.destroy_subscription(sub)
+
+
 def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path):
     from piezo_bringup.launcher import Launcher
     from piezo_bringup.session import Session, SessionError
@@ -169,6 +202,7 @@ def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path
             assert [x for x in tel.specs if x.experiment_id == "after-apply"][0].model_version == 7
             assert r2.metrics.e_rms_um != r.metrics.e_rms_um                  # another PI: other samples
             tel.close()
+            _a_model_checks_verdict_refuses_through_the_graph(ros, s)
             with pytest.raises(ValueError, match="does not exceed"):
                 s.apply_model(m)
         assert all(p.poll() is None for p in la.procs.values())          # not the session's to stop

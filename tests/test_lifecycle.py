@@ -138,13 +138,23 @@ def test_a_lost_transition_request_or_answer_is_recovered(ros, tmp_path):
         la.wait_ready(60, activate=False)
         with Lossy(ros, "loop_node", spin=False) as lc:
             assert lc.state() == "unconfigured" and lc.asked_again == {"state": 1, "transition": 0}
+            # What the counters must say whatever the machine's load: a request never sent can only be
+            # recovered by sending it again; an answer dropped by the state showing the transition
+            # done (or, if the node had not yet taken it a second later, by sending it again). On an
+            # idle machine that is exactly 1 request again, then 1 and 1 answers lost; under load a
+            # slow answer also counts as lost (seen in CI: configure's), which is why these are bounds.
             lc.change("configure")
-            assert lc.state() == "inactive" and lc.asked_again["transition"] == 1 and lc.answers_lost == 0
+            assert lc.state() == "inactive" and lc.asked_again["transition"] >= 1
+
+            def recovered():
+                return lc.answers_lost + lc.asked_again["transition"]
+            before = recovered()
             lc.change("activate")
-            assert lc.state() == "active" and lc.asked_again["transition"] == 1 and lc.answers_lost == 1
+            assert lc.state() == "active" and recovered() >= before + 1
             assert run_experiment(ros, "after-losses", "composite", dict(SINE, duration_s=0.6), settle_s=0.1).success
+            before = recovered()
             lc.change("deactivate")
-            assert lc.state() == "inactive" and lc.answers_lost == 2
+            assert lc.state() == "inactive" and recovered() >= before + 1
             with pytest.raises(RuntimeError, match="refused to activate in state finalized"):
                 lc.change("shutdown")
                 lc.change("activate")

@@ -176,6 +176,7 @@ class LoopNode(LifecycleNode):
         """piezo/loop: the lifecycle state and the monitor -- the watcher watched (a monitor that was up
         and is gone leaves nobody checking the telemetry)."""
         st = DiagnosticStatus(name=diagnostic_name(self, "piezo/loop"), hardware_id="piezo_loop")
+        refused = self.runner.refused_by_model_check() if self.runner is not None else []
         name = self.params["watch_monitor"]
         if name and name in nodes_up(self):
             if self.monitor_gone:
@@ -188,10 +189,16 @@ class LoopNode(LifecycleNode):
             st.level, st.message = DiagnosticStatus.ERROR, "monitor gone: %s (nobody checks the telemetry)" % name
         elif self.runner is not None and self.runner.fault_reason:
             st.level, st.message = DiagnosticStatus.ERROR, "fault latched: %s" % self.runner.fault_reason
+        elif refused:
+            st.level = DiagnosticStatus.WARN
+            st.message = "%s; the model check refuses %s on model v%d (first mode %+.1f %%)" % (
+                self.state, ", ".join(refused), self.runner.model["model_version"],
+                self.runner.model_check["shift_pct"])
         else:
             st.level, st.message = DiagnosticStatus.OK, "%s%s" % (
                 self.state, "; monitor %s %s" % (name, "up" if self.monitor_seen else "not seen yet") if name else "")
-        st.values = [KeyValue(key="state", value=self.state), KeyValue(key="monitor", value=name or "none")]
+        st.values = [KeyValue(key="state", value=self.state), KeyValue(key="monitor", value=name or "none"),
+                     KeyValue(key="refused_by_model_check", value=", ".join(refused) or "none")]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)

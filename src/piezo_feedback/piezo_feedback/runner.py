@@ -784,6 +784,10 @@ class LoopRunner:
         ends the verdict."""
         self.model_check = check
 
+    def refused_by_model_check(self):
+        """The controllers the latest model check refuses on the model in use (sorted)."""
+        return sorted(c for c in (self.model_check or {}).get("controllers", {}) if self.model_check_refusal(c))
+
     def model_check_refusal(self, controller):
         """Why ``controller`` is refused on the model in use ("" if it is not)."""
         chk = self.model_check
