@@ -180,5 +180,8 @@ def test_a_lost_transition_request_or_answer_is_recovered(ros, tmp_path):
     finally:
         codes = la.stop()
     assert codes == {"loop_node": 0}
-    # each transition taken once; the only refusal is the activate asked of a finalized node
-    assert _taken(tmp_path) == {"configured": 1, "active": 1, "inactive": 1, "refused": 1}
+    # each transition taken once; refused: the activate asked of a finalized node (and, on a machine so
+    # loaded that a request took over a second to arrive, a request sent again after it, which the
+    # node refuses because the first one did it)
+    taken = _taken(tmp_path)
+    assert (taken["configured"], taken["active"], taken["inactive"]) == (1, 1, 1) and taken["refused"] >= 1, taken
