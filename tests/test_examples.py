@@ -155,6 +155,15 @@ def _a_model_checks_verdict_refuses_through_the_graph(ros, s):
             "pi_notch's loop tolerates (-3.9 % to +39.7 %)"), no.value.reason
         assert s.run(sine, "composite", quiet=True).success
         assert s.run(sine, "pi_notch", quiet=True, ignore_model_check=True).success
+        # a real check (the ident node's CheckModel: the paper's stage on the paper's model) replaces it
+        with pytest.raises(ValueError, match="unknown setting.s. noise_band_hz"):
+            s.check_model(noise_band_hz=100.0)
+        chk = s.check_model()
+        assert chk["model_version"] == 7 and abs(chk["shift_pct"]) < 0.5, chk
+        assert all(c["within"] for c in chk["controllers"].values()) and chk["warnings"] == []
+        n = len(diags)
+        assert s.run(sine, "pi_notch", quiet=True).success
+        assert wait_for(lambda: any(d.name == "piezo/loop" and d.level == DiagnosticStatus.OK for d in diags[n:]), 30)
     finally:
         ros.destroy_publisher(pub)
         ros.destroy_subscription(sub)

@@ -337,6 +337,11 @@ class Session:
         from piezo_ros.common import ACTION_CHECK_MODEL
         from piezo_ros.conversions import msg_to_check
 
+        known = ("noise_duration_s", "seed", "nperseg")
+        unknown = sorted(set(settings) - set(known))
+        if unknown:
+            raise ValueError("check_model: unknown setting(s) %s (known: %s)" % (", ".join(unknown), ", ".join(known)))
+
         def fb(msg):
             self._say("model check: %s" % msg.feedback.stage)
         res = self._call(CheckModel, ACTION_CHECK_MODEL, CheckModel.Goal(**settings), timeout_s, fb)
