@@ -286,7 +286,8 @@ def tripped(row):
 
 
 def refused(row):
-    """Was this row's experiment not run: refused by the model check (or by the loop node)?"""
+    """Was this row's experiment not run: refused by the loop (by a model check's verdict, or for
+    another reason its ``loop_message`` gives)?"""
     return row.get("loop_status") == "refused"
 
 
@@ -403,10 +404,10 @@ def beyond_markdown(result):
             refusals.setdefault((r["stage"], r["controller"], r.get("loop_message") or r["status"]),
                                 []).append(r["reference"])
     if refusals:
-        lines += ["", "Refused, not run. A model check (made before a stale model's experiments) that finds the first "
-                  "mode moved beyond what a controller's loop tolerates refuses that controller: closing its loop "
-                  "would be unstable (the campaign's `beyond.model_check: warn` runs it anyway, for its guard to "
-                  "trip):", ""]
+        lines += ["", "Refused, not run, with the loop's reason. A model check (made before a stale model's "
+                  "experiments) that finds the first mode moved beyond what a controller's loop tolerates makes the "
+                  "loop refuse that controller: closing its loop would be unstable (the campaign's "
+                  "`beyond.model_check: warn` runs it anyway, for its guard to trip):", ""]
         lines += ["- %s, %s (%s): %s" % (st, ctrl, ", ".join(refs), why) for (st, ctrl, why), refs in refusals.items()]
     warned = [x for x in result["learning"] if x.get("warnings")]
     if warned:

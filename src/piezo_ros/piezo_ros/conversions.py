@@ -7,8 +7,8 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from piezo_msgs.action import RunExperiment
 from piezo_msgs.msg import (BoucWenParams, ExperimentSpec, LearnedCorrection as LearnedCorrectionMsg, LinearModel,
-                            ModelCheck,
-                            LoopSample, NotchParams, PIParams, PiezoModel, TelemetryBlock, TrackingMetrics)
+                            LoopSample, ModelCheck, NotchParams, PIParams, PiezoModel, TelemetryBlock,
+                            TrackingMetrics)
 
 from piezo_core.learned import LearnedCorrection
 from piezo_core.model_file import SCHEMA_VERSION, validate_model
