@@ -236,7 +236,7 @@ def test_predicted_mode_shift_tolerance_holds_on_the_simulated_stage(tmp_path):
         except RuntimeError as exc:
             outcome[frac] = str(exc)
     assert outcome[0.8] == "ran"
-    assert "following error" in outcome[1.35] or "sensor fault" in outcome[1.35], outcome[1.35]
+    assert any(w in outcome[1.35] for w in ("growing error", "following error", "sensor fault")), outcome[1.35]
 
 
 def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still_hold(tmp_path):

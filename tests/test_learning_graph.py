@@ -118,7 +118,7 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
 def test_a_loop_past_its_tolerance_is_refused_or_trips_and_the_campaign_goes_on(ros, tmp_path, policy):
     """payload_stale_5g through the graph: the model check finds composite_tuned's loop past its
     tolerance. The campaign refuses it (model_check: refuse, the default); or runs it (warn) and its
-    following-error guard trips it on the 100 Hz sine, and the campaign resets the loop. Either way
+    growth guard trips it on the 100 Hz sine while its error is small, and the campaign resets the loop. Either way
     composite and learning under it run next, and the report marks the row and lists its reason."""
     from piezo_bringup.beyond import beyond_markdown, refused, run_beyond, tripped
     from piezo_bringup.campaign import load_campaign_config
@@ -149,8 +149,9 @@ def test_a_loop_past_its_tolerance_is_refused_or_trips_and_the_campaign_goes_on(
         assert any(ln.startswith("- payload_stale_5g, composite_tuned (sine_100hz): the model check measured")
                    for ln in md)
     else:
-        assert tripped(tuned) and "following error at sample" in tuned["status"], tuned["status"]
-        assert any("fault cleared (following error" in ln for ln in lines)
+        assert tripped(tuned) and "growing error at sample" in tuned["status"], tuned["status"]
+        assert "strongest near 9" in tuned["loop_message"], tuned["loop_message"]      # the moved mode, 91 Hz
+        assert any("fault cleared (growing error" in ln for ln in lines)
         assert any("| tripped |" in ln for ln in md)
         assert any(ln.startswith("- payload_stale_5g, sine_100hz, composite_tuned: ") for ln in md)
     assert by["composite"]["status"] == "ok" and not tripped(by["composite"])

@@ -185,9 +185,9 @@ def test_repeatable_error_against_its_closed_form():
         repeatable_error(e, 0, P, np.zeros(n, dtype=bool))
 
 
-@pytest.mark.parametrize("bit, kind", [(8, "sensor fault"), (512, "following error")])
+@pytest.mark.parametrize("bit, kind", [(8, "sensor fault"), (512, "following error"), (1024, "growing error")])
 def test_the_monitors_tally_ends_its_metrics_at_a_latched_fault(bit, kind):
-    """From the first sample flagged SENSOR_FAULT or FOLLOWING_ERROR on nothing is measured, and the
+    """From the first sample flagged SENSOR_FAULT, FOLLOWING_ERROR or GROWING_ERROR on nothing is measured, and the
     tally names which it was (the monitor's alarm text)."""
     from piezo_bringup.monitor_node import ExperimentTally
     from piezo_core.metrics import e_pv, e_rms

@@ -15,11 +15,13 @@ loop_node:                     # loop-node parameters of the campaign's graph
   # no-notch `pi` limit-cycles in the discrete loop and drives the reading to the ADC rail; the
   # default guard trips on that (at about sample 14,800), as it would on hardware, and Table 1 needs
   # the row.  NaN/inf and stuck readings still trip.  For the same row the following-error guard
-  # is off here (the loop node's default, 6 um rms over 50 ms, trips it 0.15 s into the 40 Hz sine);
-  # the beyond-the-paper graphs run with it on (beyond.loop_node).
+  # is off here (the loop node's default, 6 um rms over 50 ms, trips it 0.15 s into the 40 Hz sine),
+  # and so is the growth guard (its default trips it 0.5-0.6 s in, at 1.7-2.7 um rms); the
+  # beyond-the-paper graphs run with both on (beyond.loop_node).
   sensor_min_um: -25.0
   sensor_max_um: 25.0
   following_error_um: 0.0
+  growth_factor: 0.0
 references:
   - {name: sine_40hz, kind: sine, frequencies_hz: [40.0], table: 1}
   - {name: multisine_10_50hz, kind: multisine, frequencies_hz: [10.0, 20.0, 30.0, 40.0, 50.0], table: 1}
@@ -38,6 +40,7 @@ paper_loop_analysis:           # Figs. 10-11
 beyond:                        # beyond the paper (piezo_bringup.beyond)
   loop_node:                   # over the campaign's loop_node parameters above
     following_error_um: 6.0    # the loop node's default: an unstable loop trips, servo off, ramped to 0 V
+    growth_factor: 2.0         # the loop node's default: one that diverges slowly trips while its error is small
   # A stage run on a model identified in another state is checked first (Session.check_model, in
   # open loop); a controller whose loop the check finds beyond its tolerance is refused there
   # (refuse), or run anyway, for its guard to trip (warn).
@@ -82,7 +85,7 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
           runs_with: {payload: {payload_kg: 0.003}}
           why: "a 3 g sample mounted after identification (first mode -2.9 %)"
         # 5 g: the first mode -4.7 % (91.3 Hz), composite_tuned's loop past its tolerance (the model
-        # check refuses it; with model_check: warn its following-error guard trips it), composite's
+        # check refuses it; with model_check: warn its growth guard trips it), composite's
         # within: what learning had diverged on before it learnt the lead-in from what repeats
         # (README, "Learning from a stale model").
         - name: payload_stale_5g

@@ -264,7 +264,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                     "; " + why if why else "", "".join("; warning: " + w for w in res.warnings)))
     from piezo_feedback.loop_params import PARAMS
     loop = dict(cfg.get("loop_node", {}), **c.get("loop_node", {}))
-    guard = {k: loop.get(k, PARAMS[k].default) for k in ("following_error_um", "following_error_window_s")}
+    keys = ("following_error_um", "following_error_window_s", "growth_factor", "growth_span_s")
+    guard = {k: loop.get(k, PARAMS[k].default) for k in keys}
     return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode,
             "guard": guard, "model_check": policy}
@@ -272,8 +273,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
 
 def _recover(session, say):
     """After an experiment the loop's guard may have ended: reset the loop and switch its servo on
-    again (a latched fault -- a following-error trip -- would refuse every experiment after it; without
-    one the reset changes nothing)."""
+    again (a latched fault -- a following-error or growth trip -- would refuse every experiment after
+    it; without one the reset changes nothing)."""
     try:
         session.reset(servo_on=True)
     except Exception as exc:                 # the next experiment says what is wrong
@@ -393,10 +394,13 @@ def beyond_markdown(result):
     trips = [r for r in result["beyond"] if tripped(r)]
     if trips:
         g = result.get("guard", {})
+        growth = g.get("growth_factor", 0.0)
         lines += ["", "Tripped: the loop's guard (its following-error check: the rms of reference - measurement over "
-                  "%g ms above %g um; or a sensor fault) switched the servo off and ramped the output to the safe "
+                  "%g ms above %g um;%s or a sensor fault) switched the servo off and ramped the output to the safe "
                   "voltage; the loop was reset for the next experiment:" % (
-                      1e3 * g.get("following_error_window_s", math.nan), g.get("following_error_um", math.nan)), ""]
+                      1e3 * g.get("following_error_window_s", math.nan), g.get("following_error_um", math.nan),
+                      " its growth check: what does not repeat of the error growing x%g over %g s, an unstable loop "
+                      "while its error is small;" % (growth, g.get("growth_span_s", math.nan)) if growth else ""), ""]
         lines += ["- %s, %s, %s: %s" % (r["stage"], r["reference"], r["controller"], r["status"]) for r in trips]
     refusals = {}
     for r in result["beyond"]:

@@ -168,8 +168,13 @@ def main(argv=None):
     ap.add_argument("--stage-profile", default=None, help="stage profile name or YAML (default: the config's)")
     ap.add_argument("--beyond", default="quick", choices=("quick", "full", "none"),
                     help="the beyond-the-paper part: quick (default, ~1 min), full (every profile) or none")
+    ap.add_argument("--model-check", default=None, choices=("refuse", "warn"),
+                    help="a stale model's loops the model check finds unstable: refused (the config's default) or "
+                         "run anyway, for their guard to trip (warn)")
     a = ap.parse_args(argv)
     cfg = load_campaign_config(a.config)
+    if a.model_check:
+        cfg["beyond"]["model_check"] = a.model_check
     out = run_campaign(a.out, cfg, a.params_file, a.stage_profile, a.beyond)
     print("campaign: done -> %s" % out)
     return 0

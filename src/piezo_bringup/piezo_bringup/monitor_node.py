@@ -6,12 +6,12 @@ an alarm at once (log ERROR + diagnostics ERROR) -- accumulates ``error_um`` aft
 window, and on the last block publishes TrackingMetrics (e_pv, e_rms, max |e|) on
 ``/piezo/metrics``.  ``/diagnostics`` (1 Hz): telemetry completeness, saturation, slew
 limiting, feed-forward underruns, loop overruns (real-time mode), sensor faults, following-error
-trips.
+and growth trips.
 
-A sensor fault (``FLAG_SENSOR_FAULT``) or a following-error trip (``FLAG_FOLLOWING_ERROR``) is an
-alarm at once (ERROR); the metrics then cover the samples before it only.  ``watch_nodes`` lists
-the nodes of the graph (the launcher sets it): one that was up and is gone is an ERROR on
-``piezo/graph`` naming it, within one period.
+A sensor fault (``FLAG_SENSOR_FAULT``), a following-error trip (``FLAG_FOLLOWING_ERROR``) or a
+growth trip (``FLAG_GROWING_ERROR``) is an alarm at once (ERROR); the metrics then cover the
+samples before it only.  ``watch_nodes`` lists the nodes of the graph (the launcher sets it): one
+that was up and is gone is an ERROR on ``piezo/graph`` naming it, within one period.
 """
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -29,7 +29,7 @@ from piezo_ros.conversions import EARLIER, LATER, SAME, run_order, run_start_ns,
 __all__ = ["MonitorNode", "ExperimentTally", "main"]
 
 F = TelemetryBlock
-FAULT_BITS = F.FLAG_SENSOR_FAULT | F.FLAG_FOLLOWING_ERROR     # the loop's guard latched a fault there
+FAULT_BITS = F.FLAG_SENSOR_FAULT | F.FLAG_FOLLOWING_ERROR | F.FLAG_GROWING_ERROR   # the loop's guard latched a fault
 KEEP_EXPERIMENTS = 256          # announcements and tallies kept (the oldest go)
 
 
@@ -47,8 +47,8 @@ class ExperimentTally:
         self.lost_blocks = 0
         self.accumulator = MetricsAccumulator(self.settle)      # constant memory, whatever the length
         self.flag_counts = {F.FLAG_SATURATED: 0, F.FLAG_SLEW_LIMITED: 0, F.FLAG_FF_UNDERRUN: 0, F.FLAG_SENSOR_FAULT: 0,
-                            F.FLAG_OVERRUN: 0, F.FLAG_FOLLOWING_ERROR: 0}
-        self.fault_sample = None     # first sample flagged SENSOR_FAULT or FOLLOWING_ERROR
+                            F.FLAG_OVERRUN: 0, F.FLAG_FOLLOWING_ERROR: 0, F.FLAG_GROWING_ERROR: 0}
+        self.fault_sample = None     # first sample flagged SENSOR_FAULT, FOLLOWING_ERROR or GROWING_ERROR
         self.fault_kind = ""
         self.done = False
 
@@ -71,7 +71,9 @@ class ExperimentTally:
         hit = np.flatnonzero((flags & FAULT_BITS) | ~np.isfinite(error))
         if hit.size and self.fault_sample is None:      # no metrics from a fault (or a non-finite error) on
             self.fault_sample = first + int(hit[0])
-            self.fault_kind = "following error" if flags[hit[0]] & F.FLAG_FOLLOWING_ERROR else "sensor fault"
+            f = flags[hit[0]]
+            self.fault_kind = ("following error" if f & F.FLAG_FOLLOWING_ERROR else
+                               "growing error" if f & F.FLAG_GROWING_ERROR else "sensor fault")
         lo = max(self.settle - first, 0)
         hi = error.size if self.fault_sample is None else max(min(self.fault_sample - first, error.size), 0)
         if lo < hi:
@@ -218,6 +220,7 @@ class MonitorNode(Node):
                          KeyValue(key="sensor_fault_samples", value=str(t.flag_counts[F.FLAG_SENSOR_FAULT])),
                          KeyValue(key="following_error_samples",
                                   value=str(t.flag_counts[F.FLAG_FOLLOWING_ERROR])),
+                         KeyValue(key="growing_error_samples", value=str(t.flag_counts[F.FLAG_GROWING_ERROR])),
                          KeyValue(key="loop_overrun_samples", value=str(t.flag_counts[F.FLAG_OVERRUN]))]
             if st.level == DiagnosticStatus.OK and (t.flag_counts[F.FLAG_SATURATED] or t.flag_counts[F.FLAG_FF_UNDERRUN]
                                                     or t.flag_counts[F.FLAG_OVERRUN]):

@@ -25,6 +25,14 @@ In closed loop the guard also watches the loop itself:
                    limit cycle at the voltage limits), a stage
                    that no longer responds as its model says;
                    0 disables the check
+``growth``         what does not repeat of the error grows        at the end of the window where
+                   geometrically (``growth_factor`` over          the rule holds (one block
+                   ``growth_span_s``): an unstable loop while     later in the loop)
+                   its error is still far below the following-
+                   error limit; :mod:`piezo_feedback.growth`,
+                   watched block by block by the experiment
+                   runner, which latches it with
+                   :meth:`SensorGuard.trip`; 0 disables it
 =================  =============================================  ==============================
 
 From the faulty sample on the fault is latched (until the loop is reset; :meth:`SensorGuard.trip`
@@ -32,7 +40,7 @@ latches a stop from outside the same way): feedback and
 feed-forward are ignored and the command ramps from its last value to ``safe_voltage_v`` at
 ``safe_slew_v_per_s`` (bounded, and inside the command range), then stays there.  Those samples
 carry ``SENSOR_FAULT | SERVO_OFF`` (a following error: ``FOLLOWING_ERROR | SERVO_OFF``; a stop:
-``SERVO_OFF``) and, while ramping, ``SAFE_RAMP``.  Digital piezo controllers
+``SERVO_OFF``; growth: ``GROWING_ERROR | SERVO_OFF``) and, while ramping, ``SAFE_RAMP``.  Digital piezo controllers
 behave so: high voltage goes to a safe level on a fatal error and never comes back by itself.
 """
 import math
@@ -47,11 +55,11 @@ from piezo_core.validation import (PiezoValueError, require_finite, require_int_
 
 __all__ = ["GuardParams", "SensorGuard", "GuardArrays", "guard_check", "guard_state_load", "guard_state_store",
            "safe_ramp", "soft_limit", "FAULT_NAMES", "FAULT_NONE", "FAULT_NONFINITE", "FAULT_RANGE", "FAULT_STUCK",
-           "FAULT_STOP", "FAULT_FOLLOWING", "describe_fault", "following_check"]
+           "FAULT_STOP", "FAULT_FOLLOWING", "FAULT_GROWTH", "describe_fault", "following_check"]
 
-FAULT_NONE, FAULT_NONFINITE, FAULT_RANGE, FAULT_STUCK, FAULT_STOP, FAULT_FOLLOWING = 0, 1, 2, 3, 4, 5
+FAULT_NONE, FAULT_NONFINITE, FAULT_RANGE, FAULT_STUCK, FAULT_STOP, FAULT_FOLLOWING, FAULT_GROWTH = range(7)
 FAULT_NAMES = {FAULT_NONE: "none", FAULT_NONFINITE: "nonfinite", FAULT_RANGE: "range", FAULT_STUCK: "stuck",
-               FAULT_STOP: "stop", FAULT_FOLLOWING: "following"}
+               FAULT_STOP: "stop", FAULT_FOLLOWING: "following", FAULT_GROWTH: "growth"}
 _FAULT_TEXT = {FAULT_NONFINITE: "measurement not finite (NaN/inf)",
                FAULT_RANGE: "measurement out of the sensor range",
                FAULT_STUCK: "measurement stuck (identical samples)"}
@@ -98,6 +106,12 @@ class GuardParams:
         The time constant of the exponential window the rms is taken over, s (default 50 ms: on
         ``paper_stage`` a 10 um step under ``pi_notch`` peaks at 2.2 um rms, while the paper's
         no-notch PI trips 0.15 s into a 40 Hz sine, as its limit cycle builds up).
+    growth_factor : float
+        Closed loop: the growth over ``growth_span_s`` of the error's non-repeating part that, rising
+        in 8 of 10 windows and 4 times above its floor, trips the servo off
+        (:mod:`piezo_feedback.growth`; > 1, or 0: no check; default 2).
+    growth_span_s : float
+        The span that growth is judged over, s (default 0.5 s; its windows are a tenth of it).
     """
 
     y_min_um: float = -24.9
@@ -110,6 +124,8 @@ class GuardParams:
     soft_max_um: float = math.inf
     following_error_um: float = 6.0
     following_error_window_s: float = 0.05
+    growth_factor: float = 2.0
+    growth_span_s: float = 0.5
 
     def __post_init__(self):
         f = object.__setattr__
@@ -136,6 +152,14 @@ class GuardParams:
         if w * self.sample_rate_hz < 1.0:
             raise PiezoValueError("guard following_error_window %g s is shorter than one sample" % w)
         f(self, "following_error_window_s", w)
+        g = require_finite("guard growth_factor", self.growth_factor)
+        if not (g == 0.0 or g > 1.0):
+            raise PiezoValueError("guard growth_factor must be > 1 (or 0: off), got %r" % g)
+        f(self, "growth_factor", g)
+        span = require_positive("guard growth_span [s]", self.growth_span_s)
+        if span * self.sample_rate_hz < 10:
+            raise PiezoValueError("guard growth_span %g s is shorter than ten samples" % span)
+        f(self, "growth_span_s", span)
 
     @classmethod
     def for_stage(cls, stage_params, **changes):
@@ -166,6 +190,9 @@ def describe_fault(code, at_sample):
         return "no fault"
     if code == FAULT_STOP:
         return "stopped at sample %d" % at_sample
+    if code == FAULT_GROWTH:
+        return ("growing error at sample %d: what does not repeat of the error grew geometrically (an unstable "
+                "loop)" % at_sample)
     if code == FAULT_FOLLOWING:
         return ("following error at sample %d: the rms tracking error exceeded the guard's limit (an unstable "
                 "loop, or a stage that no longer responds as its model says)" % at_sample)
@@ -189,11 +216,13 @@ class SensorGuard:
         self.gs[:] = 0.0
         self.gs[GS_YLAST] = math.nan
 
-    def trip(self, sample_index):
-        """Latch a stop from outside (a node gone, shutdown): from the next sample the command ramps
-        to the safe voltage exactly as after a sensor fault."""
+    def trip(self, sample_index, code=FAULT_STOP):
+        """Latch a stop from outside (a node gone, shutdown; ``code`` FAULT_GROWTH: the growth guard):
+        from the next sample the command ramps to the safe voltage exactly as after a sensor fault."""
+        if code not in (FAULT_STOP, FAULT_GROWTH):
+            raise PiezoValueError("a trip from outside is FAULT_STOP or FAULT_GROWTH, got %r" % (code,))
         if self.fault == FAULT_NONE:
-            self.gs[GS_FAULT] = FAULT_STOP
+            self.gs[GS_FAULT] = code
             self.gs[GS_AT] = sample_index
 
     fault = StateField("gs", GS_FAULT, "latched fault code (0: none)", int)
@@ -268,12 +297,14 @@ def soft_limit(gp, r):
 def safe_ramp(gp, u_min, u_max, u_prev, fault):
     """One sample of the ramp to the safe voltage after latched ``fault``: (u, flags).
 
-    Flags: SERVO_OFF; SENSOR_FAULT after a sensor fault, FOLLOWING_ERROR after a following error
-    (none more after a stop from outside); SAFE_RAMP while ramping."""
+    Flags: SERVO_OFF; SENSOR_FAULT after a sensor fault, FOLLOWING_ERROR after a following error,
+    GROWING_ERROR after growth (none more after a stop from outside); SAFE_RAMP while ramping."""
     if fault == FAULT_STOP:
         f = flags.SERVO_OFF
     elif fault == FAULT_FOLLOWING:
         f = flags.SERVO_OFF | flags.FOLLOWING_ERROR
+    elif fault == FAULT_GROWTH:
+        f = flags.SERVO_OFF | flags.GROWING_ERROR
     else:
         f = _FAULT_FLAGS
     target = min(max(gp[GP_SAFE_V], u_min), u_max)

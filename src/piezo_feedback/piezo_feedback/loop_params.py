@@ -59,6 +59,10 @@ PARAMS = {
                                      "fault, servo off and output ramped to the safe voltage, um (0: off)",
                                 (0.0, 1e6)),
     "following_error_window_s": Param(0.05, "time constant of the exponential window of that rms, s", (0.001, 60.0)),
+    "growth_factor": Param(2.0, "closed loop: the growth over growth_span_s of the error's non-repeating part "
+                                "(rising in 8 of 10 windows, 4 times its floor) that latches a fault: an unstable "
+                                "loop while its error is small; > 1, 0: off", (0.0, 1e6)),
+    "growth_span_s": Param(0.5, "the span that growth is judged over, s", (0.01, 600.0)),
 }
 
 
@@ -70,4 +74,5 @@ def guard_from(values, stage):
                        safe_voltage_v=values["safe_voltage_v"], safe_slew_v_per_s=values["safe_slew_v_per_s"],
                        sample_rate_hz=stage.sample_rate_hz, soft_min_um=values["soft_min_um"],
                        soft_max_um=values["soft_max_um"], following_error_um=values["following_error_um"],
-                       following_error_window_s=values["following_error_window_s"])
+                       following_error_window_s=values["following_error_window_s"],
+                       growth_factor=values["growth_factor"], growth_span_s=values["growth_span_s"])

@@ -21,11 +21,12 @@ Feed-forward comes from a source with ``block(first, n, deadline) -> (r, u_ff, e
 from elsewhere, e.g. the feed-forward node; late ones are waited for in simulation, underruns in
 real time).  Both give identical samples.
 
-Every early end -- a sensor fault (latched: servo off until :meth:`LoopRunner.reset` and
-:meth:`LoopRunner.set_servo`), a cancel, a shutdown, feed-forward that is late, wrong or gone --
-ramps the output to the guard's safe voltage at its bounded slew first; the blocks up to the end
-of the ramp are delivered.  Identification and learning trials use the same runner (see
-``piezo_ident.identify.SimulatedRunner``).
+Every early end -- a sensor fault or a loop that diverges (the kernel's following-error check,
+or the growth guard, :mod:`piezo_feedback.growth`, which watches the telemetry here: latched, servo
+off until :meth:`LoopRunner.reset` and :meth:`LoopRunner.set_servo`), a cancel, a shutdown,
+feed-forward that is late, wrong or gone -- ramps the output to the guard's safe voltage at its
+bounded slew first; the blocks up to the end of the ramp are delivered.  Identification and
+learning trials use the same runner (see ``piezo_ident.identify.SimulatedRunner``).
 """
 import collections
 import hashlib
@@ -44,7 +45,8 @@ from piezo_core.validation import PiezoValueError, require_finite
 from piezo_feedforward.experiment import ExperimentFeedForward, reference_summary, signal_from_spec, warm_up
 
 from .controller_config import controller_config
-from .guard import GuardParams
+from .growth import GrowthGuard
+from .guard import FAULT_GROWTH, FAULT_STOP, GuardParams
 from .kernel import MODE_CLOSED, MODE_OPEN, ClosedLoop, LoopRecord
 from .notch import notch_sos
 
@@ -261,15 +263,20 @@ class ExperimentIO:
 
 @dataclass(frozen=True)
 class Stop:
-    """Why an experiment ends early; ``canceled``: the client asked."""
+    """Why an experiment ends early; ``canceled``: the client asked; ``fault``: the loop itself is
+    the fault (the growth guard): latched as a guard's fault is."""
 
     reason: str
     canceled: bool = False
+    fault: bool = False
 
 
-def stop_check(io):
-    """A callable ``sample -> Stop or None`` from an :class:`ExperimentIO`."""
+def stop_check(io, growth=None):
+    """A callable ``sample -> Stop or None`` from an :class:`ExperimentIO` and the experiment's
+    :class:`GrowthGuard` (None: not watched)."""
     def check(sample):
+        if growth is not None and growth.tripped:
+            return Stop(growth.tripped, fault=True)
         if io.canceled():
             return Stop("canceled at sample %d" % sample, True)
         why = io.stopping()
@@ -392,10 +399,11 @@ class _BufferedSource:
 class TelemetrySink:
     """Collects a plant's records into blocks of ``block_size``, hands them to ``io`` in order, and
     keeps what the result needs in constant memory (the metrics accumulated, flags, counts), and
-    the position of ``samples`` runs (identification's records, as long as the goal's samples)."""
+    the position of ``samples`` runs (identification's records, as long as the goal's samples);
+    ``growth`` (a :class:`GrowthGuard`, or None) sees every error delivered."""
 
-    def __init__(self, experiment, io):
-        self.exp, self.io = experiment, io
+    def __init__(self, experiment, io, growth=None):
+        self.exp, self.io, self.growth = experiment, io, growth
         total = experiment.total
         self.metrics = MetricsAccumulator(experiment.spec["settle_samples"])
         self.nonfinite_at = None   # the first sample whose error is not finite (no metrics from there on)
@@ -434,6 +442,8 @@ class TelemetrySink:
         a, n, total = rec.first_sample, len(rec), self.exp.total
         m = max(0, min(n, total - a))
         e = rec.error_um[:m]
+        if self.growth is not None:
+            self.growth.add(a, e, rec.flags[:m])
         if self.nonfinite_at is None:
             bad = np.flatnonzero(~np.isfinite(e))
             if bad.size:                             # a sensor fault: the experiment ends without metrics
@@ -549,8 +559,8 @@ class SimulatedPlant(Plant):
                     r, uff, extra = source.block(first, n, deadline)
                 except FeedForwardError as exc:                      # late, wrong or gone
                     why = Stop(str(exc))
-            if why is not None:
-                loop.guard.trip(loop.sample_index)       # from now on: ramp to the safe voltage, then hold
+            if why is not None:                          # from now on: ramp to the safe voltage, then hold
+                loop.guard.trip(loop.sample_index, FAULT_GROWTH if why.fault else FAULT_STOP)
                 r, uff = np.full(n, r_hold), np.zeros(n)
             rec = loop.run(r, uff, experiment.mode)
             r_hold = float(r[-1])
@@ -944,13 +954,15 @@ class LoopRunner:
         base = dict(experiment_id=exp.experiment_id, controller=exp.config.name, reference=kind,
                     frequencies_hz=freqs, amplitude_um=amplitude, n_samples=exp.total)
         src = InProcessFeedForward(exp) if source is None else source.source(exp, options)
-        sink = TelemetrySink(exp, io)
         guard = self.guard                        # the settings of this experiment, whatever changes meanwhile
+        growth = GrowthGuard.for_experiment(exp.signal, exp.mode == MODE_CLOSED, guard.growth_factor,
+                                            guard.growth_span_s)
+        sink = TelemetrySink(exp, io, growth)
         try:
             io.wait_ready()
             self.plant.configure(exp)
             io.announce(exp.spec)
-            out = self.plant.run(exp, src, sink, stop_check(io), guard, options)
+            out = self.plant.run(exp, src, sink, stop_check(io, growth), guard, options)
         except (TimeoutError, RuntimeError, ValueError) as exc:
             return ExperimentResult("failed", str(exc), samples_received=sink.samples_in_experiment,
                                     flags_seen=sink.flags_seen, **base)
@@ -960,6 +972,11 @@ class LoopRunner:
         common = dict(base, samples_received=sink.samples_in_experiment, flags_seen=sink.flags_seen,
                       lost_blocks=out.lost_blocks, details=out.details)
         how = self.plant.safe_stop_text(guard, sink.done)
+        if not out.fault and growth is not None and growth.tripped:      # latched until reset, as a fault is
+            if out.stop is None or not out.stop.fault:                   # it tripped in the last block
+                how = "the experiment had ended (%d samples recorded)" % sink.done
+            self.latch_fault(growth.tripped)
+            return ExperimentResult("fault", "%s; servo off, %s" % (growth.tripped, how), **common)
         if out.fault:                                # latched until reset
             self.latch_fault(out.fault)
             return ExperimentResult("fault", "%s; servo off, %s" % (out.fault, how), **common)

@@ -10,6 +10,7 @@ uint32 FLAG_SAFE_RAMP = 64       # output ramping to the safe voltage after a fa
 uint32 FLAG_OVERRUN = 128        # real-time mode: this block finished later than one block behind its time
 uint32 FLAG_LEARNED_CLIPPED = 256  # the learned feed-forward correction (ILC) was clipped here at the range or slew
 uint32 FLAG_FOLLOWING_ERROR = 512  # servo off: the rms following error exceeded the loop guard's limit
+uint32 FLAG_GROWING_ERROR = 1024   # servo off: the growth guard found the error growing (an unstable loop)
 
 std_msgs/Header header
 string experiment_id
