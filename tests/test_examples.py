@@ -185,6 +185,19 @@ def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path
             with pytest.raises(SessionError, match="unknown controller") as bad:
                 s.run(Sine(40.0, 2.0, 6.0, duration_s=0.1), "magic")
             assert bad.value.status == "refused"
+            # the loop's parameters, as ros2 param get / set: an int for a float, a refusal with the
+            # node's reason (the one before stays), a read-only one, an unknown one
+            assert s.get_parameters("loop_node", "growth_factor", "plant") == {"growth_factor": 2.0, "plant": "sim"}
+            assert s.set_parameters("loop_node", growth_factor=3) == {"growth_factor": 3.0}
+            with pytest.raises(SessionError, match="growth_factor must be > 1") as low:
+                s.set_parameters("loop_node", growth_factor=0.5)
+            assert low.value.status == "refused" and s.get_parameters("loop_node", "growth_factor") == {
+                "growth_factor": 3.0}
+            with pytest.raises(SessionError, match="refused plant: Trying to set a read-only parameter"):
+                s.set_parameters("loop_node", plant="bridge")
+            with pytest.raises(SessionError, match="loop_node has no parameter magic$"):
+                s.get_parameters("loop_node", "growth_factor", "magic")
+            assert s.set_parameters("loop_node", growth_factor=2.0) == {"growth_factor": 2.0}
             # the paper's PI without its notch is unstable: the following-error guard trips, latched
             with pytest.raises(SessionError, match="following error at sample") as trip:
                 s.run(Sine(40.0, 2.0, 6.0, duration_s=1.0, ramp_s=0.1), "pi", experiment_id="unstable")

@@ -147,6 +147,9 @@ def test_where_the_guard_applies_and_its_settings_are_checked():
     assert GrowthGuard.for_experiment(sig(kind="sine", frequency_hz=1.0, amplitude=1.0), True, 2.0,
                                       0.5) is None                          # a period longer than a quarter
     assert GuardParams(growth_factor=0.0).growth_factor == 0.0
+    for lag, window, factor in ((0, W, 2.0), (500, 0, 2.0), (500, W, 1.0), (500, W, math.nan)):
+        with pytest.raises(PiezoValueError, match="growth guard needs"):
+            GrowthGuard(lag, window, factor, FS)
     for bad, words in ((dict(growth_factor=1.0), "growth_factor must be > 1"),
                        (dict(growth_factor=math.nan), "growth_factor"),
                        (dict(growth_span_s=0.0), "growth_span"), (dict(growth_span_s=1e-4), "ten samples")):
@@ -251,4 +254,16 @@ def test_the_growth_guard_stops_a_live_bridge_target(stale):
     k = int(res.message.split()[4].rstrip(":"))
     f = io.cat("flags")
     assert f.size > k and not np.any(f & (flags.SERVO_OFF | flags.SENSOR_FAULT | flags.GROWING_ERROR))
+    assert runner.fault_reason.startswith("growing error") and not runner.servo_on
+
+
+def test_growth_found_in_the_last_block_is_still_a_latched_fault(stale):
+    """One block of the whole experiment: the guard sees it only as it is delivered, after the last
+    sample ran; the answer is still a fault, latched, and says the experiment had ended."""
+    st = load_stage_profile(stale)
+    runner = LoopRunner(SimulatedPlant(st), default_model_dict())
+    res = runner.run(ExperimentRequest("composite", json.dumps(SINE), settle_s=0.8),
+                     options=RunOptions(block_size=36000))
+    assert res.status == "fault" and res.message.startswith("growing error at sample "), res.message
+    assert res.message.endswith("servo off, the experiment had ended (36000 samples recorded)"), res.message
     assert runner.fault_reason.startswith("growing error") and not runner.servo_on

@@ -302,6 +302,52 @@ class Session:
             raise SessionError("servo %s refused: %s" % ("on" if enable else "off", res.message))
         return res.message
 
+    # ---- node parameters (what ros2 param get / set do) --------------------------------------------
+    def get_parameters(self, node, *names, timeout_s=10.0):
+        """Values of ``names`` of the graph's ``node`` (e.g. ``"loop_node"``), as a dict; raises
+        SessionError naming the ones the node does not have."""
+        from rcl_interfaces.msg import ParameterType
+        from rcl_interfaces.srv import GetParameters, ListParameters
+        from rclpy.parameter import parameter_value_to_python
+        if not names:
+            raise ValueError("name at least one parameter")
+        res = self._service(GetParameters, "%s/get_parameters" % node, GetParameters.Request(names=list(names)),
+                            timeout_s)
+        if len(res.values) != len(names):        # rclpy answers nothing at all if one is not declared
+            known = set(self._service(ListParameters, "%s/list_parameters" % node, ListParameters.Request(),
+                                      timeout_s).result.names)
+            unknown = [n for n in names if n not in known] or list(names)
+        else:
+            unknown = [n for n, v in zip(names, res.values) if v.type == ParameterType.PARAMETER_NOT_SET]
+        if unknown:
+            raise SessionError("%s has no parameter %s" % (node, ", ".join(unknown)), status="refused")
+        return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
+
+    def set_parameters(self, node, timeout_s=10.0, **values):
+        """Set parameters of the graph's ``node`` as ``ros2 param set`` does (e.g.
+        ``set_parameters("loop_node", growth_factor=3.0)``: guard settings apply from the next
+        experiment); an int given for a float parameter is taken as a float.  Returns the values now
+        set; raises SessionError with the node's reasons if it refuses any (a read-only one, out of
+        its range, a guard setting that does not hold; each parameter is set on its own, as ros2
+        param set does, so the ones accepted stay)."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+        if not values:
+            raise ValueError("give at least one parameter")
+        current = self.get_parameters(node, *values, timeout_s=timeout_s)
+        msgs = []
+        for name, v in values.items():
+            if isinstance(current[name], float) and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            msgs.append(Parameter(name, value=v).to_parameter_msg())
+        res = self._service(SetParameters, "%s/set_parameters" % node, SetParameters.Request(parameters=msgs),
+                            timeout_s)
+        refused = ["%s: %s" % (n, r.reason or "refused") for n, r in zip(values, res.results) if not r.successful]
+        if refused:
+            raise SessionError("%s refused %s" % (node, "; ".join(refused)), status="refused",
+                               reason="; ".join(refused))
+        return self.get_parameters(node, *values, timeout_s=timeout_s)
+
     def identify(self, model_path=None, timeout_s=900.0, **settings):
         """The identification through the loop (Identify action of the ident node); returns the
         model dict, which the graph applies from its next experiment on.  ``settings``: fields of

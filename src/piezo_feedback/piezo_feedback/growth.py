@@ -27,7 +27,7 @@ A step, a fade-in or a change of the reference raises d once and then lets it de
 rise, not eight.  Chirps and recorded references are not watched: their error may grow by design.
 Over the 384 bags of the full campaign of stop 28 (every stage, reference, controller and learning
 trial) the rule with ``factor`` 2 and ``span`` 0.5 s trips exactly on the 7 runs of
-``composite_tuned`` on that stale 5 g model, 0.4-1.1 s into them, and on the paper's no-notch PI
+``composite_tuned`` on that stale 5 g model, 0.56-1.17 s into them, and on the paper's no-notch PI
 (whose row runs with its guards off); on nothing else.
 
 A learned correction that has learnt a growing transient (learning a stale model's lead-in
@@ -42,6 +42,7 @@ import math
 
 import numpy as np
 from piezo_core import flags as F
+from piezo_core.validation import PiezoValueError
 
 from .ilc import period_samples
 
@@ -72,7 +73,8 @@ class GrowthGuard:
         self.lag, self.window, self.factor = int(lag), int(window), float(factor)
         self.fs = float(sample_rate_hz)
         if self.lag < 1 or self.window < 1 or not self.factor > 1.0:
-            raise ValueError("growth guard needs lag >= 1, window >= 1 and factor > 1")
+            raise PiezoValueError("growth guard needs lag >= 1, window >= 1 and factor > 1, got %r, %r, %r"
+                                  % (lag, window, factor))
         self._tail = np.zeros(0)              # the last `lag` errors before the next block
         self._sum, self._count = 0.0, 0       # of d^2 in the window being filled
         self._last = np.zeros(self.window)    # d of the last full window (its spectrum, at a trip)
