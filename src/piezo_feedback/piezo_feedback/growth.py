@@ -28,7 +28,8 @@ rise, not eight.  Chirps and recorded references are not watched: their error ma
 Over the 384 bags of the full campaign of stop 28 (every stage, reference, controller and learning
 trial) the rule with ``factor`` 2 and ``span`` 0.5 s trips exactly on the 7 runs of
 ``composite_tuned`` on that stale 5 g model, 0.56-1.17 s into them, and on the paper's no-notch PI
-(whose row runs with its guards off); on nothing else.
+(whose row runs with its guards off); on nothing else (``bench/growth_over_bags.py`` replays a
+campaign's bags through this class).
 
 A learned correction that has learnt a growing transient (learning a stale model's lead-in
 ringing, ``learn_lead_in``) drives such an oscillation too: its trial trips, and learning stops
