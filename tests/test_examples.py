@@ -169,6 +169,36 @@ def _a_model_checks_verdict_refuses_through_the_graph(ros, s):
         ros.destroy_subscription(sub)
 
 
+def _a_loop_requiring_a_measured_model_waits_for_its_check(ros, s, m):
+    """require_model_check set at run time: model v7, checked, runs; a saved model applied (v8) runs
+    open loop only -- its closed loops refused with the reason, the loop's diagnostics WARN -- until
+    the model check measures it."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from piezo_bringup.session import SessionError
+    from piezo_core.signals import Sine
+    sine = Sine(40.0, 2.0, 6.0, duration_s=0.3)
+    assert s.set_parameters("loop_node", require_model_check=True) == {"require_model_check": True}
+    try:
+        assert s.run(sine, "composite", quiet=True).success                 # v7 has its check's verdict
+        assert s.apply_model(dict(m, model_version=8))["model_version"] == 8
+        diags = []
+        sub = ros.create_subscription(DiagnosticArray, "/diagnostics", lambda d: diags.extend(d.status), 50)
+        try:
+            assert wait_for(lambda: any(d.name == "piezo/loop" and d.level == DiagnosticStatus.WARN
+                                        and "model v8 not measured against the stage" in d.message for d in diags), 30)
+        finally:
+            ros.destroy_subscription(sub)
+        with pytest.raises(SessionError, match="model v8 has not been measured against the stage") as no:
+            s.run(sine, "composite", quiet=True)
+        assert no.value.status == "refused"
+        assert s.run(sine, "feedforward", quiet=True).success
+        chk = s.check_model()
+        assert chk["model_version"] == 8 and chk["basis"] == "check" and abs(chk["shift_pct"]) < 0.5, chk
+        assert s.run(sine, "composite", quiet=True).success
+    finally:
+        s.set_parameters("loop_node", require_model_check=False)
+
+
 def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path):
     from piezo_bringup.launcher import Launcher
     from piezo_bringup.session import Session, SessionError
@@ -227,6 +257,7 @@ def test_session_attaches_to_a_running_graph_and_leaves_it_running(ros, tmp_path
             _a_model_checks_verdict_refuses_through_the_graph(ros, s)
             with pytest.raises(ValueError, match="does not exceed"):
                 s.apply_model(m)
+            _a_loop_requiring_a_measured_model_waits_for_its_check(ros, s, m)
         assert all(p.poll() is None for p in la.procs.values())          # not the session's to stop
     finally:
         codes = la.stop()

@@ -137,18 +137,29 @@ def test_multi_process_equals_single_process_equals_kernel(ros, tmp_path):
 
 
 def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_path):
+    """Identification through the graph; the loop requires a model measured against the stage
+    (require_model_check): nothing closes the loop on the paper's stated model it starts with, and the
+    identified model's verdict (basis "identification", shift 0) comes with it, so its loops run."""
     from piezo_core.model_file import load_model
     from piezo_msgs.action import Identify
+    from piezo_msgs.msg import ModelCheck
+    from piezo_ros.common import LATCHED_QOS
     from piezo_bringup.launcher import Launcher
     tel = Telemetry(ros)
+    verdicts = []
+    sub = ros.create_subscription(ModelCheck, "/piezo/model_check", verdicts.append, LATCHED_QOS)
     model_path = str(tmp_path / "identified.yaml")
     bag_dir = tmp_path / "ident_bags"
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
-        la.start("loop_node", {"min_telemetry_subscribers": 2})        # the recorder and this test
+        la.start("loop_node", {"min_telemetry_subscribers": 2, "require_model_check": True})   # the recorder, this test
         la.start("recorder_node")
         la.start("ident_node", {"model_path": model_path, "bag_dir": str(bag_dir)})
         la.wait_ready(60)
+        no = run_experiment(ros, "unmeasured", "composite")
+        assert no.status == "refused" and no.message.startswith(
+            "model v0 has not been measured against the stage since it was applied, and this loop closes only on "
+            "one that has (require_model_check)"), no.message
         fb = []
         cli = ActionCaller(Identify, "/piezo/identify", "piezo_test")
         res = cli.call(Identify.Goal(iterations=40), 600, feedback=lambda m: fb.append(m.feedback))
@@ -162,6 +173,11 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         assert model["model_version"] == res.model.model_version >= 1
         assert model["bouc_wen"]["fitness"] <= 0.02
         assert model["linear"]["f_n_hz"] == pytest.approx(95.76, rel=0.01)
+        assert wait_for(lambda: any(v.model_version == model["model_version"] for v in verdicts), 10)
+        v, = [v for v in verdicts if v.model_version == model["model_version"]]
+        assert v.basis == "identification" and v.shift_pct == 0.0 and all(v.within) and not v.warnings
+        assert v.f_measured_hz == v.f_model_hz == pytest.approx(model["linear"]["f_n_hz"], rel=1e-9)
+        assert sorted(v.controllers) == ["composite", "composite_tuned", "pi_notch"]
         r = run_experiment(ros, "after-ident", "composite_tuned")    # needs pi_tuned: only the new model has it
         assert r.success, r.message
         assert wait_for(lambda: any(s.experiment_id == "after-ident" for s in tel.specs), 20), \
@@ -172,6 +188,7 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         bags = sorted(bag_dir.iterdir(), key=lambda p: int(p.name.rsplit("-", 1)[1]))
         assert len(bags) == 7 and wait_for(lambda: all((b / "metadata.yaml").exists() for b in bags), 30)
     finally:
+        ros.destroy_subscription(sub)
         tel.close()
         la.stop()
     # re-identify from the bags alone: the first 1 Hz record and the last white-noise record (the one

@@ -281,7 +281,21 @@ def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still
     assert refused.status == "refused" and refused.message.startswith(
         "the model check measured the first mode at %.2f Hz" % res[6]["f_measured_hz"]), refused.message
     assert runner.run(ExperimentRequest("composite", sine)).success
-    for bad, words in ((dict(within=[True]), "3 controllers, 1 within"),
+    # the verdict of the model's own identification: what the bare stage's check found, at shift 0
+    from piezo_ident.check import identification_verdict
+    own = identification_verdict(model)
+    assert own["basis"] == "identification" and res[0]["basis"] == "check"
+    assert own["shift_pct"] == 0.0 and own["f_measured_hz"] == own["f_model_hz"]
+    assert own["f_model_hz"] == pytest.approx(model["linear"]["f_n_hz"], rel=1e-9)
+    assert own["f_model_hz"] == res[0]["f_model_hz"] and own["order"] == len(model["linear"]["den"]) - 1
+    assert own["controllers"] == res[0]["controllers"] and own["warnings"] == []
+    assert msg_to_check(check_to_msg(own, 4)) == dict(own, model_version=4)
+    with pytest.raises(ValueError, match="no resonance in the model"):
+        identification_verdict(dict(model, linear=dict(model["linear"], den=[1.0, 3.0, 2.0])))
+    old = check_to_msg(res[6], model["model_version"])
+    old.basis = ""                                        # a publisher from before the field: a check
+    assert msg_to_check(old)["basis"] == "check"
+    for bad, words in ((dict(within=[True]), "3 controllers, 1 within"), (dict(basis="guess"), "basis 'guess' is none"),
                        (dict(f_measured_hz=math.nan), "first modes"), (dict(f_model_hz=0.0), "first modes")):
         m = check_to_msg(res[6], model["model_version"])
         for k, v in bad.items():

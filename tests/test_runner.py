@@ -8,6 +8,7 @@ import pytest
 
 from piezo_core import flags
 from piezo_core.model_file import default_model_dict
+from piezo_core.validation import PiezoValueError
 from piezo_core.stage import SimulatedStage, load_stage_profile
 from piezo_feedback.controller_config import controller_config
 from piezo_feedback.guard import GuardParams
@@ -161,6 +162,42 @@ def test_a_model_checks_verdict_refuses_the_loops_it_found_unstable_on_that_mode
     assert runner.run(_request("pi_notch", ignore_model_check=True)).success
     assert runner.offer_model(dict(runner.model, model_version=v + 1))
     assert runner.run(_request("pi_notch")).success                      # the verdict was on model v
+
+
+def test_a_loop_that_requires_a_measured_model_runs_an_unmeasured_one_open_loop_only():
+    """require_model_check: closed loops are refused, before a sample, on a model no verdict has
+    measured (the paper's stated model it starts with, a model offered later); open loop and
+    feed-forward run (the check itself runs open loop); a verdict of that version -- its
+    identification's or a check's -- lets them run; ignore_model_check runs them anyway."""
+    runner = _runner(require_model_check=True)
+    v = runner.model["model_version"]
+    io = Recording()
+    res = runner.run(_request("composite"), io)
+    assert res.status == "refused" and not io.blocks and not io.specs
+    assert res.message == (
+        "model v%d has not been measured against the stage since it was applied, and this loop closes only on one "
+        "that has (require_model_check): run the model check (Session.check_model, the ident node's CheckModel "
+        "action, in open loop) or identify the stage again (ignore_model_check runs it anyway)" % v), res.message
+    for c in ("pi", "pi_notch", "composite_tuned"):
+        assert runner.run(_request(c)).status == "refused"
+    assert runner.run(_request("feedforward")).success
+    assert runner.run(_request("open_loop", {"kind": "samples"}, samples=np.full(2000, 1.0))).success
+    assert runner.run(_request("composite", ignore_model_check=True)).success
+    verdict = {"model_version": v, "f_model_hz": 95.76, "f_measured_hz": 95.76, "zeta_measured": 0.03,
+               "shift_pct": 0.0, "order": 2, "warnings": [], "basis": "identification",
+               "controllers": {"composite": {"within": True, "tolerance": "-6.3 % to > +100 %"}}}
+    runner.set_model_check(dict(verdict, model_version=v + 1))         # another version's verdict
+    assert runner.model_unchecked() and runner.run(_request("composite")).status == "refused"
+    runner.set_model_check(verdict)
+    assert not runner.model_unchecked() and runner.run(_request("composite")).success
+    assert runner.run(_request("pi_notch")).success          # measured: a loop the verdict holds no tolerance of too
+    assert runner.offer_model(dict(runner.model, model_version=v + 2))
+    assert runner.model_unchecked()                          # the next experiment's model: offered, not measured
+    assert "model v%d has not been measured" % (v + 2) in runner.run(_request("composite")).message
+    runner.set_guard(GuardParams.for_stage(runner.plant.stage))                         # the default: off
+    assert runner.run(_request("composite")).success
+    with pytest.raises(PiezoValueError, match="require_model_check must be true or false"):
+        GuardParams(require_model_check="yes")
 
 
 @pytest.mark.parametrize("canceled", [True, False])

@@ -22,6 +22,9 @@ loop_node:                     # loop-node parameters of the campaign's graph
   sensor_max_um: 25.0
   following_error_um: 0.0
   growth_factor: 0.0
+  # Close a loop only on a model measured against the stage: its identification through the graph,
+  # or the model check of a stage run on a model identified before (beyond: payload_stale*).
+  require_model_check: true
 references:
   - {name: sine_40hz, kind: sine, frequencies_hz: [40.0], table: 1}
   - {name: multisine_10_50hz, kind: multisine, frequencies_hz: [10.0, 20.0, 30.0, 40.0, 50.0], table: 1}

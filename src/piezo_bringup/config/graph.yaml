@@ -18,6 +18,7 @@
     bridge_port: 47800
     bridge_key_file: ""            # the bridge's pre-shared key (protocol v2); the launcher makes one for the emulator
     bridge_allow_v1: false         # unauthenticated protocol v1: loopback only, when explicitly allowed
+    require_model_check: false     # true: close loops only on a model identified or checked against the stage (hardware)
 /**/reference_node:
   ros__parameters:
     blocks_per_tick: 50

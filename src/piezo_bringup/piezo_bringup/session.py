@@ -377,8 +377,10 @@ class Session:
         :func:`piezo_ident.check.check_first_mode`'s dict plus ``model_version`` (shift in %, which
         controllers' loops still tolerate it, warnings, each also printed).  From then on, the loop
         refuses on that model the controllers whose loop does not (until another model is applied;
-        ``ignore_model_check`` of :meth:`run` and :meth:`learn` overrides).  ``settings``: fields of
-        the goal (``noise_duration_s``, default 4 s; ``seed``; ``nperseg``)."""
+        ``ignore_model_check`` of :meth:`run` and :meth:`learn` overrides); a loop node with
+        ``require_model_check`` closes loops on a model only once it has such a verdict (from this
+        check, or from the model's identification through the graph: ``basis``).  ``settings``: fields
+        of the goal (``noise_duration_s``, default 4 s; ``seed``; ``nperseg``)."""
         from piezo_msgs.action import CheckModel
         from piezo_ros.common import ACTION_CHECK_MODEL
         from piezo_ros.conversions import msg_to_check
@@ -460,7 +462,8 @@ class Session:
         """Publish ``model`` on /piezo/model (latched): the loop and feed-forward nodes apply it from
         their next experiment on.  Its ``model_version`` must exceed the one in use; ``renumber``:
         raise it to the next version if it does not (a saved model applied to a new graph).
-        Returns the model as applied."""
+        Returns the model as applied.  Nothing has measured it against the stage yet: a loop node with
+        ``require_model_check`` runs it open loop only until :meth:`check_model` has."""
         from piezo_core.model_file import validate_model
         from piezo_ros.conversions import model_to_msg
         m = validate_model(model)

@@ -112,6 +112,11 @@ class GuardParams:
         (:mod:`piezo_feedback.growth`; > 1, or 0: no check; default 2).
     growth_span_s : float
         The span that growth is judged over, s (default 0.5 s; its windows are a tenth of it).
+    require_model_check : bool
+        Close a loop only on a model that has been measured against the stage since it was applied:
+        by its own identification, or by a model check (``piezo_ident.check``).  A model loaded from
+        a file or sent by a client -- the paper's stated one at start, yesterday's identification --
+        runs open loop only, until a check measures it (default False: every model runs).
     """
 
     y_min_um: float = -24.9
@@ -126,9 +131,14 @@ class GuardParams:
     following_error_window_s: float = 0.05
     growth_factor: float = 2.0
     growth_span_s: float = 0.5
+    require_model_check: bool = False
 
     def __post_init__(self):
         f = object.__setattr__
+        if not isinstance(self.require_model_check, (bool, np.bool_)):
+            raise PiezoValueError("guard require_model_check must be true or false, got %r"
+                                  % (self.require_model_check,))
+        f(self, "require_model_check", bool(self.require_model_check))
         f(self, "y_min_um", require_finite("guard y_min [um]", self.y_min_um))
         f(self, "y_max_um", require_finite("guard y_max [um]", self.y_max_um))
         if not self.y_min_um < self.y_max_um:

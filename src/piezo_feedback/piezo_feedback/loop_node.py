@@ -177,6 +177,7 @@ class LoopNode(LifecycleNode):
         and is gone leaves nobody checking the telemetry)."""
         st = DiagnosticStatus(name=diagnostic_name(self, "piezo/loop"), hardware_id="piezo_loop")
         refused = self.runner.refused_by_model_check() if self.runner is not None else []
+        unchecked = self.runner is not None and self.runner.guard.require_model_check and self.runner.model_unchecked()
         name = self.params["watch_monitor"]
         if name and name in nodes_up(self):
             if self.monitor_gone:
@@ -192,13 +193,19 @@ class LoopNode(LifecycleNode):
         elif refused:
             st.level = DiagnosticStatus.WARN
             st.message = "%s; the model check refuses %s on model v%d (first mode %+.1f %%)" % (
-                self.state, ", ".join(refused), self.runner.model["model_version"],
+                self.state, ", ".join(refused), self.runner.next_model()["model_version"],
                 self.runner.model_check["shift_pct"])
+        elif unchecked:
+            st.level = DiagnosticStatus.WARN
+            st.message = "%s; model v%d not measured against the stage: closed loops refused until a model check " \
+                         "(require_model_check)" % (self.state, self.runner.next_model()["model_version"])
         else:
             st.level, st.message = DiagnosticStatus.OK, "%s%s" % (
                 self.state, "; monitor %s %s" % (name, "up" if self.monitor_seen else "not seen yet") if name else "")
         st.values = [KeyValue(key="state", value=self.state), KeyValue(key="monitor", value=name or "none"),
-                     KeyValue(key="refused_by_model_check", value=", ".join(refused) or "none")]
+                     KeyValue(key="refused_by_model_check", value=", ".join(refused) or "none"),
+                     KeyValue(key="model_checked", value="no" if self.runner is None or self.runner.model_unchecked()
+                              else self.runner.model_check.get("basis", "check"))]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
@@ -238,8 +245,9 @@ class LoopNode(LifecycleNode):
             self.get_logger().error("rejected model check: %s" % exc)
             return
         refused = [c for c, v in chk["controllers"].items() if not v["within"]]
-        self.get_logger().info("model check of model v%d: first mode %+.2f %%%s" % (
-            chk["model_version"], chk["shift_pct"], "; refused on it: " + ", ".join(refused) if refused else ""))
+        self.get_logger().info("%s of model v%d: first mode %+.2f %%%s" % (
+            "model check" if chk["basis"] == "check" else "verdict of the identification", chk["model_version"],
+            chk["shift_pct"], "; refused on it: " + ", ".join(refused) if refused else ""))
         self._check = chk
         if self.runner is not None:
             self.runner.set_model_check(chk)

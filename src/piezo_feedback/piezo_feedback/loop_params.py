@@ -63,6 +63,9 @@ PARAMS = {
                                 "(rising in 8 of 10 windows, 4 times its floor) that latches a fault: an unstable "
                                 "loop while its error is small; > 1, 0: off", (0.0, 1e6)),
     "growth_span_s": Param(0.5, "the span that growth is judged over, s", (0.01, 600.0)),
+    "require_model_check": Param(False, "close a loop only on a model measured against the stage since it was "
+                                        "applied (by its identification or a model check, /piezo/model_check); "
+                                        "any other runs open loop only"),
 }
 
 
@@ -75,4 +78,5 @@ def guard_from(values, stage):
                        sample_rate_hz=stage.sample_rate_hz, soft_min_um=values["soft_min_um"],
                        soft_max_um=values["soft_max_um"], following_error_um=values["following_error_um"],
                        following_error_window_s=values["following_error_window_s"],
-                       growth_factor=values["growth_factor"], growth_span_s=values["growth_span_s"])
+                       growth_factor=values["growth_factor"], growth_span_s=values["growth_span_s"],
+                       require_model_check=values["require_model_check"])

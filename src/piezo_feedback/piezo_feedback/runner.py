@@ -798,10 +798,15 @@ class LoopRunner:
         """The controllers the latest model check refuses on the model in use (sorted)."""
         return sorted(c for c in (self.model_check or {}).get("controllers", {}) if self.model_check_refusal(c))
 
+    def next_model(self):
+        """The model the next experiment runs: the one offered, else the one in use."""
+        with self._pending_lock:
+            return self._pending if self._pending is not None else self.model
+
     def model_check_refusal(self, controller):
-        """Why ``controller`` is refused on the model in use ("" if it is not)."""
+        """Why ``controller`` is refused on the model the next experiment runs ("" if it is not)."""
         chk = self.model_check
-        if chk is None or chk["model_version"] != self.model["model_version"]:
+        if chk is None or chk["model_version"] != self.next_model()["model_version"]:
             return ""
         c = chk["controllers"].get(controller)
         if c is None or c["within"]:
@@ -810,6 +815,22 @@ class LoopRunner:
                 "%s's loop tolerates (%s): identify again, or use a controller whose loop tolerates it"
                 % (chk["f_measured_hz"], chk["shift_pct"], chk["model_version"], chk["f_model_hz"], controller,
                    c["tolerance"]))
+
+    def model_unchecked(self):
+        """The model the next experiment runs has no verdict of its own: neither its identification nor
+        a model check has measured it against the stage."""
+        chk = self.model_check
+        return chk is None or chk["model_version"] != self.next_model()["model_version"]
+
+    def unchecked_model_refusal(self, feedback):
+        """Why a loop (``feedback``) is refused on the next experiment's model: the guard requires a
+        model measured against the stage (``GuardParams.require_model_check``) and it is not ("" if it
+        may run)."""
+        if not (feedback and self.guard.require_model_check and self.model_unchecked()):
+            return ""
+        return ("model v%d has not been measured against the stage since it was applied, and this loop closes only "
+                "on one that has (require_model_check): run the model check (Session.check_model, the ident node's "
+                "CheckModel action, in open loop) or identify the stage again" % self.next_model()["model_version"])
 
     def set_guard(self, guard):
         """New guard settings (from the next experiment on)."""
@@ -930,7 +951,8 @@ class LoopRunner:
                     raise PiezoValueError("fault latched (%s): call reset, then set_servo" % self.fault_reason)
                 if exp.config.feedback and not self.servo_on:
                     raise PiezoValueError("servo is off: controller %r needs feedback" % request.controller)
-                why = self.model_check_refusal(request.controller)
+                why = self.model_check_refusal(request.controller) or self.unchecked_model_refusal(
+                    exp.config.feedback)
                 if why and not request.ignore_model_check:
                     raise PiezoValueError("%s (ignore_model_check runs it anyway)" % why)
                 if source is not None and self.plant.kind == "bridge":

@@ -20,7 +20,7 @@ from piezo_feedback.loop_analysis import describe_tolerance, model_design
 
 from .identify import IdentificationSettings, fit_dynamics, mode_shift_tolerance, model_modes
 
-__all__ = ["check_first_mode", "check_settings", "DETUNED_PCT"]
+__all__ = ["check_first_mode", "check_settings", "identification_verdict", "DETUNED_PCT"]
 
 DETUNED_PCT = 1.0          # a shift beyond this is worth a warning even inside the tolerance
 SEED_OFFSET = 1000         # the check's noise is not identification's: an independent record
@@ -54,6 +54,7 @@ def check_first_mode(runner, model, settings=None):
     beyond what a controller's loop tolerates (do not close that loop: identify again), or by more
     than ``DETUNED_PCT`` inside it (the notch and G^-1 are detuned: tracking near the mode suffers).
     ``settings``: ``IdentificationSettings`` of the record (default :func:`check_settings`).
+    ``basis`` is "check".
     Raises PiezoValueError if the measurement finds no resonance."""
     s = settings if settings is not None else IdentificationSettings(**check_settings(model))
     bw = model["bouc_wen"]
@@ -64,12 +65,30 @@ def check_first_mode(runner, model, settings=None):
         raise PiezoValueError("no resonance in the %s: cannot compare first modes"
                               % ("measured response" if not measured else "model"))
     (f_now, z_now), (f_model, _) = measured[0], known[0]
+    return _verdict(model, f_model, f_now, z_now, order["order"], "check")
+
+
+def identification_verdict(model):
+    """The verdict a model's own identification gives it: the first mode it measured is the one the
+    model holds (shift 0), so each checked loop is within its tolerance unless that loop was found
+    unstable on the model itself.  ``basis`` "identification" (a model check's is "check").  The
+    ident node publishes it with every model it identifies, so that a loop requiring a measured model
+    (``GuardParams.require_model_check``) closes on it.  Raises PiezoValueError if the model has no
+    resonance."""
+    modes = model_modes(model["linear"]["den"])
+    if not modes:
+        raise PiezoValueError("no resonance in the model: no first mode to give its verdict on")
+    f, z = modes[0]
+    return _verdict(model, f, f, z, len(model["linear"]["den"]) - 1, "identification")
+
+
+def _verdict(model, f_model, f_now, z_now, order, basis):
     shift = 100.0 * (f_now / f_model - 1.0)
     if not math.isfinite(shift):
         raise PiezoValueError("the first-mode comparison is not finite (%r Hz measured)" % f_now)
     stored = model.get("identification", {}).get("mode_shift_tolerance", {})
     out = {"f_model_hz": f_model, "f_measured_hz": f_now, "zeta_measured": z_now, "shift_pct": shift,
-           "order": order["order"], "controllers": {}, "warnings": []}
+           "order": int(order), "controllers": {}, "warnings": [], "basis": basis}
     beyond = []
     for ctrl, key in _CHECKED:
         if key not in model:

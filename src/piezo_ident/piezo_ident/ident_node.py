@@ -6,11 +6,14 @@ open-loop experiment of the loop node (RunExperiment, controller ``open_loop``, 
 in the goal's samples); :func:`piezo_ident.identify.identify` fits the models.  The model
 is written to YAML (its records and fits beside it, ``<model>_records.npz``) and published latched on
 ``/piezo/model`` with the next model version;
-the loop and feed-forward nodes apply it from their next experiment on.  A check
+the loop and feed-forward nodes apply it from their next experiment on, with its identification's
+verdict on ``/piezo/model_check`` (:func:`piezo_ident.check.identification_verdict`: measured now,
+so a loop node that requires a measured model, ``require_model_check``, closes on it).  A check
 (:func:`piezo_ident.check.check_first_mode`: one open-loop noise record of the model the graph runs)
 is answered and published latched on ``/piezo/model_check``; the loop node refuses, on that model,
 the controllers whose loop the check found beyond its tolerance.
 """
+import itertools
 import os
 import threading
 
@@ -29,23 +32,25 @@ from piezo_ros.common import (ACTION_CHECK_MODEL, ACTION_EXPERIMENT, ACTION_IDEN
 from piezo_ros.conversions import check_to_msg, model_to_msg, msg_to_model
 from piezo_ros.node_main import Worker
 
-from .check import check_first_mode, check_settings
+from .check import check_first_mode, check_settings, identification_verdict
 from .identify import ExperimentRunner, IdentificationSettings, identify, save_report
 
 __all__ = ["IdentNode", "GraphRunner", "main"]
 
 
+_EXPERIMENTS = itertools.count(1)       # one numbering for the process: the loop refuses an id it has run
+
+
 class GraphRunner(ExperimentRunner):
-    """Runs open-loop voltage waveforms as experiments of the loop node."""
+    """Runs open-loop voltage waveforms as experiments of the loop node, ids ``ident-<pid>-<n>``
+    numbered across every identification and check of the process."""
 
     def __init__(self, caller, timeout_s=600.0, bag_dir=""):
         self.caller, self.timeout, self.bag_dir = caller, timeout_s, bag_dir
-        self.count = 0
         self.bags = []
 
     def run_voltage(self, v):
-        self.count += 1
-        exp_id = "ident-%d-%d" % (os.getpid(), self.count)
+        exp_id = "ident-%d-%d" % (os.getpid(), next(_EXPERIMENTS))
         bag = os.path.join(self.bag_dir, exp_id) if self.bag_dir else ""
         goal = RunExperiment.Goal(experiment_id=exp_id, controller="open_loop", reference_json='{"kind": "samples"}',
                                   samples=to_array_d(v), settle_s=0.0, bag_path=bag)
@@ -135,9 +140,17 @@ class IdentNode(Node):
                 path = goal.model_path or self.params["model_path"]
                 save_model(model, path)
                 save_report(report, os.path.splitext(path)[0] + "_records.npz")
-                msg = model_to_msg(model, self.get_clock().now().to_msg())
+                stamp = self.get_clock().now().to_msg()
+                msg = model_to_msg(model, stamp)
                 self.pub_model.publish(msg)
                 self.latest_version = model["model_version"]
+                # its identification measured it: the verdict a loop requiring a measured model needs
+                try:
+                    verdict = identification_verdict(model)
+                except ValueError as exc:           # no resonance: nothing to check, nor to give a verdict on
+                    self.get_logger().warning("model v%d: no verdict (%s)" % (model["model_version"], exc))
+                else:
+                    self._publish_verdict(check_to_msg(verdict, model["model_version"], stamp))
             except (ValueError, RuntimeError, TimeoutError) as exc:
                 self.get_logger().error("identification failed: %s" % exc)
                 goal_handle.abort()
@@ -186,16 +199,20 @@ class IdentNode(Node):
             except (ValueError, RuntimeError, TimeoutError) as exc:
                 self.get_logger().error("model check failed: %s" % exc)
                 return False, CheckModel.Result(success=False, message=str(exc))
-            self.pub_check.publish(msg)
-            # the loop node holds the verdict before the client's next goal can reach it
-            if not self.pub_check.wait_for_all_acked(Duration(seconds=10.0)):
-                self.get_logger().warning("model check: not every subscriber acknowledged the verdict within 10 s")
+            self._publish_verdict(msg)
             self.get_logger().info("model check of model v%d: first mode %.2f Hz, model %.2f Hz (%+.2f %%)"
                                    % (model["model_version"], chk["f_measured_hz"], chk["f_model_hz"],
                                       chk["shift_pct"]))
             for w in chk["warnings"]:
                 self.get_logger().warning("model check: %s" % w)
             return True, CheckModel.Result(success=True, message="ok", check=msg)
+
+    def _publish_verdict(self, msg):
+        self.pub_check.publish(msg)
+        # the loop node holds the verdict before the client's next goal can reach it
+        if not self.pub_check.wait_for_all_acked(Duration(seconds=10.0)):
+            self.get_logger().warning("model v%d's verdict: not every subscriber acknowledged it within 10 s"
+                                      % msg.model_version)
 
 
 class _Reporting(ExperimentRunner):

@@ -17,7 +17,9 @@ from .common import as_numpy, to_array_d, to_array_u32
 
 __all__ = ["model_to_msg", "msg_to_model", "telemetry_msg", "spec_msg", "spec_from_msg", "experiment_result_msg",
            "check_to_msg", "msg_to_check", "time_msg", "stamp_ns", "sample_time_ns", "run_start_ns", "run_order",
-           "decimation", "loop_sample_msgs", "loop_samples_cdr"]
+           "decimation", "loop_sample_msgs", "loop_samples_cdr", "CHECK_BASES"]
+
+CHECK_BASES = ("check", "identification")      # ModelCheck.basis: what measured the model against the stage
 
 
 def _pi_msg(m, key):
@@ -187,7 +189,7 @@ def check_to_msg(check, model_version, stamp=None):
                      shift_pct=float(check["shift_pct"]), order=int(check["order"]), controllers=names,
                      within=[bool(check["controllers"][n]["within"]) for n in names],
                      tolerance=[str(check["controllers"][n]["tolerance"]) for n in names],
-                     warnings=[str(w) for w in check["warnings"]])
+                     warnings=[str(w) for w in check["warnings"]], basis=str(check.get("basis", "check")))
     if stamp is not None:
         msg.stamp = stamp
     return msg
@@ -204,11 +206,15 @@ def msg_to_check(msg):
     if not all(np.isfinite(v) for v in vals) or msg.f_model_hz <= 0 or msg.f_measured_hz <= 0:
         raise ValueError("ModelCheck of model v%d: first modes %r Hz, shift %r %%"
                          % (msg.model_version, (msg.f_model_hz, msg.f_measured_hz), msg.shift_pct))
+    basis = msg.basis or "check"
+    if basis not in CHECK_BASES:
+        raise ValueError("ModelCheck of model v%d: basis %r is none of %s"
+                         % (msg.model_version, msg.basis, ", ".join(CHECK_BASES)))
     return {"model_version": int(msg.model_version), "f_model_hz": msg.f_model_hz, "f_measured_hz": msg.f_measured_hz,
             "zeta_measured": msg.zeta_measured, "shift_pct": msg.shift_pct, "order": int(msg.order),
             "controllers": {c: {"within": bool(w), "tolerance": t}
                             for c, w, t in zip(msg.controllers, msg.within, msg.tolerance)},
-            "warnings": list(msg.warnings)}
+            "warnings": list(msg.warnings), "basis": basis}
 
 
 def experiment_result_msg(res, stamp=None, run_start_ns=None):
