@@ -1,6 +1,7 @@
 """The node graph over real DDS between separate processes (loopback, this session's domain)."""
 import json
 import os
+import re
 import threading
 
 import numpy as np
@@ -171,6 +172,8 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
                                   "model.pi_without_notch.kb", "model.header.stamp.nanosec"}) == []
         model = load_model(model_path)
         assert model["model_version"] == res.model.model_version >= 1
+        assert re.fullmatch(r"identification by /ident_node, started 20\d\d-\d\d-\d\dT\d\d:\d\d:\d\dZ",
+                            model["source"]), model["source"]
         assert model["bouc_wen"]["fitness"] <= 0.02
         assert model["linear"]["f_n_hz"] == pytest.approx(95.76, rel=0.01)
         assert wait_for(lambda: any(v.model_version == model["model_version"] for v in verdicts), 10)

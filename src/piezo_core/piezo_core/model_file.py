@@ -4,7 +4,7 @@ Schema (version 1), units in the key names::
 
     schema_version: 1
     model_version: 3                 # increases with each identification
-    source: "identification 2026-12-13T12:00:00Z"
+    source: "identification by /ident_node, started 2026-12-13T12:00:00Z"   # who, when
     sample_rate_hz: 20000.0
     loop_delay_samples: 2            # DAC + amplifier + ADC, assumed by the discrete design
     bouc_wen: {alpha: 0.78, beta: 0.009, gamma: 0.007, d: 2.0, fitness: 0.012}

@@ -234,7 +234,8 @@ class LoopNode(LifecycleNode):
             return
         try:
             if self.runner.offer_model(msg_to_model(msg)):
-                self.get_logger().info("model v%d received; applies from the next experiment" % msg.model_version)
+                self.get_logger().info("model v%d received (%s); applies from the next experiment"
+                                       % (msg.model_version, msg.source or "no source given"))
         except ValueError as exc:
             self.get_logger().error("rejected model message: %s" % exc)
 

@@ -16,6 +16,7 @@ the controllers whose loop the check found beyond its tolerance.
 import itertools
 import os
 import threading
+import time
 
 from piezo_msgs.action import CheckModel, Identify, RunExperiment
 from piezo_msgs.msg import ModelCheck, PiezoModel
@@ -131,10 +132,11 @@ class IdentNode(Node):
                 # a private client node for the loop's action, only while identifying (a second
                 # executor alive at SIGINT made rclpy's teardown crash now and then)
                 caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "ident_node_client")
+                started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())      # when the stage was measured
                 try:
                     model, report = identify(GraphRunner(caller, bag_dir=self.params["bag_dir"]), s, progress,
-                                             self.latest_version + 1,
-                                             "identification by %s" % self.get_fully_qualified_name())
+                                             self.latest_version + 1, "identification by %s, started %s"
+                                             % (self.get_fully_qualified_name(), started))
                 finally:
                     caller.close()
                 path = goal.model_path or self.params["model_path"]
