@@ -12,7 +12,7 @@ import pytest
 from piezo_core import flags
 from piezo_core.model_file import default_model_dict
 from piezo_core.stage import load_stage_profile, write_derived_profile
-from piezo_feedback.growth import FLOOR_FACTOR, FLOOR_UM, RISES, WINDOWS, GrowthGuard
+from piezo_feedback.growth import FLOOR_FACTOR, FLOOR_UM, LEVELS, RISES, SCALE, WINDOWS, GrowthGuard
 from piezo_feedback.guard import FAULT_STOP, GuardParams
 from piezo_feedback.runner import ExperimentIO, ExperimentRequest, LoopRunner, RunOptions, SimulatedPlant
 from piezo_core.validation import PiezoValueError
@@ -21,21 +21,28 @@ FS = 20000.0
 W = 1000                                       # a 0.5 s span: windows of 50 ms
 
 
-def _reference_trip(e, lag, window, factor):
-    """(sample, growth, rises) where the rule first holds on the whole record, written out plainly
-    (a loop over windows of d = e_k - e_(k-lag)), or None."""
+def _reference_trip(e, lag, window, factor, levels=LEVELS):
+    """(sample, growth, rises, span_s) where the rule first holds on the whole record, written out
+    plainly (per span, SCALE times the one below: a loop over its windows of d = e_k - e_(k-lag)),
+    the earliest of the spans (the shortest on a tie), or None."""
     d = e[lag:] - e[:-lag]
-    q = []
-    for j in range(d.size // window):
-        seg = d[j * window:(j + 1) * window]
-        q.append(max(math.sqrt(sum(x * x for x in seg) / window), FLOOR_UM))
-        if j < WINDOWS:
-            continue
-        last = q[j - WINDOWS:j + 1]
-        rises = sum(1 for a, b in zip(last, last[1:]) if b > a)
-        if rises >= RISES and q[j] / q[j - WINDOWS] >= factor and q[j] >= FLOOR_FACTOR * min(q):
-            return lag + (j + 1) * window - 1, q[j] / q[j - WINDOWS], rises
-    return None
+    first = None
+    for level in range(levels):
+        w = window * SCALE ** level
+        q = []
+        for j in range(d.size // w):
+            seg = d[j * w:(j + 1) * w]
+            q.append(max(math.sqrt(sum(x * x for x in seg) / w), FLOOR_UM))
+            if j < WINDOWS:
+                continue
+            last = q[j - WINDOWS:j + 1]
+            rises = sum(1 for a, b in zip(last, last[1:]) if b > a)
+            if rises >= RISES and q[j] / q[j - WINDOWS] >= factor and q[j] >= FLOOR_FACTOR * min(q):
+                hit = (lag + (j + 1) * w - 1, q[j] / q[j - WINDOWS], rises, WINDOWS * w / FS)
+                if first is None or hit[0] < first[0]:
+                    first = hit
+                break
+    return first
 
 
 def _feed(guard, e, sizes, flags_=None):
@@ -62,7 +69,8 @@ def _diverging(n, t0_s, rate_per_s, rng, f_hz=94.0, noise=0.011, tracking=0.5, f
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_block_by_block_the_guard_trips_where_a_whole_record_reference_does(seed):
     """Whatever the block sizes (random, seeded), the trip sample and the numbers of its message are
-    those of the plain whole-record rule; a growth that slows below the factor does not trip."""
+    those of the plain whole-record rule; a growth too slow for the factor over 0.5 s trips over the
+    next span, 2 s, where the reference says."""
     rng = np.random.default_rng(seed)
     e = _diverging(60000, 0.4 + 0.2 * seed, 1.6 + 0.2 * seed, rng)
     want = _reference_trip(e, 500, W, 2.0)
@@ -73,9 +81,14 @@ def test_block_by_block_the_guard_trips_where_a_whole_record_reference_does(seed
         assert g.trip_sample == want[0], (trial, g.trip_sample, want)
         assert "grew x%.1f over the last 0.5 s (rising in %d of 10 windows)" % (want[1], want[2]) in g.tripped
         assert "strongest near 9" in g.tripped                    # the 94 Hz oscillation, to the 5 Hz bin
+        assert want[3] == 0.5
     slow = _diverging(120000, 0.5, 0.8, rng)                      # x1.5 per 0.5 s: below a factor of 2
-    assert _reference_trip(slow, 500, W, 2.0) is None
-    assert not _feed(GrowthGuard(500, W, 2.0, FS), slow, [1000] * 120).tripped
+    assert _reference_trip(slow, 500, W, 2.0, levels=1) is None   # over 0.5 s it is not caught
+    want = _reference_trip(slow, 500, W, 2.0)
+    assert want is not None and want[3] == 2.0                    # over 2 s (x5) it is
+    g = _feed(GrowthGuard(500, W, 2.0, FS), slow, rng.integers(1, 3000, size=200))
+    assert g.trip_sample == want[0], (g.trip_sample, want)
+    assert "grew x%.1f over the last 2 s (rising in %d of 10 windows)" % (want[1], want[2]) in g.tripped
     g = _feed(GrowthGuard(500, W, 1.4, FS), slow, [1000] * 120)
     assert g.tripped and g.trip_sample == _reference_trip(slow, 500, W, 1.4)[0]
 
@@ -175,8 +188,8 @@ class _Blocks(ExperimentIO):
 
 
 def _payload(tmp_path_factory, grams):
-    return write_derived_profile("payload", str(tmp_path_factory.mktemp("p") / ("payload_%dg.yaml" % grams)),
-                                 "payload_%dg" % grams, {"payload": {"payload_kg": grams / 1000.0}})
+    return write_derived_profile("payload", str(tmp_path_factory.mktemp("p") / ("payload_%gg.yaml" % grams)),
+                                 "payload_%gg" % grams, {"payload": {"payload_kg": grams / 1000.0}})
 
 
 @pytest.fixture(scope="module")
@@ -219,6 +232,37 @@ def test_a_loop_that_diverges_slowly_is_tripped_while_its_error_is_small_and_lat
     assert runner.set_servo(True)[0] and runner.run(ExperimentRequest("feedforward", json.dumps(SINE))).success
     st7 = load_stage_profile(_payload(tmp_path_factory, 7))
     assert LoopRunner(SimulatedPlant(st7), model).run(req).success
+
+
+def test_a_loop_that_diverges_more_slowly_is_caught_over_a_longer_span(tmp_path_factory):
+    """With 7.6 g composite's loop grows too slowly for the factor over 0.5 s: the next span, 2 s,
+    trips it 2-3 s into a 6 s run, still below 0.2 um rms; with 7 g (its tolerance) 6 s run through."""
+    model = default_model_dict()
+    req = ExperimentRequest("composite", json.dumps(dict(SINE, duration_s=6.0)), settle_s=0.8)
+    st = load_stage_profile(_payload(tmp_path_factory, 7.6))
+    res = LoopRunner(SimulatedPlant(st), model).run(req)
+    assert res.status == "fault" and res.message.startswith("growing error at sample"), res.message
+    assert "over the last 2 s" in res.message
+    k = int(res.message.split("sample ")[1].split(":")[0])
+    assert 2.0 * FS < k < 3.0 * FS
+    assert float(res.message.split("um rms")[0].rsplit("to ", 1)[1]) < 0.2
+    st7 = load_stage_profile(_payload(tmp_path_factory, 7))
+    assert LoopRunner(SimulatedPlant(st7), model).run(req).success
+
+
+def test_a_saturated_loop_is_not_judged():
+    """A window whose command clipped in more than 1 % of its samples belongs to a loop bounded by its
+    actuator: no span holding one is judged (a stage driven beyond what it can follow wanders, it does
+    not grow out of the noise); the same record unflagged trips, and so it does with 1 % flagged."""
+    rng = np.random.default_rng(5)
+    e = _diverging(60000, 0.3, 3.0, rng)
+    want = _reference_trip(e, 500, W, 2.0)
+    f = np.zeros(e.size, dtype=np.uint32)
+    f[::50] = flags.SATURATED                                      # 2 % of every window
+    assert not _feed(GrowthGuard(500, W, 2.0, FS), e, [1000] * 60, f).tripped
+    f[:] = 0
+    f[::100] = flags.SLEW_LIMITED                                  # 1 %: not more than the share
+    assert _feed(GrowthGuard(500, W, 2.0, FS), e, [1000] * 60, f).trip_sample == want[0]
 
 
 def test_the_growth_guard_stops_a_live_bridge_target(stale):
