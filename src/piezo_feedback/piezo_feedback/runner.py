@@ -805,9 +805,9 @@ class LoopRunner:
 
     def model_check_refusal(self, controller):
         """Why ``controller`` is refused on the model the next experiment runs ("" if it is not)."""
-        chk = self.model_check
-        if chk is None or chk["model_version"] != self.next_model()["model_version"]:
+        if self.model_unchecked():
             return ""
+        chk = self.model_check
         c = chk["controllers"].get(controller)
         if c is None or c["within"]:
             return ""
