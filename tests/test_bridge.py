@@ -48,6 +48,21 @@ def test_malformed_payloads_are_rejected():
         bp.parse_config(bp.config_payload(20000.0, np.zeros((0, 6)), dict(zip(bp.PI_FIELDS, [1, 1, 1, 5, 1, 1, 1, 0]))))
 
 
+def test_start_carries_a_learned_corrections_noise_stream_only_when_there_is_one():
+    from piezo_core.stage import noise_stream
+    assert bp.start_payload(7, 20000, 1) == struct.pack("<QQII", 7, 20000, 1, 0)       # the 24 bytes as before
+    assert bp.parse_start(bp.start_payload(7, 20000, 1)) == (7, 20000, 1, 0)
+    stream = noise_stream("lc-0123456789abcdef")
+    assert 0 < stream < 2 ** 48 and stream == int(__import__("hashlib").sha256(b"lc-0123456789abcdef")
+                                                  .hexdigest()[:12], 16)
+    p = bp.start_payload(8, 30000, 0, stream)
+    assert len(p) == 32 and bp.parse_start(p) == (8, 30000, 0, stream)
+    assert noise_stream("") == 0 and bp.start_payload(8, 30000, 0, 0) == bp.start_payload(8, 30000, 0)
+    for bad in (p[:28], p + b"\0" * 8, p[:23]):
+        with pytest.raises(bp.FrameError, match="24 or 32 bytes"):
+            bp.parse_start(bad)
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=400))
 def test_fuzz_frame_parser_never_crashes(data):
@@ -261,6 +276,55 @@ def test_bridge_run_real_time_10s_through_the_graph(ros, tmp_path):
     assert pos.size == r.size == 210000
     assert np.array_equal(pos, rec.position_um)       # same samples as the simulated loop
     assert res.lost_blocks == 0
+
+
+IDENT_QUICK = dict(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
+SCAN = {"kind": "raster", "frequency_hz": 50.0, "amplitude": 2.0, "offset": 6.0, "turnaround_fraction": 0.25,
+        "duration_s": 0.5, "ramp_s": 0.1, "fade_s": 0.05}
+
+
+def _bring_up(graph, profile, tmp_path):
+    """Identify, check, run and learn on ``profile`` through ``graph``; what each step returned."""
+    from piezo_bringup.session import Session
+    stage = {"target_emulator" if graph == "bridge" else "loop_node": {"stage_profile": profile}}
+    params = dict(stage, learning_node={"correction_dir": str(tmp_path / graph / "learned")})
+    params.setdefault("loop_node", {})["require_model_check"] = True
+    with Session(graph, params=params, log_dir=str(tmp_path / graph / "logs"), progress=False) as s:
+        model = s.identify(model_path=str(tmp_path / graph / "model.yaml"), **IDENT_QUICK)
+        check = s.check_model()
+        run = s.run(SCAN, "composite_tuned", settle_s=0.25, quiet=True)
+        learned = s.learn(SCAN, "composite", trials=2, settle_s=0.25, quiet=True)
+    return model, check, run, learned
+
+
+@pytest.mark.ros
+def test_the_bridge_graph_identifies_checks_and_learns_exactly_as_the_simulation_does(ros, tmp_path):
+    """The stage behind a real-time target is brought up through the loop as a simulated one is:
+    identification, the model check, a closed loop on the model they measured and learning, each an
+    experiment of the loop node over the authenticated bridge in real time.  The emulator's stage
+    is the simulation's, so every number must be the simulation's, bit for bit."""
+    sim = _bring_up("sim", "realistic", tmp_path)
+    t0 = time.monotonic()
+    bridge = _bring_up("bridge", "realistic", tmp_path)
+    wall = time.monotonic() - t0
+    (m_sim, c_sim, r_sim, l_sim), (m_br, c_br, r_br, l_br) = sim, bridge
+    assert set(m_br) == set(m_sim)
+    for k in m_sim:
+        if k != "source":
+            assert m_br[k] == m_sim[k], k
+    ident = m_br["identification"]                      # the realistic stage's two modes, from the measurement
+    assert ident["order"] == 4 and len(m_br["notches"]) == 2 and ident["warnings"]
+    assert c_br == c_sim and c_br["basis"] == "check" and all(v["within"] for v in c_br["controllers"].values())
+    assert "0 lost, 0 late samples" in r_br.message and r_br.success
+    assert np.array_equal(r_br.position_um, r_sim.position_um) and np.array_equal(r_br.u_v, r_sim.u_v)
+    assert r_br.metrics == r_sim.metrics
+    # learning too: the learned trials draw their sensor noise from the correction's stream on both
+    # (START tells the emulator), never from the noise of the trial the correction was learned from
+    assert list(l_br.e_rms_um) == list(l_sim.e_rms_um) and len(l_br.e_rms_um) == 3
+    assert l_br.correction_id == l_sim.correction_id != "" and list(l_br.floor_um) == list(l_sim.floor_um)
+    assert l_br.e_rms_um[-1] < l_br.e_rms_um[0] / 1.5
+    # paced by the wall clock: the excitations, the check's 4 s of noise and the trials are > 10 s of samples
+    assert wall > 10.0
 
 
 def test_fault_bridge_reconnects_after_the_target_restarts():
@@ -646,6 +710,19 @@ def test_auth_protocol_test_vectors_match_the_document():
     for name, value in (("session key", ks.hex()), ("session id", "%016x" % sid), ("HELLO", hello.hex()),
                         ("HEARTBEAT", frame.hex())):
         assert value in flat, "docs/bridge_protocol.md lacks the %s test vector %s" % (name, value)
+
+
+@pytest.mark.ros
+def test_auth_the_hardware_graph_without_a_key_refuses_to_configure_and_says_why(ros, tmp_path):
+    """Your own target, no key given: the loop node does not configure (nothing is sent to any
+    target), the session says the loop node's own reason and stops every process it started."""
+    from piezo_bringup.session import Session
+    s = Session("hardware", log_dir=str(tmp_path), progress=False)
+    with pytest.raises(RuntimeError, match=r"loop_node refused to configure in state unconfigured \(its log says "
+                                           r"why\): configure failed: the bridge needs a key \(protocol version 2\)"):
+        s.start()
+    assert s.launcher is None                                # stopped again
+    assert "configure failed" in (tmp_path / "loop_node.log").read_text()
 
 
 def test_auth_key_files_are_checked_and_never_shown(tmp_path):

@@ -312,6 +312,35 @@ def test_check_after_mounting_a_sample_example(tmp_path):
         (errs, again)
 
 
+def test_bring_up_a_stage_over_the_bridge_example_against_a_target_of_its_own(tmp_path):
+    """The "hardware" graph (no emulator of its own) against a target started here, on its port with
+    its key, as a lab's target would be: the example identifies the realistic stage behind it,
+    checks the model, runs the three controllers and learns the raster, all in real time."""
+    from piezo_bringup.launcher import Launcher
+    la = Launcher(log_dir=str(tmp_path / "target"))
+    try:
+        key = la.bridge_key_file()
+        la.start("target_emulator", {"port": 47933, "key_file": key, "stage_profile": "realistic"})
+        la.wait_ready(60)
+        out = _run([os.path.join(EXAMPLES, "bring_up_a_stage_over_the_bridge.py"), "--target", "127.0.0.1:47933",
+                    "--key", key, "--quick", "--trials", "4", "--model", str(tmp_path / "stage.yaml")], tmp_path)
+    finally:
+        la.stop()
+    m = re.search(r"identified model v1 -> \S+stage\.yaml: order 4, modes (8\d\.\d\d) Hz .*, (3\d\d\.\d\d) Hz .*"
+                  r", 2 notch\(es\)", out)
+    assert m and abs(float(m.group(1)) - 80.9) < 1.0 and abs(float(m.group(2)) - 390) < 5, out
+    assert "held-out record" in out and os.path.isfile(str(tmp_path / "stage.yaml"))
+    assert "within: pi_notch, composite, composite_tuned" in out
+    runs = re.findall(r"^(\w+) +50 Hz raster e_rms_um=(\S+) .*"
+                      r"\(ok \(bridge: 180 telemetry frames, 0 lost, 0 late samples", out, re.M)
+    assert [c for c, _ in runs] == ["pi_notch", "composite", "composite_tuned"], out
+    e = {c: float(v) for c, v in runs}
+    assert e["composite"] < e["pi_notch"] / 5
+    errs = [float(x) for x in re.findall(r"^learning trial \d+ e_rms_um=(\S+)", out, re.M)]
+    assert errs[0] == e["composite"]          # trial 0 is that experiment again: the same samples, the same noise
+    assert errs[-1] < errs[0] / 2 and re.search(r"correction lc-[0-9a-f]{16} -> \S+\.npz", out)
+
+
 def test_two_axes_example(tmp_path):
     """Two graphs, /x and /y, at once: each axis's line with its bag, in the axis's own folder."""
     out = _run([os.path.join(EXAMPLES, "two_axes.py"), "bags"], tmp_path)

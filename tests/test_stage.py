@@ -146,6 +146,28 @@ def test_deterministic_and_seeded():
     assert not np.array_equal(other, a)
 
 
+def test_a_noise_stream_is_the_seed_offset_and_a_reset_keeps_it():
+    """set_noise_stream(s) = a stage whose profile seed is seed + s (mod 2**53), from the next
+    sample on; 0 is the profile's own stream; reset() keeps the stream (the emulator sets it at START)."""
+    from piezo_core.stage import noise_stream
+    u = 4 + np.sin(np.arange(3000) * 0.01)
+    s = noise_stream("lc-feedfacecafebeef")
+    ref = SimulatedStage(PAPER.with_changes(seed=(PAPER.seed + s) % 2 ** 53)).process(u)
+    st = SimulatedStage(PAPER)
+    st.set_noise_stream(s)
+    assert np.array_equal(st.process(u), ref)
+    st.reset()
+    assert np.array_equal(st.process(u), ref)
+    st.set_noise_stream(0)
+    st.reset()
+    assert np.array_equal(st.process(u), SimulatedStage(PAPER).process(u))
+    big = SimulatedStage(PAPER.with_changes(seed=2 ** 53 - 1))
+    big.set_noise_stream(3)                               # wraps: seed 2
+    assert np.array_equal(big.process(u), SimulatedStage(PAPER.with_changes(seed=2)).process(u))
+    with pytest.raises(ValueError, match="64-bit"):
+        st.set_noise_stream(-1)
+
+
 def test_malformed_profiles_raise():
     with pytest.raises(ValueError, match="delay_samples"):
         PAPER.with_changes(delay_samples=1000)

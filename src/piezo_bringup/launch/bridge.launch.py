@@ -5,7 +5,10 @@
     ros2 launch piezo_bringup bridge.launch.py key_file:=... emulator:=false  # your target on bridge_port
 
 The bridge speaks protocol version 2 (HMAC-SHA256 with the pre-shared key in ``key_file``); the
-target must hold the same key (docs/bridge_protocol.md).
+target must hold the same key (docs/bridge_protocol.md).  The identification and learning nodes
+run their experiments through the loop node, so the stage behind the target is identified
+(/piezo/identify), checked (/piezo/check_model) and learned on (/piezo/learn_reference) in real
+time, as a simulated one is.
 """
 import os
 
@@ -32,7 +35,10 @@ def generate_launch_description():
              condition=IfCondition(LaunchConfiguration("emulator"))),
         *managed_loop_node([params, {"plant": "bridge", "bridge_key_file": LaunchConfiguration("key_file")}], ns),
         Node(package="piezo_bringup", namespace=ns, executable="monitor_node", name="monitor_node",
-             parameters=[params, {"watch_nodes": "target_emulator,loop_node,recorder_node"}]),
+             parameters=[params, {"watch_nodes": "target_emulator,loop_node,recorder_node,ident_node,learning_node"}]),
         Node(package="piezo_bringup", namespace=ns,
              executable="recorder_node", name="recorder_node", parameters=[params]),
+        Node(package="piezo_ident", namespace=ns, executable="ident_node", name="ident_node", parameters=[params]),
+        Node(package="piezo_ident", namespace=ns,
+             executable="learning_node", name="learning_node", parameters=[params]),
     ])

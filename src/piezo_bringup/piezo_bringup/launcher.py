@@ -40,8 +40,14 @@ GRAPHS = {
     # reference and feed-forward nodes in processes of their own, blocks over DDS
     "multi": {"loop_node": {"feedforward_source": "topic"}, "reference_node": {}, "feedforward_node": {},
               "monitor_node": {}, "recorder_node": {}, "ident_node": {}, "learning_node": {}},
-    # the loop closed by a real-time target over the UDP bridge (here: the emulator process)
-    "bridge": {"target_emulator": {}, "loop_node": {"plant": "bridge"}, "monitor_node": {}, "recorder_node": {}},
+    # the loop closed by a real-time target over the UDP bridge (here: the emulator process); the
+    # stage behind it is identified, checked and learned on through the loop as in simulation
+    "bridge": {"target_emulator": {}, "loop_node": {"plant": "bridge"}, "monitor_node": {}, "recorder_node": {},
+               "ident_node": {}, "learning_node": {}},
+    # the same against your own target: no emulator; the loop node's bridge_host, bridge_port and
+    # bridge_key_file (the target's key) come from the parameter file or the overrides
+    "hardware": {"loop_node": {"plant": "bridge"}, "monitor_node": {}, "recorder_node": {}, "ident_node": {},
+                 "learning_node": {}},
 }
 
 
@@ -183,8 +189,12 @@ class Launcher:
                 rclpy.spin_once(node, timeout_sec=0.1)
             for name in (n for n in MANAGED if n in self.procs) if activate else ():
                 for transition in ("configure", "activate"):
-                    change_state(node, qualified(self.namespace, name), transition, max(end - time.monotonic(), 5.0),
-                                 spin=own)
+                    try:
+                        change_state(node, qualified(self.namespace, name), transition,
+                                     max(end - time.monotonic(), 5.0), spin=own)
+                    except RuntimeError as exc:
+                        why = self._last_error(name)
+                        raise RuntimeError("%s%s" % (exc, ": " + why if why else "")) from None
         finally:
             if own:
                 node.destroy_node()
@@ -235,6 +245,17 @@ class Launcher:
                 return any(line.startswith(text) for line in f)
         except OSError:
             return False
+
+    def _last_error(self, name):
+        """The last ERROR line of a node's log, without its logger prefix ("" without a log)."""
+        if not self.log_dir:
+            return ""
+        try:
+            with open(os.path.join(self.log_dir, name + ".log"), errors="replace") as f:
+                errors = [line.strip() for line in f if line.startswith("[ERROR]")]
+        except OSError:
+            return ""
+        return errors[-1].split("]: ", 1)[-1] if errors else ""
 
     def _native_stacks(self, name, pid):
         """A hung process's native stacks, every thread's, appended to its log."""

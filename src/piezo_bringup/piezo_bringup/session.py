@@ -10,7 +10,7 @@
         r = s.run(Sine(40.0, 2.0, 6.0, duration_s=1.8, ramp_s=0.2, fade_s=0.1), "composite", settle_s=0.8)
         print(r.metrics.e_rms_um, r.position_um[:5])
 
-A session starts the ``sim``, ``multi`` or ``bridge`` graph with the project's launcher (its loop
+A session starts the ``sim``, ``multi``, ``bridge`` or ``hardware`` graph with the project's launcher (its loop
 node brought up *active* through the lifecycle services) -- or attaches to a running one -- and
 talks to it only through its actions, services and topics: experiments with the project's
 ``Signal`` objects (or sample arrays), identification, models loaded, saved and applied.  Every
@@ -123,8 +123,11 @@ class Session:
 
     Parameters
     ----------
-    graph : {"sim", "multi", "bridge"}
-        The graph to start (``piezo_bringup.launcher.GRAPHS``).
+    graph : {"sim", "multi", "bridge", "hardware"}
+        The graph to start (``piezo_bringup.launcher.GRAPHS``): ``bridge`` closes the loop on the
+        target emulator, ``hardware`` on your own target (``params={"loop_node": {"bridge_host": ...,
+        "bridge_port": ..., "bridge_key_file": ...}}``); identification, the model check and learning
+        run through either in real time.
     attach : bool
         Do not start anything: use the graph that is running (same ROS_DOMAIN_ID).
     params : dict, optional
@@ -201,7 +204,8 @@ class Session:
                                        "%s, in that namespace?)"
                                        % (self.namespace, os.environ.get("ROS_DOMAIN_ID", "0")))
                 time.sleep(0.02)
-            self._say("graph ready: %s" % ", ".join(sorted(nodes_up(node))))
+            # the nodes started (each seen up by the launcher); attached: those this node has discovered
+            self._say("graph ready: %s" % ", ".join(sorted(self.launcher.procs if self.launcher else nodes_up(node))))
         except BaseException:
             self.close()
             raise

@@ -21,7 +21,10 @@ WELCOME=10 (the last two in version 2 only).  Payloads (f64 = float64, u32/u64 u
              values named in ``PI_FIELDS``, in that order (kp V/um, ki V/(um s), dt_s, u_min_v,
              u_max_v, du_max_v per sample (inf: none), anti_windup 0 none / 1 conditional /
              2 back-calculation, kb 1/s)
-* START:     u64 experiment (an id), u64 total_samples, u32 mode (0 closed, 1 open), u32 reserved
+* START:     u64 experiment (an id), u64 total_samples, u32 mode (0 closed, 1 open), u32 reserved;
+             for an experiment with a learned correction also u64 noise_stream (32 bytes): the
+             sensor-noise stream a simulated target draws from (``piezo_core.stage.noise_stream``),
+             ignored by a target with a real sensor
 * STREAM:    u64 experiment, u64 first_sample, u32 n, u32 reserved, f64[n] reference_um, f64[n] u_ff_v
 * TELEMETRY: u64 experiment, u64 first_sample, u32 n, u32 reserved, f64[n] u_v, f64[n] position_um,
              u32[n] flags
@@ -355,17 +358,21 @@ def parse_status(p):
     raise FrameError("STATUS payload must be %d or %d bytes, got %d" % (_STATUS.size, _STATUS_V2.size, len(p)))
 
 
-def start_payload(experiment, total, mode):
-    return struct.pack("<QQII", experiment, total, mode, 0)
+def start_payload(experiment, total, mode, noise_stream=0):
+    """24 bytes; 32 with a ``noise_stream`` (an experiment with a learned correction)."""
+    p = struct.pack("<QQII", experiment, total, mode, 0)
+    return p + struct.pack("<Q", noise_stream) if noise_stream else p
 
 
 def parse_start(p):
-    if len(p) != 24:
-        raise FrameError("START payload must be 24 bytes, got %d" % len(p))
-    exp, total, mode, _ = struct.unpack("<QQII", p)
+    """(experiment, total_samples, mode, noise_stream); noise_stream 0 in a 24-byte START."""
+    if len(p) not in (24, 32):
+        raise FrameError("START payload must be 24 or 32 bytes, got %d" % len(p))
+    exp, total, mode, _ = struct.unpack_from("<QQII", p)
     if mode not in (0, 1):
         raise FrameError("START mode must be 0 or 1, got %d" % mode)
-    return exp, total, mode
+    stream = struct.unpack_from("<Q", p, 24)[0] if len(p) == 32 else 0
+    return exp, total, mode, stream
 
 
 def stream_payload(experiment, first, r, uff):

@@ -21,6 +21,7 @@ The noise is a pure function of (seed, sample index): a splitmix64 hash turned i
 normal deviate by Box-Muller.  Chunked runs, state save/restore and a second run with the
 same seed therefore give identical samples.
 """
+import hashlib
 import math
 import os
 from collections import namedtuple
@@ -41,6 +42,7 @@ __all__ = [
     "quantize", "amplifier", "gauss_noise", "stage_state_load", "stage_state_store", "block_noise",
     "MAX_DELAY_SAMPLES", "PROFILE_DIR", "SENSOR_FAULT_KINDS", "HYSTERESIS_KINDS", "stage_hysteresis",
     "PlayHysteresis", "RateDependence", "Payload", "stage_profile_names", "write_derived_profile",
+    "noise_stream",
 ]
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
@@ -489,6 +491,17 @@ def _splitmix64(z):
     return z ^ (z >> np.uint64(31))
 
 
+def noise_stream(correction_id):
+    """The sensor-noise stream of an experiment that runs the learned correction ``correction_id``:
+    0 without one (the profile's own stream), else a 48-bit hash of the id, added to the stage's
+    seed (:meth:`SimulatedStage.set_noise_stream`).  A learning trial so never sees the noise of the
+    trial its correction was learned from, as on a real sensor; the simulated plant and the bridge
+    target emulator (told it in START) draw from the same stream."""
+    if not correction_id:
+        return 0
+    return int(hashlib.sha256(str(correction_id).encode()).hexdigest()[:12], 16)
+
+
 @scalar
 def gauss_pair(seed, j):
     """Standard normal pair j of stream ``seed`` (Marsaglia's polar method, exact Gaussian).
@@ -756,6 +769,14 @@ class SimulatedStage(StatefulBlock):
     def reset(self):
         self.s[:] = self.params.initial_state(self.v0_v)
         self.p[P_FAULT_HELD] = 0.0             # an injected stuck sensor freezes anew
+
+    def set_noise_stream(self, stream):
+        """Draw the sensor noise from stream ``stream`` (:func:`noise_stream`; 0: the profile's own)
+        from now on: the seed becomes the profile's seed + ``stream`` (mod 2**53)."""
+        stream = int(stream)
+        if not 0 <= stream < 2 ** 64:
+            raise PiezoValueError("noise stream must be an unsigned 64-bit integer, got %d" % stream)
+        self.p[P_SEED] = float((self.params.seed + stream) % 2 ** 53)
 
     state_attr = "s"
     sample_index = StateField("s", S_K, "index of the next sample", int)

@@ -174,11 +174,12 @@ class BridgeClient:
         r, uff = np.asarray(r, dtype=float), np.asarray(uff, dtype=float)
         return self.run_stream(r.size, lambda a, n: (r[a:a + n], uff[a:a + n]), mode, on_samples, should_stop)
 
-    def run_stream(self, total, source, mode, on_samples, should_stop=None):
+    def run_stream(self, total, source, mode, on_samples, should_stop=None, noise_stream=0):
         """Run one experiment of ``total`` samples; ``source(first, n)`` gives the next ``(reference,
         u_ff)`` samples, asked for in order and only ``lookahead_s`` ahead of the target (constant
         memory, whatever the length); ``on_samples(first, u, y, flags)`` gets telemetry in order.
-        Returns BridgeRun.
+        Returns BridgeRun.  ``noise_stream``: told the target in START (an experiment with a learned
+        correction, :func:`piezo_core.stage.noise_stream`; a simulated target draws its noise from it).
 
         ``should_stop()`` true aborts the run: the target is told servo off (it ramps to its
         safe output) and a RuntimeError says at which sample.
@@ -186,7 +187,7 @@ class BridgeClient:
         self.experiment += 1
         total = int(total)
         stats = BridgeRun()
-        self._send(bp.START, bp.start_payload(self.experiment, total, mode))
+        self._send(bp.START, bp.start_payload(self.experiment, total, mode, noise_stream))
         status0 = self._wait_status("START")
         # the target's clock starts with the first STREAM frame: the first lookahead is computed first
         sent = 0

@@ -29,7 +29,6 @@ bounded slew first; the blocks up to the end of the ramp are delivered.  Identif
 learning trials use the same runner (see ``piezo_ident.identify.SimulatedRunner``).
 """
 import collections
-import hashlib
 import itertools
 import json
 import threading
@@ -40,7 +39,7 @@ import numpy as np
 from piezo_core import flags as F
 from piezo_core.learned import CorrectionStore
 from piezo_core.metrics import MetricsAccumulator
-from piezo_core.stage import SimulatedStage, StageParams
+from piezo_core.stage import SimulatedStage, StageParams, noise_stream
 from piezo_core.validation import PiezoValueError, require_finite
 from piezo_feedforward.experiment import ExperimentFeedForward, reference_summary, signal_from_spec, warm_up
 
@@ -512,10 +511,12 @@ class Plant:
 class SimulatedPlant(Plant):
     """The loop kernel on an in-process simulated stage, fresh at rest for every experiment.
 
-    An experiment with a learned correction draws its sensor noise from a stream of its own (the
-    stage's seed offset by a hash of the correction's id): a learning trial never sees the noise of
-    the trial its correction was learned from, as on a real sensor.  Everything else runs on the
-    profile's stream, so the same experiment gives the same samples in every graph.
+    An experiment with a learned correction draws its sensor noise from a stream of its own
+    (:func:`piezo_core.stage.noise_stream`: the stage's seed offset by a hash of the correction's
+    id): a learning trial never sees the noise of the trial its correction was learned from, as on a
+    real sensor.  Everything else runs on the profile's stream, so the same experiment gives the same
+    samples in every graph, and on the bridge's target emulator (:class:`BridgePlant` tells it the
+    stream).
     """
 
     kind = "sim"
@@ -530,11 +531,9 @@ class SimulatedPlant(Plant):
             guard.safe_voltage_v, guard.safe_slew_v_per_s, samples)
 
     def loop(self, config, guard, correction_id=""):
-        params = self.stage
-        if correction_id:
-            offset = int(hashlib.sha256(correction_id.encode()).hexdigest()[:12], 16)
-            params = self.stage.with_changes(seed=(self.stage.seed + offset) % 2 ** 53)
-        return ClosedLoop.from_design(config.notches, config.pi, SimulatedStage(params), guard)
+        stage = SimulatedStage(self.stage)
+        stage.set_noise_stream(noise_stream(correction_id))
+        return ClosedLoop.from_design(config.notches, config.pi, stage, guard)
 
     def warm_up(self, model, guard):
         r, uff = warm_up(model)
@@ -696,7 +695,8 @@ class BridgePlant(Plant):
             courier.put(LoopRecord(first, r, uff, u, y, None, f), first + u.size >= total)
 
         try:
-            stats = self.client.run_stream(total, stream, experiment.mode, on_samples, should_stop=should_stop)
+            stats = self.client.run_stream(total, stream, experiment.mode, on_samples, should_stop=should_stop,
+                                           noise_stream=noise_stream(experiment.spec.get("correction_id", "")))
         except RuntimeError:
             if not why:
                 raise

@@ -12,8 +12,9 @@ the PC) latches a NaN, out-of-range or stuck measurement: the output ramps to th
 voltage, the experiment stops once it is there, the telemetry up to that point is sent, then a
 FAULT (code 2) with the reason.  SERVO off during an experiment ramps the output to the safe
 voltage the same way and ends the experiment there (no FAULT: the PC asked for it).
-A START resets the simulated stage to rest -- a simulation convenience, so that bridge and
-simulation runs start alike; real hardware cannot.
+A START resets the simulated stage to rest and draws its sensor noise from the stream START
+names (that of a learned correction, else the profile's) -- simulation conveniences, so that
+bridge and simulation runs of the same experiment give the same samples; real hardware cannot.
 
 Protocol version 2 (given a ``key``): a client opens a session with HELLO (the target answers
 WELCOME with its nonce) and its first frame in that session must be a CONFIG; from then on the
@@ -203,7 +204,8 @@ class TargetEmulator:
         elif self.loop is None:
             raise bp.FrameError("frame before CONFIG")
         elif ftype == bp.START:
-            exp, total, mode = bp.parse_start(payload)
+            exp, total, mode, stream = bp.parse_start(payload)
+            self.stage.set_noise_stream(stream)     # as the simulated plant draws it (a learned correction's)
             self.loop.reset()
             self.experiment, self.total, self.mode = exp, total, mode
             self.done = 0
