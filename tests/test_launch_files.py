@@ -47,6 +47,38 @@ def test_launch_file_names_real_executables_and_the_shared_yaml(path):
     assert os.path.isfile(default_params_file()) and default_params_file().endswith("config/graph.yaml")
 
 
+def _started_and_watched(path):
+    """(the nodes a launch file starts, the nodes its monitor is told to watch)."""
+    tree = ast.parse(open(path).read(), path)
+    started, watched = set(), None
+    for call in (c for c in ast.walk(tree) if isinstance(c, ast.Call)):
+        if getattr(call.func, "id", "") == "managed_loop_node":
+            started.add("loop_node")
+        if getattr(call.func, "id", "") != "Node":
+            continue
+        kw = {k.arg: k.value for k in call.keywords}
+        started.add(kw["name"].value)
+        for d in (c for c in ast.walk(kw["parameters"]) if isinstance(c, ast.Dict)):
+            for k, v in zip(d.keys, d.values):
+                if getattr(k, "value", None) == "watch_nodes":
+                    watched = set(v.value.split(","))
+    return started, watched
+
+
+@pytest.mark.parametrize("path", launch_files(), ids=os.path.basename)
+def test_the_monitor_watches_every_other_node_the_launch_file_starts(path):
+    started, watched = _started_and_watched(path)
+    assert watched == started - {"monitor_node"}, (sorted(started), sorted(watched or ()))
+
+
+def test_the_bridge_and_learning_launch_files_start_the_launchers_bridge_and_sim_graphs():
+    from piezo_bringup.launcher import GRAPHS
+    here = {os.path.basename(p): p for p in launch_files()}
+    assert _started_and_watched(here["bridge.launch.py"])[0] == set(GRAPHS["bridge"])
+    assert _started_and_watched(here["learning.launch.py"])[0] == set(GRAPHS["sim"])
+    assert set(GRAPHS["hardware"]) == set(GRAPHS["bridge"]) - {"target_emulator"}
+
+
 def test_graph_yaml_covers_every_node():
     import yaml
     from piezo_bringup.launcher import NODES, default_params_file

@@ -21,7 +21,7 @@ def generate_launch_description():
         namespace_arg,
         *managed_loop_node([params], ns),
         Node(package="piezo_bringup", namespace=ns, executable="monitor_node", name="monitor_node",
-             parameters=[params, {"watch_nodes": "loop_node,recorder_node,learning_node"}]),
+             parameters=[params, {"watch_nodes": "loop_node,recorder_node,ident_node,learning_node"}]),
         Node(package="piezo_bringup", namespace=ns,
              executable="recorder_node", name="recorder_node", parameters=[params]),
         Node(package="piezo_ident", namespace=ns, executable="ident_node", name="ident_node", parameters=[params]),
