@@ -1,4 +1,5 @@
 """Hardware bridge: protocol, target emulator, client; a real-time run through the graph."""
+import hashlib
 import json
 import struct
 import threading
@@ -53,8 +54,7 @@ def test_start_carries_a_learned_corrections_noise_stream_only_when_there_is_one
     assert bp.start_payload(7, 20000, 1) == struct.pack("<QQII", 7, 20000, 1, 0)       # the 24 bytes as before
     assert bp.parse_start(bp.start_payload(7, 20000, 1)) == (7, 20000, 1, 0)
     stream = noise_stream("lc-0123456789abcdef")
-    assert 0 < stream < 2 ** 48 and stream == int(__import__("hashlib").sha256(b"lc-0123456789abcdef")
-                                                  .hexdigest()[:12], 16)
+    assert 0 < stream < 2 ** 48 and stream == int(hashlib.sha256(b"lc-0123456789abcdef").hexdigest()[:12], 16)
     p = bp.start_payload(8, 30000, 0, stream)
     assert len(p) == 32 and bp.parse_start(p) == (8, 30000, 0, stream)
     assert noise_stream("") == 0 and bp.start_payload(8, 30000, 0, 0) == bp.start_payload(8, 30000, 0)
