@@ -79,6 +79,28 @@ def test_the_bridge_and_learning_launch_files_start_the_launchers_bridge_and_sim
     assert set(GRAPHS["hardware"]) == set(GRAPHS["bridge"]) - {"target_emulator"}
 
 
+def test_the_bridge_launch_files_target_arguments_default_to_the_parameter_files_values():
+    """bridge_host / bridge_port (the loop node's target, and the emulator's port) default to what
+    graph.yaml says, so the launch file and the project's launcher start the same graph."""
+    import yaml
+    from piezo_bringup.launcher import default_params_file
+    path = {os.path.basename(p): p for p in launch_files()}["bridge.launch.py"]
+    tree = ast.parse(open(path).read(), path)
+    args = {}
+    for call in (c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") ==
+                 "DeclareLaunchArgument"):
+        kw = {k.arg: k.value.value for k in call.keywords if isinstance(k.value, ast.Constant)}
+        args[call.args[0].value] = kw.get("default_value")
+    doc = yaml.safe_load(open(default_params_file()))
+    loop, emu = doc["/**/loop_node"]["ros__parameters"], doc["/**/target_emulator"]["ros__parameters"]
+    assert args["bridge_host"] == loop["bridge_host"]
+    assert int(args["bridge_port"]) == loop["bridge_port"] == emu["port"]
+    assert "key_file" in args and args["key_file"] is None          # no default: the key must be given
+    # the port is typed for both nodes (a launch argument is a string)
+    calls = [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") == "ParameterValue"]
+    assert len(calls) == 1 and {k.arg: getattr(k.value, "id", None) for k in calls[0].keywords} == {"value_type": "int"}
+
+
 def test_graph_yaml_covers_every_node():
     import yaml
     from piezo_bringup.launcher import NODES, default_params_file
