@@ -237,24 +237,22 @@ class Launcher:
             raise RuntimeError("nodes exited uncleanly: %s" % bad)
         return codes
 
-    def _log_says(self, name, text):
+    def _log_lines(self, name, prefix):
+        """The lines of a node's log that start with ``prefix`` ([] without a log)."""
         if not self.log_dir:
-            return False
+            return []
         try:
             with open(os.path.join(self.log_dir, name + ".log"), errors="replace") as f:
-                return any(line.startswith(text) for line in f)
+                return [line.strip() for line in f if line.startswith(prefix)]
         except OSError:
-            return False
+            return []
+
+    def _log_says(self, name, text):
+        return bool(self._log_lines(name, text))
 
     def _last_error(self, name):
         """The last ERROR line of a node's log, without its logger prefix ("" without a log)."""
-        if not self.log_dir:
-            return ""
-        try:
-            with open(os.path.join(self.log_dir, name + ".log"), errors="replace") as f:
-                errors = [line.strip() for line in f if line.startswith("[ERROR]")]
-        except OSError:
-            return ""
+        errors = self._log_lines(name, "[ERROR]")
         return errors[-1].split("]: ", 1)[-1] if errors else ""
 
     def _native_stacks(self, name, pid):
