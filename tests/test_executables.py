@@ -17,7 +17,7 @@ PARAM = {  # one real parameter per executable, set on the command line
     "loop_node": "block_size:=500", "reference_node": "blocks_per_tick:=20", "feedforward_node": "model_file:=''",
     "monitor_node": "diagnostics_period_s:=0.5", "recorder_node": "close_after_s:=1.0",
     "ident_node": "loop_delay_samples:=2", "learning_node": "trials:=4", "target_emulator": "allow_v1:=true",
-    "piezo_replay": None,
+    "piezo_replay": None, "piezo_ctl": None,
     "feedback_node": "block_size:=200", "plant_node": "stage_seed:=3", "launch_graph": None,
 }
 
@@ -43,9 +43,9 @@ def test_executable_starts_and_exits_cleanly_on_sigint(ros, tmp_path, pkg, exe):
     from piezo_bringup.launcher import default_params_file, executable_path
     path = executable_path(pkg, exe)
     assert path.endswith(os.path.join("lib", pkg, exe))
-    if exe == "piezo_replay":      # a CLI, not a node
+    if exe in ("piezo_replay", "piezo_ctl"):      # CLIs, not nodes
         p = subprocess.run([path, "--help"], capture_output=True, text=True, timeout=120)
-        assert p.returncode == 0 and "analyse" in p.stdout
+        assert p.returncode == 0 and ("analyse" if exe == "piezo_replay" else "lifecycle") in p.stdout
         return
     if exe == "launch_graph":
         cmd = [path, "--graph", "sim", "--log-dir", str(tmp_path)]

@@ -299,6 +299,14 @@ def test_model_handed_over_from_another_thread_applies_from_the_next_experiment(
     with pytest.raises(ValueError, match="beyond the amplifier input range"):
         runner.offer_model(hot)
     assert not runner.offer_model(new)                           # the same model again: nothing to do
+    # an older version (a second latched publisher reaching a late joiner after the newer one) is not
+    # taken, offered or in use; a newer one is, and the same one again while offered is nothing to do
+    assert not runner.offer_model(dict(new, model_version=4))
+    newer = dict(new, model_version=6, pi=dict(new["pi"], ki=250.0))
+    assert runner.offer_model(newer) and not runner.offer_model(newer)
+    assert not runner.offer_model(new) and runner.next_model()["model_version"] == 6
+    io = Recording()
+    assert runner.run(_request(), io).success and io.specs[0]["model_version"] == 6
 
 
 @pytest.mark.parametrize("block_size", [1000, 333])      # 333: blocks that do not align with the 200-sample frames

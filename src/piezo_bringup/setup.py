@@ -27,5 +27,6 @@ setup(
         "recorder_node = piezo_bringup.recorder_node:main",
         "launch_graph = piezo_bringup.launcher:main",
         "piezo_replay = piezo_bringup.replay:main",
+        "piezo_ctl = piezo_bringup.ctl:main",
     ]},
 )

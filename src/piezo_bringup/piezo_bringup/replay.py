@@ -54,23 +54,30 @@ def analyse(path, plot=None):
     out = dict(m.as_dict(), experiment_id=spec["experiment_id"], controller=spec["controller"],
                samples=int(tel["position_um"].size))
     if plot:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        t = np.arange(tel["error_um"].size) * spec["sample_period_s"]
-        fig, ax = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
-        ax[0].plot(t, tel["reference_um"], lw=0.8, label="reference")
-        ax[0].plot(t, tel["position_um"], lw=0.8, label="position")
-        ax[0].legend()
-        ax[0].set(ylabel="um", title="%s (%s)" % (spec["experiment_id"], spec["controller"]))
-        ax[1].plot(t, tel["error_um"], lw=0.8)
-        ax[1].axvline(spec["settle_samples"] * spec["sample_period_s"], color="k", ls=":")
-        ax[1].set(xlabel="time [s]", ylabel="error x - x_d [um]",
-                  title="e_pv %.4f um, e_rms %.4f um after the settle window" % (m.e_pv_um, m.e_rms_um))
-        fig.tight_layout()
-        fig.savefig(plot, dpi=110)
-        plt.close(fig)
+        plot_experiment(plot, spec["sample_period_s"], tel["reference_um"], tel["position_um"], tel["error_um"],
+                        spec["settle_samples"], m, "%s (%s)" % (spec["experiment_id"], spec["controller"]))
     return out
+
+
+def plot_experiment(path, sample_period_s, reference_um, position_um, error_um, settle_samples, metrics, title):
+    """A PNG of one experiment: reference and position above, the error below with the end of the
+    settle window marked and the metrics (a ``TrackingMetrics``) in its title."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    t = np.arange(np.asarray(error_um).size) * sample_period_s
+    fig, ax = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    ax[0].plot(t, reference_um, lw=0.8, label="reference")
+    ax[0].plot(t, position_um, lw=0.8, label="position")
+    ax[0].legend()
+    ax[0].set(ylabel="um", title=title)
+    ax[1].plot(t, error_um, lw=0.8)
+    ax[1].axvline(settle_samples * sample_period_s, color="k", ls=":")
+    ax[1].set(xlabel="time [s]", ylabel="error x - x_d [um]",
+              title="e_pv %.4f um, e_rms %.4f um after the settle window" % (metrics.e_pv_um, metrics.e_rms_um))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def rerun(path, controller=None, experiment_id=None, bag_path="", timeout_s=600.0, namespace=None):

@@ -169,8 +169,11 @@ class Session:
     def __exit__(self, *exc):
         self.close()
 
-    def start(self, timeout_s=60.0):
-        """Start the graph (unless attached) and the session's own node; returns self."""
+    def start(self, timeout_s=60.0, telemetry=True):
+        """Start the graph (unless attached) and the session's own node; returns self.  Waits until
+        the loop node's telemetry reaches the session (what :meth:`run` needs); with ``telemetry``
+        False only until the loop node is up, in whatever lifecycle state (enough for :meth:`status`,
+        :meth:`lifecycle`, parameters and models: a loop node not configured publishes nothing)."""
         import tempfile
         import rclpy
         from rclpy.signals import SignalHandlerOptions
@@ -198,14 +201,18 @@ class Session:
             self._collector = _Collector(node)
             self._watch_model(node)
             end = time.monotonic() + timeout_s
-            while self._collector.publishers() < 1:           # matched with the loop's telemetry
+            while (self._collector.publishers() < 1 if telemetry       # matched with the loop's telemetry
+                   else "loop_node" not in nodes_up(node)):
                 if time.monotonic() > end:
-                    raise TimeoutError("no loop node publishes telemetry in %s (is the graph running on ROS_DOMAIN_ID "
-                                       "%s, in that namespace?)"
-                                       % (self.namespace, os.environ.get("ROS_DOMAIN_ID", "0")))
+                    raise TimeoutError("no loop node %s in %s (is the graph running on ROS_DOMAIN_ID %s, in that "
+                                       "namespace?)" % ("publishes telemetry" if telemetry else "is up",
+                                                        self.namespace, os.environ.get("ROS_DOMAIN_ID", "0")))
                 time.sleep(0.02)
             # the nodes started (each seen up by the launcher); attached: those this node has discovered
-            self._say("graph ready: %s" % ", ".join(sorted(self.launcher.procs if self.launcher else nodes_up(node))))
+            if self.launcher:
+                self._say("graph ready: %s" % ", ".join(sorted(self.launcher.procs)))
+            else:                       # what this node has discovered so far may be part of the graph only
+                self._say("attached to the graph in %s" % self.namespace)
         except BaseException:
             self.close()
             raise
@@ -305,6 +312,76 @@ class Session:
         if not res.success:
             raise SessionError("servo %s refused: %s" % ("on" if enable else "off", res.message))
         return res.message
+
+    # ---- the graph's state (what ros2 node list, ros2 lifecycle and the diagnostics show) ------------
+    def status(self, timeout_s=5.0):
+        """What the graph says of itself: a dict of its ``namespace``, the ``nodes`` up in it, the
+        ``model_version`` it runs (None before a model has reached the session), the loop node's
+        lifecycle ``loop_state``, and ``diagnostics``: the latest /diagnostics status of each of the
+        namespace's publishers (the loop's ``piezo/loop``: state, latched fault, model check; the
+        monitor's ``piezo/telemetry`` and ``piezo/graph``), each a dict of ``name``, ``level`` ("OK",
+        "WARN", "ERROR", "STALE"), ``message`` and ``values``; waits up to ``timeout_s`` for the loop's
+        and, when a monitor is up, the monitor's (each publishes once per ``diagnostics_period_s``)."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        from piezo_ros.common import TOPIC_DIAGNOSTICS, diagnostic_name
+        from piezo_ros.lifecycle import LifecycleClient
+        node = self._spun.node
+        levels = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
+        prefix = diagnostic_name(node, "piezo/")
+        seen, lock = {}, threading.Lock()
+
+        def on_diag(msg):
+            with lock:
+                for st in msg.status:
+                    if st.name.startswith(prefix) and "/" not in st.name[len(prefix):]:
+                        level = st.level[0] if isinstance(st.level, (bytes, bytearray)) else int(st.level)  # a byte
+                        seen[st.name] = {"name": st.name, "level": levels.get(level, str(level)),
+                                         "message": st.message, "values": {kv.key: kv.value for kv in st.values}}
+        sub = node.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, on_diag, 50)
+        try:
+            from piezo_ros.client import DeferredInterrupt
+            end = time.monotonic() + timeout_s
+            with DeferredInterrupt() as interrupt:
+                while time.monotonic() < end:
+                    interrupt.check()
+                    up = nodes_up(node)
+                    wanted = ({prefix + "loop"} if "loop_node" in up else set()) | (
+                        {prefix + "telemetry", prefix + "graph"} if "monitor_node" in up else set())
+                    with lock:
+                        if wanted and wanted <= set(seen):
+                            break
+                    time.sleep(0.05)
+            up = sorted(nodes_up(node) - {node.get_name()})     # not the session's own
+            state = None
+            if "loop_node" in up:
+                with LifecycleClient(node, "loop_node", spin=False) as lc:
+                    state = lc.state(max(end - time.monotonic(), 2.0))
+        finally:
+            node.destroy_subscription(sub)
+        with lock:
+            diags = [seen[k] for k in sorted(seen)]
+        # the loop's own word on the model its next experiment runs, else the newest on piezo/model
+        version = next((d["values"].get("model_version") for d in diags if d["name"] == prefix + "loop"), None)
+        if version is None or not version.isdigit():
+            version = None if self.model is None else self.model["model_version"]
+        return {"namespace": self.namespace, "nodes": up, "loop_state": state,
+                "model_version": None if version is None else int(version), "diagnostics": diags}
+
+    def lifecycle(self, transition=None, node="loop_node", timeout_s=30.0):
+        """The lifecycle state of the graph's managed ``node`` after ``transition`` ("configure",
+        "activate", "deactivate", "cleanup", "shutdown"; None: only its state), as ``ros2 lifecycle
+        get`` / ``set`` do.  Raises SessionError if the node refuses it (its log says why: a bridge
+        with no key, an experiment running, ...)."""
+        from piezo_ros.lifecycle import LifecycleClient
+        with LifecycleClient(self._spun.node, node, spin=False) as lc:
+            try:
+                if transition is not None:
+                    lc.change(transition, timeout_s)
+                return lc.state(timeout_s)
+            except RuntimeError as exc:
+                raise SessionError(str(exc), status="refused") from None
+            except TimeoutError as exc:
+                raise SessionError(str(exc)) from None
 
     # ---- node parameters (what ros2 param get / set do) --------------------------------------------
     def get_parameters(self, node, *names, timeout_s=10.0):

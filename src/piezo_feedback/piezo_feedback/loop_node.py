@@ -60,6 +60,7 @@ class LoopNode(LifecycleNode):
         self.active = False
         self.deactivating = threading.Event()
         self._model_msg = None                       # a model that came before configure
+        self._published_version = -1                 # of the model last published here (publish_model)
         self._check = None                           # a model check's verdict that came before configure
         self.worker = Worker(self, "experiment")     # experiments block; the executor keeps serving
         self.pub_tel = self.create_publisher(TelemetryBlock, TOPIC_TELEMETRY, BLOCK_QOS)
@@ -124,6 +125,7 @@ class LoopNode(LifecycleNode):
         self._corrections = []
         if self.params["publish_model"]:
             self.pub_model.publish(model_to_msg(self.runner.model, self.get_clock().now().to_msg()))
+            self._published_version = self.runner.model["model_version"]
         self.get_logger().info("loop configured: %s on stage %s, model v%d, feed-forward %s%s"
                                % (plant.kind, stage.name, self.runner.model["model_version"],
                                   self.params["feedforward_source"], ", real time" if self.params["realtime"] else ""))
@@ -203,6 +205,8 @@ class LoopNode(LifecycleNode):
             st.level, st.message = DiagnosticStatus.OK, "%s%s" % (
                 self.state, "; monitor %s %s" % (name, "up" if self.monitor_seen else "not seen yet") if name else "")
         st.values = [KeyValue(key="state", value=self.state), KeyValue(key="monitor", value=name or "none"),
+                     KeyValue(key="model_version", value="none" if self.runner is None
+                              else str(self.runner.next_model()["model_version"])),
                      KeyValue(key="refused_by_model_check", value=", ".join(refused) or "none"),
                      KeyValue(key="model_checked", value="no" if self.runner is None or self.runner.model_unchecked()
                               else self.runner.model_check.get("basis", "check"))]
@@ -236,6 +240,11 @@ class LoopNode(LifecycleNode):
             if self.runner.offer_model(msg_to_model(msg)):
                 self.get_logger().info("model v%d received (%s); applies from the next experiment"
                                        % (msg.model_version, msg.source or "no source given"))
+                # latched here too: the model stays on the topic after its publisher (a session, a
+                # shell command) has gone, so whoever joins later gets the model the loop runs
+                if self.params["publish_model"] and msg.model_version > self._published_version:
+                    self._published_version = msg.model_version
+                    self.pub_model.publish(msg)
         except ValueError as exc:
             self.get_logger().error("rejected model message: %s" % exc)
 

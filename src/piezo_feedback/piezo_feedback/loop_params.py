@@ -24,7 +24,8 @@ PARAMS = {
     "bridge_allow_v1": Param(False, "allow the unauthenticated bridge protocol version 1 (loopback target only) "
                                     "when no bridge_key_file is given", **_START),
     "feedforward_source": Param("inprocess", "inprocess | topic", choices=("inprocess", "topic"), **_START),
-    "publish_model": Param(True, "publish the loaded model on /piezo/model at start", **_START),
+    "publish_model": Param(True, "publish the model the loop runs on /piezo/model (latched): the loaded one at "
+                           "start, then each newer one it takes, so a late joiner gets it", **_START),
     "watch_monitor": Param("monitor_node", "the monitor the loop watches: once seen and then gone from the graph, "
                                            "the loop's /diagnostics (piezo/loop) says so ('' = none)", **_START),
     "diagnostics_period_s": Param(1.0, "period of the loop's /diagnostics, s", (0.05, 60.0), **_START),

@@ -770,10 +770,13 @@ class LoopRunner:
 
     def offer_model(self, model):
         """Hand over a new model from any thread: checked now, applied from the next experiment.
-        Returns True if it differs from the model in use; raises PiezoValueError if it does not fit."""
+        Returns True if it differs from the model the next experiment runs (the one offered, else the
+        one in use) and is not older than it (a lower ``model_version``: several latched publishers
+        reach a late joiner in any order); raises PiezoValueError if it does not fit."""
         m = self.check_model(model)
         with self._pending_lock:
-            if m == self.model and self._pending is None:
+            nxt = self._pending if self._pending is not None else self.model
+            if m == nxt or m["model_version"] < nxt["model_version"]:
                 return False
             self._pending = m
         return True

@@ -39,9 +39,16 @@ class FeedForwardNode(Node):
 
     def _on_model(self, msg):
         try:
-            self.pending_model = msg_to_model(msg)
+            m = msg_to_model(msg)
         except ValueError as exc:
             self.get_logger().error("rejected model message: %s" % exc)
+            return
+        newest = self.pending_model or self.model
+        if m["model_version"] < newest["model_version"]:
+            # several latched publishers (the loop, the ident node) reach a late joiner in any order
+            self.get_logger().info("model v%d ignored: older than v%d" % (m["model_version"], newest["model_version"]))
+            return
+        self.pending_model = m
 
     def _on_spec(self, msg):
         if run_order(self._start(msg.experiment_id), msg) in (EARLIER, SAME):
