@@ -157,6 +157,10 @@ def test_the_shell_runs_identifies_learns_and_manages_the_graph(ros, tmp_path):
         code, again, _ = ctl_json("run", "composite", "@%s" % (tmp_path / "raster.json"), "--settle", "0.3",
                                   "--correction", lr["correction_id"])
         assert code == 0 and again["metrics"]["e_rms_um"] == best["e_rms_um"]
+        code, scan, _ = ctl_json("run", "composite", json.dumps(dict(RASTER, duration_s=3.0)), "--settle", "0.3",
+                                 "--correction", lr["correction_id"])      # a longer scan: continued periodically
+        assert code == 0 and "continued to 3 s" in scan["message"] and scan["samples"] == 60000
+        assert scan["metrics"]["e_rms_um"] <= 1.2 * best["e_rms_um"]
         code, _, err = ctl("learn", "composite", tmp_path / "ref.npy")
         assert code == 2 and "not samples" in err
 

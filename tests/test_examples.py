@@ -284,6 +284,18 @@ def test_learn_a_raster_scan_example(tmp_path):
     assert re.search(r"correction lc-[0-9a-f]{16} -> \S+\.npz", out)
 
 
+def test_learn_short_scan_long_example(tmp_path):
+    """A raster line learned on 0.8 s trials holds a 6 s scan (a minute by default): its error, and
+    that of its last second, at the learned trial's, far below composite alone on the same scan."""
+    out = _run([os.path.join(EXAMPLES, "learn_short_scan_long.py"), "--seconds", "6"], tmp_path)
+    best = float(re.search(r"best trial \d+ \((\S+) um\)", out).group(1))
+    m = re.search(r"6 s scan, learned: e_rms (\S+) um; each second \S+-(\S+) um, the last (\S+) um", out)
+    alone = float(re.search(r"6 s scan, composite alone: e_rms (\S+) um", out).group(1))
+    scan, worst, last = (float(x) for x in m.groups())
+    assert "continued to 6 s" in out and scan <= 1.15 * best and worst <= 1.25 * best and last <= 1.2 * best
+    assert scan < alone / 2.5
+
+
 def _learned(out):
     m = re.search(r"learned around the detuned model: trial e_rms_um ([0-9. ]+)", out)
     assert m, out

@@ -267,7 +267,7 @@ def test_learning_measures_its_floor_and_ends_there():
     ends once two trials in a row are within that factor of it -- the same trials as without, up to
     there, and not stopped (nothing went wrong); without a period there is no floor and no end."""
     from piezo_core.metrics import repeatable_error
-    from piezo_feedback.ilc import period_samples
+    from piezo_core.signals import period_samples
     model = _model()
     noise = load_stage_profile("rate_dependent").noise_std_um
     records = []
@@ -305,7 +305,7 @@ def test_learning_measures_its_floor_and_ends_there():
 
 def test_periodic_averaging_keeps_what_repeats_faded_in_over_the_lead_in():
     from piezo_core.signals import make_signal
-    from piezo_feedback.ilc import period_samples
+    from piezo_core.signals import period_samples
     assert period_samples(make_signal({"kind": "sine", "frequency_hz": 150.0, "amplitude": 1.0})) == 400
     assert period_samples(make_signal({"kind": "multisine", "frequencies_hz": [10, 20, 30, 40, 50],
                                        "amplitudes": 0.5})) == 2000
@@ -542,3 +542,98 @@ def test_a_reference_with_fewer_than_two_whole_periods_learns_without_the_harmon
     assert ilc.period == 400 and ilc.harmonic is None
     e = np.linspace(0, 1, 1000)
     assert np.array_equal(ilc.learning_error(e), e)
+
+
+RASTER50 = {"kind": "raster", "frequency_hz": 50, "amplitude": 2, "offset": 6, "turnaround_fraction": 0.25,
+            "duration_s": 0.8, "ramp_s": 0.2, "fade_s": 0.1}
+
+
+def _slow_continuation(table, k, switch, period, periods):
+    """Sample k of a correction continued periodically, the obvious way: as learned before the
+    switch, after it the mean of the same phase over the ``periods`` whole periods before it."""
+    if k < switch:
+        return table[k]
+    phase = (k - switch) % period
+    return sum(table[switch - j * period + phase] for j in range(1, periods + 1)) / periods
+
+
+def test_a_correction_applies_to_longer_and_shorter_runs_of_its_periodic_reference():
+    from piezo_core.learned import CONTINUATION_PERIODS, CONTINUATION_TAIL_S
+    rng = np.random.default_rng(5)
+    n = 16000
+    k = np.arange(n)
+    table = 0.01 * np.sin(2 * np.pi * k / 400) + 1e-4 * rng.standard_normal(n)
+    table[:2000] += 0.05 * np.exp(-k[:2000] / 300.0)        # a lead-in transient
+    table[-1000:] = 3.0                                      # the table's end: never repeated
+    clipped = np.zeros(n, dtype=bool)
+    clipped[15000 - 400 + 17] = True                         # one phase clipped in one averaged period
+    c = LearnedCorrection(json.dumps(RASTER50), "composite", 1, FS, table, clipped)
+    longer = json.dumps(dict(RASTER50, duration_s=3.0))
+    assert c.matches(longer, "composite", 1, 60000) is None
+    a = c.applied(longer, "composite", 1, 60000)
+    switch = n - int(round(CONTINUATION_TAIL_S * FS))
+    assert (a.switch, a.period, a.periods) == (switch, 400, CONTINUATION_PERIODS) == (15000, 400, 8)
+    whole = a.samples_at(0, 60000)
+    slow = np.array([_slow_continuation(table, i, switch, 400, 8) for i in range(60000)])
+    assert np.max(np.abs(whole - slow)) <= 1e-12
+    assert np.array_equal(whole[:switch], table[:switch]) and np.max(np.abs(whole[switch:])) < 0.02
+    blocks = np.concatenate([a.samples_at(f, min(333, 60000 - f)) for f in range(0, 60000, 333)])
+    assert np.array_equal(blocks, whole)                     # any blocking, the same samples
+    cl = a.clipped_at(0, 60000)
+    assert np.array_equal(np.flatnonzero(cl[switch:]) % 400, np.full(np.count_nonzero(cl[switch:]), 17))
+    assert np.count_nonzero(cl[switch:]) == 113 and a.n_clipped == 2     # 45000 samples: 112.5 periods
+    assert "continued to 3 s" in a.describe()
+    with pytest.raises(ValueError, match="outside"):
+        a.samples_at(59990, 20)
+    # a shorter run takes the first samples; the same run, the table
+    short = c.applied(json.dumps(dict(RASTER50, duration_s=0.5)), "composite", 1, 10000)
+    assert short.switch is None and np.array_equal(short.samples_at(0, 10000), table[:10000])
+    assert np.array_equal(c.applied(json.dumps(RASTER50), "composite", 1, n).samples_at(0, n), table)
+    # another reference, a reference that is not periodic, a learned run too short to continue
+    assert "another reference" in c.matches(json.dumps(dict(RASTER50, amplitude=1.5, duration_s=3.0)),
+                                            "composite", 1, 60000)
+    step = {"kind": "step", "amplitude": 1, "offset": 6, "t_step_s": 0.2, "duration_s": 0.8}
+    cs = LearnedCorrection(json.dumps(step), "composite", 1, FS, np.zeros(16000))
+    assert "another reference (a periodic one's may differ in duration_s only)" in cs.matches(
+        json.dumps(dict(step, duration_s=2.0)), "composite", 1, 40000)
+    tiny = LearnedCorrection(json.dumps(dict(RASTER50, duration_s=0.35)), "composite", 1, FS, np.zeros(7000))
+    assert "too short to continue" in tiny.matches(longer, "composite", 1, 60000)
+    # a 150 Hz sine's period is three of its periods, 400 whole samples
+    s150 = {"kind": "sine", "frequency_hz": 150, "amplitude": 2, "offset": 6, "duration_s": 0.8, "ramp_s": 0.2}
+    c150 = LearnedCorrection(json.dumps(s150), "composite", 1, FS, np.zeros(16000))
+    assert c150.applied(json.dumps(dict(s150, duration_s=2.0)), "composite", 1, 40000).period == 400
+
+
+def test_a_correction_learned_on_a_short_run_holds_a_long_scan():
+    """Learn a 50 Hz raster on 0.8 s, then scan 4 s of it with that correction, in process on a
+    stage the model does not describe: up to the switch the scan is the learned run, sample for
+    sample; over the whole scan its error stays at the learned run's."""
+    model = _model()
+    loop = LoopRunner(SimulatedPlant("play_hysteresis"), model)
+    res = IterativeLearning(model, "composite", json.dumps(RASTER50), settle_s=0.3,
+                            settings=IlcSettings(trials=5)).run(LoopTrialRunner(loop))
+    assert res.best is not None and res.best_trial > 0
+    loop.offer_correction(res.best)
+
+    def run(reference, correction_id=""):
+        blocks = []
+
+        class IO(ExperimentIO):
+            def block(self, record, seq, final):
+                blocks.append(record)
+        r = loop.run(ExperimentRequest("composite", json.dumps(reference), settle_s=0.3,
+                                       correction_id=correction_id), io=IO())
+        assert r.success, r.message
+        return r, np.concatenate([b.error_um for b in blocks])[:r.n_samples]
+    short, e_short = run(RASTER50, res.best.correction_id)
+    assert short.metrics.e_rms_um == res.best.e_rms_um                  # the learned trial again
+    scan = dict(RASTER50, duration_s=4.0)
+    long_, e_long = run(scan, res.best.correction_id)
+    plain, _ = run(scan)
+    switch = 16000 - 1000
+    assert np.array_equal(e_long[:switch], e_short[:switch])
+    assert "continued to 4 s" in long_.message, long_.message
+    assert long_.metrics.e_rms_um <= 1.15 * short.metrics.e_rms_um, (long_.metrics, short.metrics)
+    assert long_.metrics.e_rms_um < plain.metrics.e_rms_um / 2.5, (long_.metrics, plain.metrics)
+    tail = e_long[-20000:]                                               # the last second
+    assert float(np.sqrt(np.mean(tail * tail))) <= 1.15 * short.metrics.e_rms_um

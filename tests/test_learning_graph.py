@@ -24,15 +24,18 @@ def _learn(graph, tmp_path, lines):
         res = s.learn(REF, "composite", trials=3, settle_s=0.25, bag_prefix=str(out / "bags" / "ilc"))
         # the best correction was published: a later experiment names it and runs it again
         again = s.run(REF, "composite", settle_s=0.25, correction_id=res.correction_id, quiet=True)
+        # and a scan four times as long: the correction continued periodically
+        scan = s.run(dict(REF, duration_s=2.0), "composite", settle_s=0.25, correction_id=res.correction_id,
+                     quiet=True)
     bags = [read_telemetry(str(out / "bags" / ("ilc_trial%02d" % k))) for k in res.trial]
-    return res, bags, again
+    return res, bags, (again, scan)
 
 
 def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp_path):
     from piezo_core.learned import load_correction
     lines_a, lines_b = [], []
-    a, bags_a, again_a = _learn("sim", tmp_path, lines_a)
-    b, bags_b, again_b = _learn("multi", tmp_path, lines_b)
+    a, bags_a, (again_a, scan_a) = _learn("sim", tmp_path, lines_a)
+    b, bags_b, (again_b, scan_b) = _learn("multi", tmp_path, lines_b)
     assert a.success and b.success, (a.message, b.message)
     assert list(a.trial) == [0, 1, 2, 3] and a.message == "ok"
     assert list(a.e_rms_um) == list(b.e_rms_um) and a.correction_id == b.correction_id != ""
@@ -62,6 +65,12 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
     # reused later (with the sensor noise of a new experiment): as good as the trial that learned it
     assert again_a.metrics.e_rms_um == again_b.metrics.e_rms_um
     assert again_a.metrics.e_rms_um == pytest.approx(a.e_rms_um[a.best_trial], rel=0.1)
+    # the longer scan: both paths continue the correction the same way, and it holds the error
+    assert "continued to 2 s" in scan_a.message and scan_a.position_um.size == 40000
+    for k in ("position_um", "u_ff_v", "u_v"):
+        assert np.array_equal(getattr(scan_a, k), getattr(scan_b, k)), k
+    assert np.array_equal(scan_a.u_ff_v[:9000], again_a.u_ff_v[:9000])     # as learned up to the switch
+    assert scan_a.metrics.e_rms_um <= 1.2 * again_a.metrics.e_rms_um
     assert 0 < a.q_cutoff_hz and a.convergence_basis in ("measured", "model")
     assert os.path.isfile(a.correction_path)
     spec = json.loads(corr.reference_json)
@@ -96,6 +105,14 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert [r["trial"] for r in ilc] == [0, 1, 2] and ilc[-1]["e_rms_um"] < comp["e_rms_um"] / 3
     assert any("identified as stage_identified.yaml" in ln for ln in lines)
     assert any(entry["name"] in ln and "a stale model" in ln for ln in beyond_markdown(res))
+    # the long scan on the best correction, continued periodically: as good as the learned trial,
+    # far below composite alone on the same scan, to its last second; in the report
+    scan, = res["scans"]
+    assert scan["scan_s"] == cfg["beyond"]["scan_s"] == 20.0 and scan["ilc"]["status"] == "ok"
+    assert "continued to 20 s" in scan["ilc"]["message"]
+    assert scan["ilc"]["e_rms_um"] <= 1.2 * scan["best_trial_e_um"] < scan["composite"]["e_rms_um"] / 2.5
+    assert scan["ilc"]["e_rms_last_second_um"] <= 1.2 * scan["best_trial_e_um"]
+    assert any(ln.startswith("| %s | sine_100hz | 1.8 s |" % entry["name"]) for ln in beyond_markdown(res))
     figs = beyond_figures(res, str(tmp_path), lambda fig, name: (fig.savefig(str(tmp_path / name)), name)[1])
     assert (tmp_path / figs["figB3"]).stat().st_size > 10000              # the loop as the mode moves
     # what learning gained against the most it could: the floor is the part that does not repeat,

@@ -21,6 +21,7 @@ TRUTH_MODULES = {
     "piezo_ros/conversions.py": "puts it into the TelemetryBlock",
     "piezo_bringup/bags.py": "reads it from a bag",
     "piezo_bringup/session.py": "hands it to the caller (ExperimentData)",
+    "piezo_bringup/ctl.py": "saves it with the other arrays (run --save)",
     "piezo_bringup/beyond.py": "evaluation: e_true_rms_um",
     "piezo_bringup/replay.py": "plays bags recorded before the field existed",
 }

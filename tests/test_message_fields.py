@@ -13,7 +13,8 @@ pytestmark = pytest.mark.ros
 ALLOWED = {
     "ExperimentSpec": {"samples": "a sine carries no samples", "bag_path": "no bag was asked for",
                        "model_version": "the paper's stated model is version 0",
-                       "correction_id": "no learned correction", "correction_v": "", "correction_clipped": ""},
+                       "correction_id": "no learned correction", "correction_v": "", "correction_clipped": "",
+                       "correction_reference_json": ""},
     "ReferenceBlock": set(),
     "FeedForwardBlock": {"model_version": "the paper's stated model is version 0"},
     "TelemetryBlock": set(),

@@ -50,6 +50,10 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
   model_check: refuse
   settle_s: 0.5                # after the lead-in; the metrics window is the rest
   measure_s: 1.0
+  # after learning, each learned reference is also run this long (s) on its best correction, which
+  # the loop continues periodically past the learned run (piezo_core.learned): a scan learned on
+  # 1.8 s trials holds for minutes (0: no long scans)
+  scan_s: 20.0
   controllers: [pi_notch, composite, composite_tuned]
   references:
     - {name: sine_40hz, kind: sine, frequency_hz: 40.0, amplitude: 2.0}

@@ -68,8 +68,7 @@ def _metrics(spec, reference_um, position_um, settle, fs, true_position_um=None)
 
 def _measured_metrics(spec, reference_um, position_um, settle, fs, repeatable=True):
     from piezo_core.metrics import repeatable_error, scan_metrics, step_metrics
-    from piezo_core.signals import make_signal
-    from piezo_feedback.ilc import period_samples
+    from piezo_core.signals import make_signal, period_samples
     sig = make_signal(dict(spec, sample_rate_hz=fs))
     r, y = np.asarray(reference_um), np.asarray(position_um)
     if spec["kind"] == "step":          # from the step on; % of the step's height
@@ -164,7 +163,7 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
     if policy not in ("refuse", "warn"):
         raise ValueError("beyond.model_check must be refuse or warn, got %r" % (policy,))
     fs = None
-    stages, rows, learning, records = [], [], [], {}
+    stages, rows, learning, records, scans = [], [], [], {}, []
     for entry in plan["stages"]:
         sname, profile, ident_profile, mounted = _stage_states(entry, os.path.join(out, "beyond"))
         base = os.path.join(out, "beyond", sname)
@@ -253,6 +252,8 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                                      status="ok", **met))
                     if k == res.trial[-1]:
                         records[(sname, ref["name"], "ilc")] = t["error_um"]
+                if res.correction_id and c.get("scan_s"):
+                    scans.append(_long_scan(s, sname, ref, spec, res, c["scan_s"], settle, settle_s, fs, rows, say))
                 last = [x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == sname
                         and x["reference"] == ref["name"]]
                 key = "e_rms_linear_um" if "e_rms_linear_um" in last[0] else "e_rms_um"
@@ -266,9 +267,39 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
     loop = dict(cfg.get("loop_node", {}), **c.get("loop_node", {}))
     keys = ("following_error_um", "following_error_window_s", "growth_factor", "growth_span_s")
     guard = {k: loop.get(k, PARAMS[k].default) for k in keys}
-    return {"stages": stages, "beyond": rows, "learning": learning, "records": records,
+    return {"stages": stages, "beyond": rows, "learning": learning, "records": records, "scans": scans,
             "settle_samples": int(round(settle_s * fs)) if fs else 0, "sample_rate_hz": fs, "mode": mode,
             "guard": guard, "model_check": policy}
+
+
+def _long_scan(s, sname, ref, spec, res, scan_s, settle, settle_s, fs, rows, say):
+    """The learned reference run ``scan_s`` long under composite with the best correction, which the
+    loop continues periodically past the learned run's length (``piezo_core.learned``), and the
+    same scan without it: a row of ``scans``."""
+    long_spec = dict(spec, duration_s=float(scan_s))
+    key = "e_rms_linear_um" if ref["kind"] == "raster" else "e_rms_um"
+    trial = next(x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == sname
+                 and x["reference"] == ref["name"] and x["trial"] == int(res.best_trial))
+    out = {"stage": sname, "reference": ref["name"], "learned_s": spec["duration_s"], "scan_s": float(scan_s),
+           "correction_id": res.correction_id, "best_trial": int(res.best_trial), "metric": key,
+           "best_trial_e_um": trial.get(key)}
+    for name, cid in (("ilc", res.correction_id), ("composite", "")):
+        try:
+            r = s.run(long_spec, "composite", settle_s=settle_s, correction_id=cid, timeout_s=600, quiet=True,
+                      experiment_id="%s-scan_%s_%s" % (sname, ref["name"], name))
+        except Exception as exc:           # noqa: BLE001 -- a result too, said in the report
+            out[name] = {"status": str(exc)}
+            _recover(s, say)
+            continue
+        met = _metrics(long_spec, r.reference_um, r.position_um, settle, fs, r.true_position_um)
+        e = r.error_um[settle:]
+        last_s = e[-int(round(fs)):]
+        out[name] = dict(met, status="ok", message=r.message,
+                         e_rms_last_second_um=float(np.sqrt(np.mean(last_s * last_s))))
+    say("%-16s %-18s a %.0f s scan on the correction learned on %.1f s: %s %.4f um (best trial %.4f; composite "
+        "alone %.4f)" % (sname, ref["name"], scan_s, spec["duration_s"], key, out["ilc"].get(key, math.nan),
+                         out["best_trial_e_um"], out["composite"].get(key, math.nan)))
+    return out
 
 
 def _recover(session, say):
@@ -427,6 +458,23 @@ def beyond_markdown(result):
                   "`stop_at_floor` of the error that does not repeat): %s." % "; ".join(
                       "%s %s after trial %d" % (x["stage"], x["reference"], x["last_trial"])
                       for x in ended)]
+    if result.get("scans"):
+        lines += ["", "Long scans: each learned reference run %g s long on its best correction, which the loop "
+                  "repeats past the learned run's length (the mean of its last periods; `piezo_core.learned`), "
+                  "against composite alone on the same scan (rasters: e_rms on the linear part):" % (
+                      result["scans"][0]["scan_s"]), "",
+                  "| stage | reference | learned on | best trial | scan | scan, last second | composite alone |",
+                  "|---|---|---|---|---|---|---|"]
+
+        def e(x, key):
+            if x.get("status") != "ok":
+                return "failed"
+            return "%.4f um" % x[key]
+        for x in result["scans"]:
+            k = x["metric"]
+            lines.append("| %s | %s | %.1f s | %d: %.4f um | %s | %s | %s |" % (
+                x["stage"], x["reference"], x["learned_s"], x["best_trial"], x["best_trial_e_um"], e(x["ilc"], k),
+                e(x["ilc"], "e_rms_last_second_um"), e(x["composite"], k)))
     if steps:
         def ms(x):
             return "not settled" if x is None or not math.isfinite(x) else "%.1f ms" % (1e3 * x)
@@ -633,4 +681,5 @@ def summary_rows(result):
     def clean(d):
         return json.loads(json.dumps(d, default=float).replace("NaN", "null"))
     return {"stages": clean(result["stages"]), "beyond": clean(result["beyond"]),
-            "beyond_learning": clean(result["learning"]), "beyond_mode": result["mode"]}
+            "beyond_learning": clean(result["learning"]), "beyond_scans": clean(result.get("scans", [])),
+            "beyond_mode": result["mode"]}

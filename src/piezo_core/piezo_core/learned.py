@@ -8,6 +8,19 @@ u_ff + correction was held at the voltage range or slew limit (flagged in teleme
 The file (``.npz``, schema 1) holds the samples, the mask and a JSON header with everything
 else; :func:`load_correction` validates it and names what is wrong.  The id is a content hash,
 so a correction reused later is the same one, bit for bit.
+
+**Longer runs of a periodic reference.**  Learning runs trials of a second or so; a scan runs for
+minutes.  A correction learned for a periodic reference (sine, multisine, raster, triangle) also
+applies to a run of the same reference that differs only in ``duration_s``
+(:meth:`LearnedCorrection.applied`): a shorter one takes the first samples; a longer one takes
+the table up to ``CONTINUATION_TAIL_S`` before its end, then repeats one period of it -- the mean
+of its last ``CONTINUATION_PERIODS`` whole periods there (fewer if the run after the lead-in holds
+fewer), the period being the reference's in whole samples (:func:`piezo_core.signals.period_samples`).
+The last ``CONTINUATION_TAIL_S`` are left out because a learned table is least good at its end
+(the preview of L and the zero-phase Q filter reach past it); the mean averages down the sensor
+noise each trial's correction learns.  The experiment then runs exactly the learned trial up to
+the switch (same reference, correction and noise stream), and the period after it, with constant
+memory whatever the length (only the table and one period are held).
 """
 import collections
 import hashlib
@@ -21,10 +34,12 @@ import numpy as np
 
 from .validation import PiezoValueError
 
-__all__ = ["LearnedCorrection", "load_correction", "canonical_reference", "CorrectionStore", "correction_from_spec",
-           "CORRECTION_SCHEMA_VERSION"]
+__all__ = ["LearnedCorrection", "AppliedCorrection", "load_correction", "canonical_reference", "CorrectionStore",
+           "correction_from_spec", "CORRECTION_SCHEMA_VERSION", "CONTINUATION_TAIL_S", "CONTINUATION_PERIODS"]
 
 CORRECTION_SCHEMA_VERSION = 1
+CONTINUATION_TAIL_S = 0.05     # a longer run leaves out the table's last 50 ms (see the module docstring)
+CONTINUATION_PERIODS = 8       # and repeats the mean of the 8 whole periods before them
 
 
 def canonical_reference(reference_json):
@@ -93,23 +108,47 @@ class LearnedCorrection:
         return int(np.count_nonzero(self.clipped))
 
     def matches(self, reference_json, controller, model_version, n_samples):
-        """Why this correction does not fit an experiment (a sentence), or None if it does."""
+        """Why this correction does not fit an experiment (a sentence), or None if it does (its own
+        reference, or a run of it of another ``duration_s`` if it is periodic: :meth:`applied`)."""
         try:
-            ref = canonical_reference(reference_json)
+            self.applied(reference_json, controller, model_version, n_samples)
         except PiezoValueError as exc:
             return str(exc)
-        if ref != self.reference_json:
-            return "correction %s was learned for another reference" % self.correction_id
-        if controller != self.controller:
-            return "correction %s was learned under controller %r, not %r" % (self.correction_id, self.controller,
-                                                                              controller)
-        if int(model_version) != self.model_version:
-            return "correction %s was learned with model v%d, the loop runs v%d" % (self.correction_id,
-                                                                                    self.model_version, model_version)
-        if int(n_samples) != self.samples.size:
-            return "correction %s has %d samples, the experiment %d" % (self.correction_id, self.samples.size,
-                                                                        n_samples)
         return None
+
+    def applied(self, reference_json, controller, model_version, n_samples):
+        """The correction as an experiment of ``n_samples`` of ``reference_json`` applies it
+        (:class:`AppliedCorrection`); PiezoValueError saying why it does not fit."""
+        ref = canonical_reference(reference_json)
+        cid, n, N = self.correction_id, int(n_samples), self.samples.size
+        if controller != self.controller:
+            raise PiezoValueError("correction %s was learned under controller %r, not %r"
+                                  % (cid, self.controller, controller))
+        if int(model_version) != self.model_version:
+            raise PiezoValueError("correction %s was learned with model v%d, the loop runs v%d"
+                                  % (cid, self.model_version, model_version))
+        if ref == self.reference_json:
+            if n != N:
+                raise PiezoValueError("correction %s has %d samples, the experiment %d" % (cid, N, n))
+            return AppliedCorrection(self, n)
+        from .signals import make_signal, period_samples
+        learned, asked = json.loads(self.reference_json), json.loads(ref)
+        learned.pop("duration_s", None)
+        asked.pop("duration_s", None)
+        sig = make_signal(json.loads(self.reference_json))
+        period = period_samples(sig) if learned == asked else None
+        if period is None:
+            raise PiezoValueError("correction %s was learned for another reference (a periodic one's may differ in "
+                                  "duration_s only)" % cid)
+        if n <= N:
+            return AppliedCorrection(self, n)
+        switch = N - int(round(CONTINUATION_TAIL_S * self.sample_rate_hz))
+        periods = min(CONTINUATION_PERIODS, (switch - getattr(sig, "lead_in_samples", 0)) // period)
+        if periods < 1:
+            raise PiezoValueError("correction %s was learned on %.3g s, too short to continue: a longer run repeats a "
+                                  "period (%d samples) from the lead-in's end to %.3g s before the table's end"
+                                  % (cid, N / self.sample_rate_hz, period, CONTINUATION_TAIL_S))
+        return AppliedCorrection(self, n, switch, period, periods)
 
     def header(self):
         return {"schema_version": CORRECTION_SCHEMA_VERSION, "correction_id": self.correction_id,
@@ -126,6 +165,58 @@ class LearnedCorrection:
         np.savez(tmp, samples=self.samples, clipped=self.clipped, header=np.array(json.dumps(self.header())))
         os.replace(tmp, path)
         return path
+
+
+class AppliedCorrection:
+    """A learned correction as one experiment of ``n_samples`` applies it: its table (or the first
+    ``n_samples`` of it), or -- ``switch`` given -- the table up to sample ``switch``, then one
+    period of ``period`` samples repeated: the mean of the ``periods`` whole periods before
+    ``switch`` (clipped where any of them was).  :meth:`samples_at` / :meth:`clipped_at` give any
+    block; only the table and the one period are held."""
+
+    def __init__(self, correction, n_samples, switch=None, period=None, periods=0):
+        self.correction, self.n_samples = correction, int(n_samples)
+        self.switch, self.period, self.periods = switch, period, int(periods)
+        if switch is not None:
+            seg = slice(switch - periods * period, switch)
+            self._period_v = correction.samples[seg].reshape(periods, period).mean(axis=0)
+            self._period_c = correction.clipped[seg].reshape(periods, period).any(axis=0)
+
+    @property
+    def correction_id(self):
+        return self.correction.correction_id
+
+    @property
+    def n_clipped(self):
+        """Clipped samples of the table and of the repeated period (any: flags to set)."""
+        return self.correction.n_clipped + (int(np.count_nonzero(self._period_c)) if self.switch is not None else 0)
+
+    def _take(self, table, period, first, n):
+        first, n = int(first), int(n)
+        if first < 0 or n < 0 or first + n > self.n_samples:
+            raise PiezoValueError("samples %d..%d outside the experiment's %d" % (first, first + n, self.n_samples))
+        end = first + n if self.switch is None else min(first + n, self.switch)
+        head = table[first:end] if end > first else table[:0]
+        if self.switch is None or first + n <= self.switch:
+            return head
+        k = np.arange(max(first, self.switch), first + n)
+        return np.concatenate([head, period[(k - self.switch) % self.period]])
+
+    def samples_at(self, first, n):
+        """The correction (V) of samples ``first`` .. ``first + n - 1``."""
+        return self._take(self.correction.samples, getattr(self, "_period_v", None), first, n)
+
+    def clipped_at(self, first, n):
+        return self._take(self.correction.clipped, getattr(self, "_period_c", None), first, n)
+
+    def describe(self):
+        """A sentence: how this experiment applies the correction."""
+        fs, N = self.correction.sample_rate_hz, self.correction.samples.size
+        if self.switch is None:
+            return "correction %s as learned (%d of its %d samples)" % (self.correction_id, self.n_samples, N)
+        return ("correction %s learned on %.4g s, continued to %.4g s: as learned to %.4g s, then the mean of its last "
+                "%d periods of %d samples repeated" % (self.correction_id, N / fs, self.n_samples / fs,
+                                                       self.switch / fs, self.periods, self.period))
 
 
 def load_correction(path):
@@ -158,8 +249,9 @@ def load_correction(path):
 
 def correction_from_spec(spec):
     """The correction an experiment spec carries (``correction_id``, ``correction_v``,
-    ``correction_clipped``, as announced to the feed-forward node), or None; PiezoValueError if its
-    samples do not hash to its id."""
+    ``correction_clipped``, and ``correction_reference_json`` when it was learned on another run of the
+    reference, as announced to the feed-forward node), or None; PiezoValueError if its samples do not
+    hash to its id."""
     cid = spec.get("correction_id") or ""
     if not cid:
         return None
@@ -167,8 +259,9 @@ def correction_from_spec(spec):
     if v is None or len(v) == 0:
         raise PiezoValueError("experiment %s names correction %s without its samples" % (spec.get("experiment_id"),
                                                                                          cid))
-    c = LearnedCorrection(spec["reference_json"], spec["controller"], spec["model_version"],
-                          1.0 / float(spec["sample_period_s"]), v, spec.get("correction_clipped"))
+    c = LearnedCorrection(spec.get("correction_reference_json") or spec["reference_json"], spec["controller"],
+                          spec["model_version"], 1.0 / float(spec["sample_period_s"]), v,
+                          spec.get("correction_clipped"))
     if c.correction_id != cid:
         raise PiezoValueError("experiment %s: the correction's samples hash to %s, not %s"
                               % (spec.get("experiment_id"), c.correction_id, cid))

@@ -14,7 +14,7 @@ from .validation import (PiezoValueError, require_finite, require_finite_array, 
                          require_int_in_range, require_nonnegative, require_positive)
 
 __all__ = ["smoothstep5", "Signal", "Sine", "Multisine", "Triangle", "Raster", "Step", "Chirp", "BandLimitedNoise",
-           "Recorded", "make_signal", "SIGNAL_KINDS"]
+           "Recorded", "make_signal", "period_samples", "SIGNAL_KINDS"]
 
 
 class Signal:
@@ -446,6 +446,29 @@ class BandLimitedNoise(Recorded):
         return {"kind": self.kind, "rms": self.rms, "f_high_hz": self.f_high_hz, "f_low_hz": self.f_low_hz,
                 "offset": self.offset, "seed": self.seed, "sample_rate_hz": self.sample_rate_hz,
                 "duration_s": self.duration_s}
+
+
+def period_samples(signal, max_multiple=50):
+    """The period of a periodic reference in whole samples (the smallest whole multiple of its
+    fundamental's period that is an integer number of samples), or None: sines and multisines whose
+    frequencies share a fundamental, rasters and triangles."""
+    fs = signal.sample_rate_hz
+    kind = getattr(signal, "kind", "")
+    if kind not in ("sine", "multisine", "raster", "triangle"):
+        return None
+    freqs = signal.frequencies
+    if not freqs:
+        return None
+    f0 = freqs[0]
+    for f in freqs[1:]:                              # the fundamental: the largest f0 dividing every f
+        f0 = math.gcd(int(round(f0 * 1000)), int(round(f * 1000))) / 1000.0
+    if f0 <= 0:
+        return None
+    for m in range(1, max_multiple + 1):
+        p = m * fs / f0
+        if abs(p - round(p)) < 1e-9 * p:
+            return int(round(p))
+    return None
 
 
 SIGNAL_KINDS = {c.kind: c for c in (Sine, Multisine, Triangle, Raster, Step, Chirp, BandLimitedNoise)}

@@ -11,7 +11,7 @@ What the growth guard watches is the part of the error that does not repeat::
 
     d_k = e_k - e_(k-P)
 
-with P the reference's period (sine, multisine, raster, triangle: ``piezo_feedback.ilc.period_samples``,
+with P the reference's period (sine, multisine, raster, triangle: ``piezo_core.signals.period_samples``,
 or the nearest whole number of samples to the fundamental's period) or one window (a step: the
 reference is constant once it has settled).  A stable loop's d is stationary once the lead-in has
 passed -- sensor noise, and what of the error does not repeat -- whatever the size of its tracking
@@ -56,9 +56,8 @@ import math
 
 import numpy as np
 from piezo_core import flags as F
+from piezo_core.signals import period_samples
 from piezo_core.validation import PiezoValueError
-
-from .ilc import period_samples
 
 __all__ = ["GrowthGuard", "WINDOWS", "RISES", "FLOOR_FACTOR", "FLOOR_UM", "LEVELS", "SCALE", "SATURATED_SHARE"]
 

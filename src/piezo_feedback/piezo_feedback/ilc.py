@@ -57,7 +57,7 @@ import scipy.fft
 from piezo_core.learned import LearnedCorrection, canonical_reference
 from piezo_core.metrics import period_average, repeatable_error, scan_metrics, whole_periods
 from piezo_core.model_file import validate_model
-from piezo_core.signals import make_signal
+from piezo_core.signals import make_signal, period_samples
 from piezo_core.validation import PiezoValueError, require_in_range, require_int_in_range, require_positive
 
 from .controller_config import controller_config
@@ -66,7 +66,7 @@ from .notch import notch_sos
 
 __all__ = ["IlcSettings", "LearningFilter", "HarmonicEstimate", "ConvergenceReport", "TrialRequest", "TrialRecord",
            "TrialRunner", "TrialFault", "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics",
-           "plant_response", "period_samples", "controller_parts", "process_sensitivity", "model_slope_um_per_v",
+           "plant_response", "controller_parts", "process_sensitivity", "model_slope_um_per_v",
            "measured_plant_response", "clip_learned_command", "coherent_band_top"]
 
 
@@ -349,29 +349,6 @@ class LearningFilter:
         E = scipy.fft.rfft(e, self.m)
         L = self.L if ratio is None else self.L / np.asarray(ratio)
         return scipy.fft.irfft(self.Q * (U + L * E), self.m)[:self.n]
-
-
-def period_samples(signal, max_multiple=50):
-    """The period of a periodic reference in whole samples (the smallest whole multiple of its
-    fundamental's period that is an integer number of samples), or None: sines and multisines whose
-    frequencies share a fundamental, rasters and triangles."""
-    fs = signal.sample_rate_hz
-    kind = getattr(signal, "kind", "")
-    if kind not in ("sine", "multisine", "raster", "triangle"):
-        return None
-    freqs = signal.frequencies
-    if not freqs:
-        return None
-    f0 = freqs[0]
-    for f in freqs[1:]:                              # the fundamental: the largest f0 dividing every f
-        f0 = math.gcd(int(round(f0 * 1000)), int(round(f * 1000))) / 1000.0
-    if f0 <= 0:
-        return None
-    for m in range(1, max_multiple + 1):
-        p = m * fs / f0
-        if abs(p - round(p)) < 1e-9 * p:
-            return int(round(p))
-    return None
 
 
 def clip_learned_command(u_ff_v, correction_v, u_min_v, u_max_v, slew_v_per_sample):

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from piezo_core import flags as F
-from piezo_core.learned import CorrectionStore
+from piezo_core.learned import CorrectionStore, canonical_reference
 from piezo_core.metrics import MetricsAccumulator
 from piezo_core.stage import SimulatedStage, StageParams, noise_stream
 from piezo_core.validation import PiezoValueError, require_finite
@@ -415,7 +415,11 @@ class TelemetrySink:
         self.saturated = 0         # samples of the experiment whose command was clipped at the range
         self._pending = []
         c = experiment.correction
-        self._clipped = c.clipped if c is not None and c.n_clipped else None   # flagged LEARNED_CLIPPED
+        if c is not None:
+            c = c.applied(experiment.spec["reference_json"], experiment.spec["controller"],
+                          experiment.spec["model_version"], total)
+        self.applied = c           # the learned correction as this experiment applies it, or None
+        self._clipped = c if c is not None and c.n_clipped else None   # flagged LEARNED_CLIPPED
 
     @property
     def samples_in_experiment(self):
@@ -453,7 +457,7 @@ class TelemetrySink:
         if self.position is not None:
             self.position[a:a + m] = rec.position_um[:m]
         if self._clipped is not None and m:
-            rec.flags[:m] |= np.where(self._clipped[a:a + m], np.uint32(F.LEARNED_CLIPPED), np.uint32(0))
+            rec.flags[:m] |= np.where(self._clipped.clipped_at(a, m), np.uint32(F.LEARNED_CLIPPED), np.uint32(0))
         if n:
             self.flags_seen |= int(np.bitwise_or.reduce(rec.flags))
             self.saturated += int(np.count_nonzero(rec.flags[:m] & F.SATURATED))
@@ -926,6 +930,8 @@ class LoopRunner:
                 raise PiezoValueError("controller %r has no feed-forward to add a learned correction to"
                                       % request.controller)
             spec["correction_v"], spec["correction_clipped"] = correction.samples, correction.clipped
+            if correction.reference_json != canonical_reference(spec["reference_json"]):
+                spec["correction_reference_json"] = correction.reference_json     # continued (a longer run)
         return Experiment(spec, sig, config, self.model, correction)
 
     def reachable_um(self):
@@ -1013,6 +1019,8 @@ class LoopRunner:
                                     % sink.nonfinite_at, **common)
         met = sink.metrics.result()
         text = "ok (%s)" % out.message if out.message else "ok"
+        if sink.applied is not None and sink.applied.switch is not None:
+            text += "; " + sink.applied.describe()           # a correction continued periodically
         share = sink.saturated / max(exp.total, 1)
         if share > SATURATION_WARN:
             text += "; but the command saturated in %.1f %% of the samples: the stage could not follow this " \

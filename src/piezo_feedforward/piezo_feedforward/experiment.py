@@ -55,7 +55,8 @@ class ExperimentFeedForward:
     """Reference and u_ff of one experiment, block by block, in order.
 
     ``correction`` (``piezo_core.learned.LearnedCorrection``) is the learned correction the spec
-    names by ``correction_id`` (added to u_ff sample by sample); a spec that names one needs it.
+    names by ``correction_id`` (added to u_ff sample by sample, as
+    ``LearnedCorrection.applied`` applies it to this experiment); a spec that names one needs it.
     """
 
     def __init__(self, spec, model, correction=None):
@@ -73,12 +74,11 @@ class ExperimentFeedForward:
         if correction is not None and not cid:
             raise PiezoValueError("a learned correction was given, but the experiment names none")
         if correction is not None:
-            why = correction.matches(spec["reference_json"], spec["controller"], self.model_version,
-                                     self.signal.n_samples)
-            if why:
-                raise PiezoValueError(why)
             if self.ff is None:
                 raise PiezoValueError("controller %r has no feed-forward to correct" % spec["controller"])
+            # as this experiment applies it (a longer run of a periodic reference: continued periodically)
+            correction = correction.applied(spec["reference_json"], spec["controller"], self.model_version,
+                                            self.signal.n_samples)
         self.correction = correction
 
     def block(self, first, n, received_position=None):
@@ -96,7 +96,7 @@ class ExperimentFeedForward:
             return r, np.zeros(n)
         r, uff = self.ff.compute(self.signal, first, n)
         if self.correction is not None:
-            uff = uff + self.correction.samples[first:first + n]
+            uff = uff + self.correction.samples_at(first, n)
         return r, uff
 
 

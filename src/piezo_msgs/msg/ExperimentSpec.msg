@@ -14,3 +14,5 @@ string bag_path               # where the recorder writes this experiment ("" = 
 string correction_id          # learned correction added to u_ff ("" = none); its samples below
 float64[] correction_v        # V per sample (the LearnedCorrection's samples)
 bool[] correction_clipped     # its clipped mask
+string correction_reference_json   # the reference the correction was learned for ("" = reference_json; a periodic
+                                   # reference's longer run continues it: piezo_core.learned.AppliedCorrection)

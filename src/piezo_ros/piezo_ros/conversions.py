@@ -141,6 +141,7 @@ def spec_msg(spec, stamp=None):
     if msg.correction_id:
         msg.correction_v = to_array_d(spec["correction_v"])
         msg.correction_clipped = [bool(x) for x in spec["correction_clipped"]]
+        msg.correction_reference_json = str(spec.get("correction_reference_json", "") or "")
     return msg
 
 
@@ -151,7 +152,8 @@ def spec_from_msg(msg):
             "block_size": int(msg.block_size), "model_version": int(msg.model_version), "bag_path": msg.bag_path,
             "t0_ns": stamp_ns(msg.header.stamp), "correction_id": msg.correction_id,
             "correction_v": as_numpy(msg.correction_v).copy(),
-            "correction_clipped": np.array(msg.correction_clipped, dtype=bool)}
+            "correction_clipped": np.array(msg.correction_clipped, dtype=bool),
+            "correction_reference_json": msg.correction_reference_json}
 
 
 def correction_to_msg(c, stamp=None):
