@@ -725,6 +725,31 @@ def test_auth_the_hardware_graph_without_a_key_refuses_to_configure_and_says_why
     assert "configure failed" in (tmp_path / "loop_node.log").read_text()
 
 
+@pytest.mark.ros
+def test_the_hardware_graph_closes_loops_only_on_a_model_measured_against_the_stage(ros, tmp_path):
+    """Your own target (here a target process started on its own port and key): before anything has
+    measured the stage, the hardware graph refuses composite on the paper's stated model with what to
+    do, and runs the feed-forward alone (open loop), in real time."""
+    from piezo_bringup.launcher import Launcher
+    from piezo_bringup.session import Session, SessionError
+    from piezo_core.signals import Sine
+    la = Launcher(log_dir=str(tmp_path / "target"))
+    try:
+        key = la.bridge_key_file()
+        la.start("target_emulator", {"port": 47935, "key_file": key})
+        la.wait_ready(60)
+        with Session("hardware", params={"loop_node": {"bridge_port": 47935, "bridge_key_file": key}},
+                     log_dir=str(tmp_path / "logs"), progress=False) as s:
+            assert s.get_parameters("loop_node", "require_model_check") == {"require_model_check": True}
+            with pytest.raises(SessionError, match="has not been measured against the stage") as refused:
+                s.run(Sine(40.0, 1.0, 6.0, duration_s=0.3), "composite")
+            assert refused.value.status == "refused"
+            r = s.run(Sine(40.0, 1.0, 6.0, duration_s=0.3), "feedforward")
+            assert r.success and r.position_um.size == 6000
+    finally:
+        la.stop()
+
+
 def test_auth_key_files_are_checked_and_never_shown(tmp_path):
     import os
     good = bp.write_key(str(tmp_path / "bridge.key"))

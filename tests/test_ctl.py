@@ -64,8 +64,14 @@ def test_the_shell_runs_identifies_learns_and_manages_the_graph(ros, tmp_path):
     try:
         la.start_graph("sim", {"loop_node": {"min_telemetry_subscribers": 0}})
         la.wait_ready(60)
-        # the graph's health
-        code, st, _ = ctl_json("status")
+        # the graph's health (the monitor may still be discovering the graph it watches: asked again
+        # until it has, as a user would)
+        end = time.monotonic() + 30
+        while True:
+            code, st, _ = ctl_json("status")
+            if all(d["level"] == "OK" for d in st["diagnostics"]) and len(st["diagnostics"]) == 3:
+                break
+            assert time.monotonic() < end, st
         assert code == 0, st
         assert {"loop_node", "monitor_node", "recorder_node", "ident_node", "learning_node"} <= set(st["nodes"])
         assert not any(n.startswith("piezo_session") for n in st["nodes"])          # not the CLI's own node

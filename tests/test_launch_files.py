@@ -96,9 +96,34 @@ def test_the_bridge_launch_files_target_arguments_default_to_the_parameter_files
     assert args["bridge_host"] == loop["bridge_host"]
     assert int(args["bridge_port"]) == loop["bridge_port"] == emu["port"]
     assert "key_file" in args and args["key_file"] is None          # no default: the key must be given
-    # the port is typed for both nodes (a launch argument is a string)
+    # the port is typed for both nodes, the model requirement as a bool (a launch argument is a string)
     calls = [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") == "ParameterValue"]
-    assert len(calls) == 1 and {k.arg: getattr(k.value, "id", None) for k in calls[0].keywords} == {"value_type": "int"}
+    assert sorted({k.arg: getattr(k.value, "id", None) for k in c.keywords}["value_type"] for c in calls) == [
+        "bool", "int"]
+
+
+def test_the_bridge_launch_file_requires_a_measured_model_on_your_own_target_as_the_hardware_graph_does():
+    """require_model_check defaults to "not the emulator": evaluated here as launch's PythonExpression
+    evaluates it, for each value of the emulator argument, against the launcher's graphs."""
+    from piezo_bringup.launcher import GRAPHS, default_params_file
+    import yaml
+    path = {os.path.basename(p): p for p in launch_files()}["bridge.launch.py"]
+    tree = ast.parse(open(path).read(), path)
+    call, = [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", "") ==
+             "DeclareLaunchArgument" and c.args[0].value == "require_model_check"]
+    expr = {k.arg: k.value for k in call.keywords}["default_value"]
+    assert expr.func.id == "PythonExpression"
+    parts = expr.args[0].elts
+
+    def evaluate(emulator):
+        text = "".join(p.value if isinstance(p, ast.Constant) else
+                       {"emulator": emulator}[p.args[0].value] for p in parts)   # LaunchConfiguration(...)
+        return str(eval(text))                       # what PythonExpression returns
+    loop = yaml.safe_load(open(default_params_file()))["/**/loop_node"]["ros__parameters"]
+    assert yaml.safe_load(evaluate("true")) is False is loop["require_model_check"]
+    assert yaml.safe_load(evaluate("True")) is False
+    assert yaml.safe_load(evaluate("false")) is True is GRAPHS["hardware"]["loop_node"]["require_model_check"]
+    assert "require_model_check" not in GRAPHS["bridge"]["loop_node"]
 
 
 def test_graph_yaml_covers_every_node():

@@ -45,9 +45,11 @@ GRAPHS = {
     "bridge": {"target_emulator": {}, "loop_node": {"plant": "bridge"}, "monitor_node": {}, "recorder_node": {},
                "ident_node": {}, "learning_node": {}},
     # the same against your own target: no emulator; the loop node's bridge_host, bridge_port and
-    # bridge_key_file (the target's key) come from the parameter file or the overrides
-    "hardware": {"loop_node": {"plant": "bridge"}, "monitor_node": {}, "recorder_node": {}, "ident_node": {},
-                 "learning_node": {}},
+    # bridge_key_file (the target's key) come from the parameter file or the overrides.  A real stage
+    # closes loops only on a model measured against it (its identification or model check through
+    # the graph); override require_model_check to run the paper's stated model on it unmeasured
+    "hardware": {"loop_node": {"plant": "bridge", "require_model_check": True}, "monitor_node": {},
+                 "recorder_node": {}, "ident_node": {}, "learning_node": {}},
 }
 
 

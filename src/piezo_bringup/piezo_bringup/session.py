@@ -32,6 +32,8 @@ from piezo_ros.common import ACTION_EXPERIMENT, ACTION_IDENTIFY, ACTION_LEARN, n
 
 __all__ = ["Session", "ExperimentData", "SessionError"]
 
+STATUS_SETTLE_S = 1.0    # Session.status: the nodes seen up unchanged this long (discovery settled)
+
 
 class SessionError(RuntimeError):
     """An experiment or identification the graph refused or could not finish; says why.  ``status``:
@@ -321,7 +323,9 @@ class Session:
         namespace's publishers (the loop's ``piezo/loop``: state, latched fault, model check; the
         monitor's ``piezo/telemetry`` and ``piezo/graph``), each a dict of ``name``, ``level`` ("OK",
         "WARN", "ERROR", "STALE"), ``message`` and ``values``; waits up to ``timeout_s`` for the loop's
-        and, when a monitor is up, the monitor's (each publishes once per ``diagnostics_period_s``)."""
+        and, when a monitor is up, the monitor's (each publishes once per ``diagnostics_period_s``),
+        and until the nodes seen up have not changed for ``STATUS_SETTLE_S`` (a session that has just
+        joined discovers the graph over a second or so)."""
         from diagnostic_msgs.msg import DiagnosticArray
         from piezo_ros.common import TOPIC_DIAGNOSTICS, diagnostic_name
         from piezo_ros.lifecycle import LifecycleClient
@@ -340,15 +344,18 @@ class Session:
         sub = node.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, on_diag, 50)
         try:
             from piezo_ros.client import DeferredInterrupt
-            end = time.monotonic() + timeout_s
+            start = time.monotonic()
+            end, settled, before = start + timeout_s, start, None
             with DeferredInterrupt() as interrupt:
                 while time.monotonic() < end:
                     interrupt.check()
                     up = nodes_up(node)
+                    if up != before:              # a fresh node discovers the graph over a second or so
+                        before, settled = up, time.monotonic()
                     wanted = ({prefix + "loop"} if "loop_node" in up else set()) | (
                         {prefix + "telemetry", prefix + "graph"} if "monitor_node" in up else set())
                     with lock:
-                        if wanted and wanted <= set(seen):
+                        if wanted and wanted <= set(seen) and time.monotonic() - settled >= STATUS_SETTLE_S:
                             break
                     time.sleep(0.05)
             up = sorted(nodes_up(node) - {node.get_name()})     # not the session's own
