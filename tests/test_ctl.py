@@ -110,9 +110,14 @@ def test_the_shell_runs_identifies_learns_and_manages_the_graph(ros, tmp_path):
         assert code == 1 and "call reset first" in err
         code, out, _ = ctl("reset")
         assert code == 0 and "fault cleared" in out and "servo on" in out
+        # the loop can run again: status says so, the last experiment's verdict still shown
+        code, st, _ = ctl_json("status")
+        levels = {d["name"]: d["level"] for d in st["diagnostics"]}
+        assert code == 0 and levels["piezo/loop"] == "OK" and levels["piezo/telemetry"] == "ERROR", st
 
         # lifecycle, as ros2 lifecycle get / set
         assert ctl("lifecycle", "loop_node", "deactivate")[:2] == (0, "loop_node: inactive\n")
+        assert ctl("status")[0] == 1                                     # not active: cannot run now
         code, _, err = ctl("run", "composite", json.dumps(SINE))
         assert code == 1 and "loop_node is inactive: activate it first" in err
         assert ctl("lifecycle", "loop_node", "activate")[:2] == (0, "loop_node: active\n")

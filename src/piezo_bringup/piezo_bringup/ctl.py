@@ -21,8 +21,9 @@ install alike -- as a thin layer over :class:`piezo_bringup.session.Session` att
 (``--namespace /x`` for one axis; the graph's ROS_DOMAIN_ID).  A reference is a JSON signal spec
 (``piezo_core.signals``), checked here before anything is sent.  Progress goes to stderr, results
 to stdout (``--json``: one JSON document).  Exit codes: 0 done; 1 the graph refused or failed it
-(the loop's reason printed; ``status``: a diagnostic at ERROR); 2 bad input, nothing sent; 3 no
-graph found; 130 interrupted (a running goal canceled first: the loop ramps to its safe voltage).
+(the loop's reason printed; ``status``: the loop not active, or the loop's or the graph's
+diagnostic at ERROR -- a latched fault, a node gone); 2 bad input, nothing sent; 3 no graph found;
+130 interrupted (a running goal canceled first: the loop ramps to its safe voltage).
 """
 import argparse
 import json
@@ -144,7 +145,10 @@ def cmd_status(s, args):
     for d in st["diagnostics"]:
         lines.append("%-5s %s: %s" % (d["level"], d["name"], d["message"]))
     _print(args, st, "\n".join(lines))
-    return EXIT_REFUSED if any(d["level"] == "ERROR" for d in st["diagnostics"]) else 0
+    # can the graph run now: the loop (a latched fault, its monitor gone) and the graph (a node gone);
+    # the monitor's piezo/telemetry is the last experiment's verdict, shown, not judged
+    now = [d for d in st["diagnostics"] if not d["name"].endswith("piezo/telemetry")]
+    return EXIT_REFUSED if any(d["level"] == "ERROR" for d in now) or st["loop_state"] != "active" else 0
 
 
 def cmd_run(s, args):
