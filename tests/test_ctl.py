@@ -59,6 +59,7 @@ def test_bad_input_is_refused_before_anything_is_sent_and_no_graph_is_said(tmp_p
 
 def test_the_shell_runs_identifies_learns_and_manages_the_graph(ros, tmp_path):
     from piezo_bringup.launcher import Launcher
+    from piezo_bringup.bags import read_telemetry
     from piezo_bringup.replay import analyse
     la = Launcher(log_dir=str(tmp_path / "logs"))
     try:
@@ -169,8 +170,13 @@ def test_the_shell_runs_identifies_learns_and_manages_the_graph(ros, tmp_path):
                                   "--correction", lr["correction_id"])
         assert code == 0 and again["metrics"]["e_rms_um"] == best["e_rms_um"]
         code, scan, _ = ctl_json("run", "composite", json.dumps(dict(RASTER, duration_s=3.0)), "--settle", "0.3",
-                                 "--correction", lr["correction_id"])      # a longer scan: continued periodically
+                                 "--correction", lr["correction_id"], "--bag", tmp_path / "bags" / "scan")
         assert code == 0 and "continued to 3 s" in scan["message"] and scan["samples"] == 60000
+        # ... its samples not kept by the shell (nothing to save or plot), all of them in the bag
+        tel = read_telemetry(str(tmp_path / "bags" / "scan"))
+        assert tel["complete"] and tel["position_um"].size == 60000
+        e = tel["error_um"][scan["metrics"]["first_sample"]:]
+        assert abs(float(np.sqrt(np.mean(e * e))) - scan["metrics"]["e_rms_um"]) <= 1e-12
         assert scan["metrics"]["e_rms_um"] <= 1.2 * best["e_rms_um"]
         code, _, err = ctl("learn", "composite", tmp_path / "ref.npy")
         assert code == 2 and "not samples" in err

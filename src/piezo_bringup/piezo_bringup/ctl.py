@@ -152,8 +152,10 @@ def cmd_status(s, args):
 
 
 def cmd_run(s, args):
+    # the samples are kept here only to save or plot them: a long scan otherwise costs no memory
     r = s.run(args.reference, args.controller, settle_s=args.settle, bag=args.bag, experiment_id=args.id,
-              timeout_s=args.timeout, correction_id=args.correction, ignore_model_check=args.ignore_model_check)
+              timeout_s=args.timeout, correction_id=args.correction, ignore_model_check=args.ignore_model_check,
+              keep_samples=bool(args.save or args.plot))
     if args.save:
         arrays = {k: getattr(r, k) for k in ("reference_um", "u_ff_v", "u_fb_v", "u_v", "position_um", "error_um",
                                              "flags")}
@@ -165,7 +167,7 @@ def cmd_run(s, args):
         plot_experiment(args.plot, 1.0 / r.sample_rate_hz, r.reference_um, r.position_um, r.error_um,
                         r.metrics.first_sample, r.metrics, "%s (%s)" % (r.experiment_id, r.controller))
     doc = {"experiment_id": r.experiment_id, "controller": r.controller, "message": r.message,
-           "samples": int(r.position_um.size), "flags_seen": r.flags_seen, "metrics": _metrics(r.metrics),
+           "samples": r.n_samples, "flags_seen": r.flags_seen, "metrics": _metrics(r.metrics),
            "bag": r.bag_path or None, "saved": args.save or None, "plot": args.plot or None}
     _print(args, doc, "%s %s: e_pv %.6f um, e_rms %.6f um over %d samples after the settle window%s"
            % (r.experiment_id, r.controller, r.metrics.e_pv_um, r.metrics.e_rms_um, r.metrics.n_samples,
@@ -247,14 +249,16 @@ def cmd_param(s, args):
 
 
 def cmd_model(s, args):
-    if args.action in ("save", "show") and s.model is None:
-        import time
-        end = time.monotonic() + args.wait        # the latched model arrives soon after the session joins
-        while s.model is None and time.monotonic() < end:
-            time.sleep(0.05)
+    import time
+    # the loop's word on the model it runs, then the latched models until that one has come (several
+    # publishers -- the loop, the ident node -- reach a session that has just joined in any order)
+    runs = s.status(timeout_s=args.wait)["model_version"]
+    end = time.monotonic() + args.wait
+    while (s.model is None or (runs is not None and s.model["model_version"] < runs)) and time.monotonic() < end:
+        time.sleep(0.05)
+    if args.action in ("save", "show"):
         if s.model is None:
             raise RuntimeError("no model on the graph's piezo/model within %.0f s" % args.wait)
-        runs = s.status(timeout_s=args.wait)["model_version"]
         if runs != s.model["model_version"]:     # e.g. a newer one the loop refused: never save another
             raise RuntimeError("the loop runs model v%s, the newest on piezo/model is v%d"
                                % (runs, s.model["model_version"]))

@@ -68,6 +68,7 @@ class ExperimentData:
     frequencies_hz: list = field(default_factory=list)
     amplitude_um: float = 0.0
     true_position_um: np.ndarray = None  # a simulated stage's true position (None from hardware): evaluation only
+    n_samples: int = 0                   # of the experiment (the arrays are empty when run with keep_samples=False)
 
     @property
     def time_s(self):
@@ -244,8 +245,12 @@ class Session:
 
     # ---- experiments ------------------------------------------------------------------------------
     def run(self, reference, controller="composite", settle_s=0.0, bag=None, experiment_id=None, timeout_s=600.0,
-            quiet=False, correction_id="", ignore_model_check=False):
+            quiet=False, correction_id="", ignore_model_check=False, keep_samples=True):
         """Run one experiment; returns :class:`ExperimentData` (raises SessionError if it fails).
+
+        ``keep_samples`` False: the metrics only (the loop's), the arrays empty -- a scan of hours
+        then costs this process no memory (the session holds every sample of an experiment it keeps;
+        a bag records them all either way).
 
         ``reference``: a ``piezo_core.signals.Signal`` (the samples it describes), a JSON signal
         spec as a dict, or an array of samples (um; V for ``open_loop``).  ``bag``: a folder to
@@ -264,29 +269,36 @@ class Session:
         goal = RunExperiment.Goal(experiment_id=exp_id, controller=controller, reference_json=ref_json,
                                   samples=to_array_d(samples), settle_s=float(settle_s), bag_path=bag_path,
                                   correction_id=correction_id, ignore_model_check=bool(ignore_model_check))
-        self._collector.expect(exp_id)
+        if keep_samples:
+            self._collector.expect(exp_id)
         res = self._call(RunExperiment, ACTION_EXPERIMENT, goal, timeout_s,
                          self._experiment_progress(exp_id, say))
-        got = self._collector.take(exp_id, 30.0 if res.success else 2.0)
+        got = self._collector.take(exp_id, 30.0 if res.success else 2.0) if keep_samples else None
         if not res.success:
             raise SessionError("experiment %s (%s) %s: %s" % (exp_id, controller, res.status or "failed", res.message),
                                res.status, res.message)
-        if got is None:
-            raise SessionError("experiment %s: no telemetry reached this session" % exp_id)
-        fs, (r, uff, ufb, u, y, e, x), flags = got
-        if y.size != res.n_samples:
-            raise SessionError("experiment %s: %d of %d samples of telemetry arrived"
-                               % (exp_id, y.size, res.n_samples))
+        if keep_samples:
+            if got is None:
+                raise SessionError("experiment %s: no telemetry reached this session" % exp_id)
+            fs, (r, uff, ufb, u, y, e, x), flags = got
+            if y.size != res.n_samples:
+                raise SessionError("experiment %s: %d of %d samples of telemetry arrived"
+                                   % (exp_id, y.size, res.n_samples))
+        else:
+            fs = float(self.model["sample_rate_hz"]) if self.model else 20000.0
+            r = uff = ufb = u = y = e = np.zeros(0)
+            x, flags = None, np.zeros(0, dtype=np.uint32)
         from piezo_core.metrics import TrackingMetrics
         m = res.metrics
         met = TrackingMetrics(m.e_pv_um, m.e_rms_um, m.e_max_abs_um, int(m.first_sample), int(m.n_samples))
         say("%s %-16s e_pv %.4f um  e_rms %.4f um (%d samples)" % (exp_id, controller, met.e_pv_um, met.e_rms_um,
-                                                                   y.size))
+                                                                   int(res.n_samples)))
         if bag_path:
             self._wait_bag(bag_path)
             say("recorded: %s" % bag_path)
         return ExperimentData(exp_id, controller, True, res.message, fs, r, uff, ufb, u, y, e, flags, met,
-                              int(res.flags_seen), bag_path, list(m.frequencies_hz), float(m.amplitude_um), x)
+                              int(res.flags_seen), bag_path, list(m.frequencies_hz), float(m.amplitude_um), x,
+                              int(res.n_samples))
 
     def reset(self, servo_on=True, timeout_s=30.0):
         """Reset the loop (``/piezo/reset``: a latched fault cleared) and, with ``servo_on``, switch its
@@ -555,6 +567,8 @@ class Session:
         from piezo_core.model_file import validate_model
         from piezo_ros.conversions import model_to_msg
         m = validate_model(model)
+        if self.model is None:        # a session that has just joined: the graph's latched model comes first
+            self._wait_model(0, min(timeout_s, 5.0))
         if renumber and self.model is not None and m["model_version"] <= self.model["model_version"]:
             m = dict(m, model_version=self.model["model_version"] + 1)
         if self.model is not None and m["model_version"] <= self.model["model_version"]:
