@@ -15,7 +15,10 @@ node brought up *active* through the lifecycle services) -- or attaches to a run
 talks to it only through its actions, services and topics: experiments with the project's
 ``Signal`` objects (or sample arrays), identification, models loaded, saved and applied.  Every
 call shows its progress (``progress=False`` for none) and an experiment returns an
-:class:`ExperimentData` with numpy arrays of every signal, its metrics and the bag path.  What a
+:class:`ExperimentData` with numpy arrays of every signal, its metrics and the bag path
+(``keep_samples=False``: the metrics only, for scans of any length).  :meth:`Session.status` and
+:meth:`Session.lifecycle` say how the graph is and move its loop node through its lifecycle
+(``piezo_ctl``, :mod:`piezo_bringup.ctl`, does all of it from the shell).  What a
 session started it stops -- on leaving the ``with`` block, on an exception and on Ctrl-C (a
 running goal is canceled first: the loop ramps to its safe voltage).
 """
@@ -130,7 +133,8 @@ class Session:
         The graph to start (``piezo_bringup.launcher.GRAPHS``): ``bridge`` closes the loop on the
         target emulator, ``hardware`` on your own target (``params={"loop_node": {"bridge_host": ...,
         "bridge_port": ..., "bridge_key_file": ...}}``); identification, the model check and learning
-        run through either in real time.
+        run through either in real time; ``hardware`` closes loops only on a model measured against
+        the stage (``require_model_check``).
     attach : bool
         Do not start anything: use the graph that is running (same ROS_DOMAIN_ID).
     params : dict, optional
