@@ -151,6 +151,8 @@ def test_the_shell_runs_identifies_learns_and_manages_the_graph(ros, tmp_path):
 
         # identification and the model check through the loop
         assert ctl("identify", "seed=-1")[0] == 2 and ctl("identify", "magic=1")[0] == 2
+        code, _, err = ctl("identify", "seed=%d" % 2 ** 32)                  # beyond uint32: said, not sent
+        assert code == 2 and "seed must be uint32" in err
         code, ident, err = ctl_json("identify", *QUICK, "--model", tmp_path / "ident.yaml")
         assert code == 0 and ident["model_version"] == 2 and ident["identification"]["order"] == 2, err
         assert (tmp_path / "ident.yaml").exists()

@@ -28,6 +28,7 @@ diagnostic at ERROR -- a latched fault, a node gone); 2 bad input, nothing sent;
 import argparse
 import json
 import os
+import re
 import sys
 
 import numpy as np
@@ -106,12 +107,17 @@ def _goal_fields(goal_type, drop=()):
 
     def cast(name, value):
         t = types[name]
+        width = re.fullmatch(r"(u?)int(8|16|32|64)", t)
+        if not (width or t in ("double", "float", "boolean", "string")):
+            raise UsageError("%s (%s) cannot be set from the command line" % (name, t))
         try:
-            if t.startswith(("uint", "int")):
-                if isinstance(value, bool) or float(value) != int(value) or (t.startswith("u") and int(value) < 0):
+            if width:
+                bits = int(width.group(2))
+                lo, hi = (0, 2 ** bits - 1) if width.group(1) else (-2 ** (bits - 1), 2 ** (bits - 1) - 1)
+                if isinstance(value, bool) or float(value) != int(value) or not lo <= int(value) <= hi:
                     raise ValueError
                 return int(value)
-            if t in ("double", "float") or t.startswith("float"):      # rosidl: float64 is 'double'
+            if t in ("double", "float"):                                 # rosidl: float64 is 'double'
                 if isinstance(value, bool):
                     raise ValueError
                 return float(value)
@@ -119,9 +125,7 @@ def _goal_fields(goal_type, drop=()):
                 if not isinstance(value, bool):
                     raise ValueError
                 return value
-            if t == "string":
-                return str(value)
-            raise UsageError("%s (%s) cannot be set from the command line" % (name, t))
+            return str(value)
         except (TypeError, ValueError, OverflowError):
             raise UsageError("%s must be %s, got %r" % (name, t, value)) from None
     return types, cast

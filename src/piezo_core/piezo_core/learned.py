@@ -177,6 +177,7 @@ class AppliedCorrection:
     def __init__(self, correction, n_samples, switch=None, period=None, periods=0):
         self.correction, self.n_samples = correction, int(n_samples)
         self.switch, self.period, self.periods = switch, period, int(periods)
+        self._period_v = self._period_c = None          # the repeated period (a longer run only)
         if switch is not None:
             seg = slice(switch - periods * period, switch)
             self._period_v = correction.samples[seg].reshape(periods, period).mean(axis=0)
@@ -204,10 +205,10 @@ class AppliedCorrection:
 
     def samples_at(self, first, n):
         """The correction (V) of samples ``first`` .. ``first + n - 1``."""
-        return self._take(self.correction.samples, getattr(self, "_period_v", None), first, n)
+        return self._take(self.correction.samples, self._period_v, first, n)
 
     def clipped_at(self, first, n):
-        return self._take(self.correction.clipped, getattr(self, "_period_c", None), first, n)
+        return self._take(self.correction.clipped, self._period_c, first, n)
 
     def describe(self):
         """A sentence: how this experiment applies the correction."""
