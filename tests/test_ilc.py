@@ -11,7 +11,7 @@ from piezo_core import flags as F
 from piezo_core.learned import CorrectionStore, LearnedCorrection, load_correction
 from piezo_core.model_file import default_model_dict
 from piezo_core.stage import load_stage_profile
-from piezo_feedback.ilc import (IlcSettings, IterativeLearning, LearningFilter, LoopTrialRunner,
+from piezo_feedback.ilc import (IlcSettings, IterativeLearning, LearningFilter, LoopTrialRunner, band_reach,
                                 clip_learned_command, model_slope_um_per_v)
 from piezo_feedback.notch import notch_sos
 from piezo_feedback.runner import ExperimentIO, ExperimentRequest, LoopRunner, SimulatedPlant
@@ -93,7 +93,7 @@ def test_convergence_check_on_a_measured_response_and_wrong_models():
     model["frf"] = {"f_hz": f.tolist(), "re": H.real.tolist(), "im": H.imag.tolist(), "coherence": [1.0] * f.size}
     good = LearningFilter(model, "composite", 4000).report
     assert good.basis == "measured" and good.monotonic and good.margin >= 0.2
-    assert 50 < good.q_cutoff_hz <= 450
+    assert 50 < good.q_cutoff_hz <= band_reach(0.05, 8) * 900.0 * (1 + 1e-9)
     # a model whose delay is wrong by 10 samples: learning at the same bandwidth would diverge
     wrong = dict(model, loop_delay_samples=12)
     r = LearningFilter(wrong, "composite", 4000, IlcSettings(q_cutoff_hz=good.q_cutoff_hz)).report
@@ -489,6 +489,32 @@ def test_harmonic_estimate_lets_learning_converge_where_the_small_signal_model_s
     # trial 2 on no trial is worse than the one before, within a tenth of the noise
     assert 150.0 in h["backoff_f_hz"], h
     assert all(b <= a + 0.1 * noise for a, b in zip(learned[2:], learned[3:])), learned
+
+
+def test_learning_bandwidth_reaches_to_where_q_has_fallen_to_its_leak_at_the_measured_band_top():
+    """A response measured (coherently) to 450 Hz and equal to the model: every cut-off converges,
+    so the check takes the highest its candidates allow, where Q has fallen to ``q_band_leak`` at
+    450 Hz -- 0.83 of the band at order 8, not half of it as before (225 Hz left a 150 Hz sine's
+    300 Hz harmonic unlearned)."""
+    from piezo_feedback.ilc import _q_magnitude
+    assert band_reach(0.05, 8) == pytest.approx(19.0 ** (-1 / 16), rel=1e-12)
+    assert _q_magnitude(1.0, band_reach(0.05, 8), 8) == pytest.approx(0.05, rel=1e-12)
+    model = _model()
+    f = np.linspace(1, 900, 400)
+    num, den = model["linear"]["num"], model["linear"]["den"]
+    H = np.polyval(num, 2j * np.pi * f) / np.polyval(den, 2j * np.pi * f) * np.exp(-2j * np.pi * f * 2.5 / FS)
+    coh = np.where(f <= 450.0, 1.0, 0.0)
+    model["frf"] = {"f_hz": f.tolist(), "re": H.real.tolist(), "im": H.imag.tolist(), "coherence": coh.tolist()}
+    for leak in (0.05, 0.01):
+        lf = LearningFilter(model, "composite", 4000, IlcSettings(q_band_leak=leak))
+        top = lf.coherent_band_hz
+        assert 440.0 < top <= 450.0
+        fc = lf.report.q_cutoff_hz
+        assert lf.report.monotonic and 0.95 * band_reach(leak, 8) * top < fc <= band_reach(leak, 8) * top, (leak, fc)
+        assert _q_magnitude(top, fc, 8) <= leak * (1 + 1e-9)
+    assert LearningFilter(model, "composite", 4000).report.q_cutoff_hz > 0.75 * top > top / 2
+    with pytest.raises(ValueError, match="q_band_leak"):
+        IlcSettings(q_band_leak=0.0)
 
 
 def test_coherent_band_ends_where_coherence_is_lost_not_at_a_lucky_point():

@@ -146,3 +146,27 @@ def test_describe_tolerance_says_each_edge_or_that_the_scan_ended_stable():
     assert describe_tolerance(dict(both, f_shift_down_pct=None, scanned_mass_ratio=[0.5, 2.0])) == "< -29 % to +29.6 %"
     assert describe_tolerance({"error": "the loop is unstable on the model itself"}) == "unstable on the model"
     assert describe_tolerance(None) == "--"
+
+
+def test_pi_tuning_does_not_rest_on_a_stability_verdict_below_root_finding_precision():
+    """The model identified on ``rate_dependent`` with a 0.5 nm sensor: with the tuning's search
+    starting at ki = 1e-6 the integrator's closed-loop pole sat 8e-12 inside the unit circle, below
+    what the characteristic polynomial's roots resolve (about 1e-9 there), so the stability verdict
+    flipped from kp to kp and on this model every kp came out unstable: no gains. The search now
+    starts at ``KI_FLOOR``; the gains it finds meet the target on python-control's loop, and equal
+    those of a model differing in the seventh digit."""
+    from piezo_ident.design import KI_FLOOR, tune_pi
+    num, den = [364976.43277359], [1.0, 3.82552851e+01, 3.61608296e+05]
+    notch = NotchParams(zeta_n=0.0318084315, f_n_hz=95.706035039, zeta_d=0.39, f_d_hz=134.92673959632617,
+                        k=1.9875469817991402)
+    for kp in np.geomspace(0.02, 5.0, 60):       # the floor's verdict agrees with python-control's poles
+        d = LoopDesign(num, den, (notch,), float(kp), KI_FLOOR, 20000.0, 2)
+        poles = control.poles(control.feedback(_control_tf(d, dt=True), 1))
+        assert analyse_loop(d, discrete=True, refine=False).stable == bool(np.all(np.abs(poles) < 1)) is True
+    t = tune_pi(num, den, [notch], 20000.0, 2, 45.0)
+    near = tune_pi(num, [1.0, 3.825528e+01, 3.616083e+05], [notch], 20000.0, 2, 45.0)
+    assert t.kp == near.kp and t.ki == pytest.approx(near.ki, rel=1e-3)
+    L = _control_tf(LoopDesign(num, den, (notch,), t.kp, t.ki, 20000.0, 2), dt=True)
+    gm, pm, *_ = control.stability_margins(L)
+    assert pm == pytest.approx(45.0, abs=0.5) and 20 * math.log10(gm) >= 6.0
+    assert np.all(np.abs(control.poles(control.feedback(L, 1))) < 1)

@@ -33,10 +33,12 @@ length M >= N + pad; the padding keeps the look-ahead of the trial's end out of 
 On the identified model alone that holds by construction, so it is also evaluated on the stage's
 measured frequency response that identification stores in the model (``model["frf"]``: the
 response from the hysteresis output to the position, delay included): ``P_meas = k_h H_meas``.
-The learning bandwidth is the highest f_c (at most half the measured band) for which ``|Q (1 - L
+The learning bandwidth is the highest f_c for which ``|Q (1 - L
 P_S,meas)|`` stays below 1 at every coherent measured point and below ``1 - margin`` wherever the
 model says learning acts (``|Q L P_S| >= 0.5``; below that, near DC where the regularisation
-holds L back and above f_c, the factor is close to 1 by design).  The report gives both curves.
+holds L back and above f_c, the factor is close to 1 by design).  f_c stays low enough that
+Q has fallen to ``q_band_leak`` (5 %) at the top of the measured band (0.83 of it at order 8):
+learning does not act where nothing was measured.  The report gives both curves.
 
 At run time a trial whose error (rms over the metrics window) exceeds ``divergence_factor`` times
 the best so far stops the learning; the best correction is kept.  Each trial of a periodic
@@ -82,6 +84,8 @@ class IlcSettings:
     q_cutoff_hz: float = None         # None: the highest that keeps the convergence margin
     margin: float = 0.2               # demanded: max |Q (1 - L P_S,meas)| <= 1 - margin
     q_cutoff_max_hz: float = 2000.0   # never learn above this
+    q_band_leak: float = 0.05         # |Q| at the top of the coherent measured band, at most (sets the
+    #                                   highest cut-off the check tries: 0.83 of that band at order 8)
     divergence_factor: float = 1.5    # a trial with e_rms above this times the best stops learning
     pad_samples: int = 4096
     u_margin_v: float = 0.0           # the learned command stays this far inside the voltage range
@@ -116,6 +120,7 @@ class IlcSettings:
             require_positive("ILC q_cutoff_hz [Hz]", self.q_cutoff_hz)
         require_in_range("ILC margin", self.margin, 0.0, 0.99)
         require_positive("ILC q_cutoff_max_hz [Hz]", self.q_cutoff_max_hz)
+        require_in_range("ILC q_band_leak", self.q_band_leak, 1e-6, 0.5)
         require_in_range("ILC divergence_factor", self.divergence_factor, 1.0, 100.0)
         require_int_in_range("ILC pad_samples", self.pad_samples, 0, 1 << 22)
         require_in_range("ILC u_margin_v [V]", self.u_margin_v, 0.0, 100.0)
@@ -206,6 +211,12 @@ def coherent_band_top(f_hz, coherence, min_coherence, run=5):
 
 def _q_magnitude(f, fc, order):
     return 1.0 / (1.0 + (np.asarray(f, dtype=float) / fc) ** (2 * order))
+
+
+def band_reach(leak, order):
+    """The cut-off, as a fraction of a frequency f, at which the zero-phase Q of ``order`` has fallen
+    to ``leak`` at f: |Q| = 1 / (1 + (f / f_c)^(2 order)) = leak."""
+    return (1.0 / leak - 1.0) ** (-1.0 / (2 * order))
 
 
 def _learning_gain(PS, gain, beta):
@@ -306,7 +317,7 @@ class LearningFilter:
         else:
             f_top = s.q_cutoff_max_hz
             if meas is not None:
-                f_top = min(f_top, self.coherent_band_hz / 2.0)
+                f_top = min(f_top, self.coherent_band_hz * band_reach(s.q_band_leak, s.q_order))
             else:
                 f_top = min(f_top, 2.0 * float(self.model["linear"].get("f_n_hz") or 100.0))
             fc = None

@@ -16,7 +16,16 @@ from piezo_core.validation import PiezoValueError, require_in_range, require_pos
 from piezo_feedback.loop_analysis import LoopAnalysis, LoopDesign, analyse_loop, frequency_grid
 from piezo_feedback.notch import NotchParams
 
-__all__ = ["design_notch", "tune_pi", "TunedPI"]
+__all__ = ["design_notch", "tune_pi", "TunedPI", "KI_FLOOR"]
+
+# The smallest integral gain the tuning tries (1/s).  Stability is judged from the roots of the
+# discrete loop's characteristic polynomial, which np.roots finds to about 1e-9 near z = 1 (the
+# plant's, the notch's and the integrator's poles all sit there at 20 kHz); the integrator's closed-
+# loop pole lies about ki T / (1 + kp G(0)) inside the unit circle, so with ki = 1e-6 (8e-12 inside)
+# the verdict was a coin toss, and on a model whose every kp happened to come out "unstable" the
+# tuning found no gains at all (rate_dependent with a 0.5 nm sensor).  At 1/s the pole is 1e-5
+# inside, four orders above that error, and far below any useful gain (the paper's is 280/s).
+KI_FLOOR = 1.0
 
 
 def design_notch(f_n_hz, zeta_n, zeta_d=0.39, f_d_hz=135.0, k=None):
@@ -54,9 +63,9 @@ def tune_pi(num, den, notches, sample_rate_hz=20000.0, delay_samples=0, target_p
 
     best = None
     for kp in np.geomspace(kp_range[0], kp_range[1], n_kp):
-        if not ok(analyse(kp, 1e-6)):
+        if not ok(analyse(kp, KI_FLOOR)):
             continue
-        lo, hi = 1e-6, 10.0
+        lo, hi = KI_FLOOR, 10.0 * KI_FLOOR
         while hi < 1e7 and ok(analyse(kp, hi)):
             lo, hi = hi, hi * 4
         for _ in range(40):                  # bisection on the boundary PM = target
