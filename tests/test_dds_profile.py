@@ -10,8 +10,9 @@ last sample, as a node stopped by SIGINT answers its goal and spins 1 s before i
 * Over shared memory (what rmw_fastrtps uses instead under ROS_LOCALHOST_ONLY=1, which a user may
   well set) the heartbeat period decides: with the profile's 0.1 s the last sample arrives, with
   Fast DDS's default 3 s (the same profile without its writer section) it never does (10 of 10
-  runs each way).  Over UDP both periods repaired this burst in time, so the contrast is shown
-  where it exists.
+  runs each way; under the load of a full test run the 0.1 s repair once outlasted the writer's
+  last second, so it gets up to three bursts).  Over UDP both periods repaired this burst in
+  time, so the contrast is shown where it exists.
 Whether the rare goal left unanswered at a graph's SIGINT (seen under shared memory) was this could
 not be shown here (1 in 390 shutdowns, and this kernel cannot drop packets on purpose); this is the
 repair it needs.
@@ -110,8 +111,16 @@ def test_a_sample_lost_in_the_last_second_of_its_writer_is_repaired(tmp_path):
     _last_arrived(_burst(_project_env(), 1000, 2000))                      # UDP on loopback
 
     # over shared memory: with the profile's 0.1 s heartbeat, and with Fast DDS's default 3 s
+    # (a repair of 1000 samples of 60 kB in the writer's last second can take longer than that second
+    # on a loaded machine -- seen once, late in a full test run beside nothing else but the suite --
+    # so the 0.1 s heartbeat gets three bursts to show it repairs; the 3 s one gets none to show it does)
     shm = _project_env(ROS_LOCALHOST_ONLY="1")
-    _last_arrived(_burst(shm, 1000, 2000))
+    outs = []
+    for _ in range(3):
+        outs.append(_burst(shm, 1000, 2000))
+        if "last after" in outs[-1]:
+            break
+    _last_arrived(outs[-1])
     xml = open(PROFILE).read()
     default_hb = re.sub(r"\s*<data_writer .*?</data_writer>", "", xml, flags=re.S)
     assert default_hb != xml and "heartbeatPeriod" not in default_hb
