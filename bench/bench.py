@@ -186,14 +186,35 @@ def bench_pso(swarm, iters, repeat):
 
     def eq2(Z):
         return bouc_wen_fitness_many(_to_theta(Z), v, y)
-    from pyswarms.single import GlobalBestPSO
+    import contextlib
     import logging
+    import tempfile
+
+    @contextlib.contextmanager
+    def scratch_logging():
+        # pyswarms' Reporter (made at import and per optimiser) configures the *root* logger with a file
+        # handler on ./report.log: do both in a scratch directory, then give the root logger back its
+        # handlers and level
+        root = logging.getLogger()
+        handlers, level = list(root.handlers), root.level
+        try:
+            with tempfile.TemporaryDirectory() as scratch, contextlib.chdir(scratch):
+                yield
+        finally:
+            for h in root.handlers:
+                if h not in handlers:
+                    h.close()
+            root.handlers[:] = handlers
+            root.setLevel(level)
+    with scratch_logging():
+        from pyswarms.single import GlobalBestPSO
     logging.getLogger("pyswarms").setLevel(logging.ERROR)
 
     def run_ps(n_iter):
-        opt = GlobalBestPSO(n_particles=swarm, dimensions=4, options={"c1": 2.0, "c2": 2.0, "w": 0.65},
-                            bounds=(lo, hi))
-        np.random.seed(0)
+        np.random.seed(0)                   # before the optimiser, which draws its initial swarm
+        with scratch_logging():
+            opt = GlobalBestPSO(n_particles=swarm, dimensions=4, options={"c1": 2.0, "c2": 2.0, "w": 0.65},
+                                bounds=(lo, hi))
         cost, pos = opt.optimize(eq2, iters=n_iter, verbose=False)
         return cost, opt.cost_history
     t_ps, (cost_ps, hist_ps) = best_of(lambda: run_ps(iters), 1)
