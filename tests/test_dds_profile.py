@@ -113,7 +113,8 @@ def test_a_sample_lost_in_the_last_second_of_its_writer_is_repaired(tmp_path):
     # over shared memory: with the profile's 0.1 s heartbeat, and with Fast DDS's default 3 s
     # (a repair of 1000 samples of 60 kB in the writer's last second can take longer than that second
     # on a loaded machine -- seen once, late in a full test run beside nothing else but the suite --
-    # so the 0.1 s heartbeat gets three bursts to show it repairs; the 3 s one gets none to show it does)
+    # so the 0.1 s heartbeat gets up to three bursts to show it repairs; the 3 s one gets a single
+    # burst, in which it must not)
     shm = _project_env(ROS_LOCALHOST_ONLY="1")
     outs = []
     for _ in range(3):

@@ -162,7 +162,8 @@ def test_pi_tuning_does_not_rest_on_a_stability_verdict_below_root_finding_preci
     for kp in np.geomspace(0.02, 5.0, 60):       # the floor's verdict agrees with python-control's poles
         d = LoopDesign(num, den, (notch,), float(kp), KI_FLOOR, 20000.0, 2)
         poles = control.poles(control.feedback(_control_tf(d, dt=True), 1))
-        assert analyse_loop(d, discrete=True, refine=False).stable == bool(np.all(np.abs(poles) < 1)) is True
+        assert np.all(np.abs(poles) < 1), kp                     # stable at the floor, every kp
+        assert analyse_loop(d, discrete=True, refine=False).stable, kp
     t = tune_pi(num, den, [notch], 20000.0, 2, 45.0)
     near = tune_pi(num, [1.0, 3.825528e+01, 3.616083e+05], [notch], 20000.0, 2, 45.0)
     assert t.kp == near.kp and t.ki == pytest.approx(near.ki, rel=1e-3)
