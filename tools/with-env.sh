@@ -17,7 +17,7 @@ export VIRTUAL_ENV="$VENV"
 # 127.0.0.1 only, no shared memory (discovery over the multicast group, on loopback), a 6 s
 # participant lease and writer heartbeats every 0.1 s.  ROS_LOCALHOST_ONLY (and its successor
 # ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) must then be unset: under it rmw_fastrtps replaces the
-# profile's transports with its own (shared memory plus UDP; see the README).  With a profile of
+# profile's transports with its own (shared memory plus UDP; see docs/graph.md).  With a profile of
 # the caller's own, which this script cannot vouch for, or another RMW than Fast DDS,
 # ROS_LOCALHOST_ONLY=1 confines DDS instead.
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"

@@ -94,7 +94,7 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
         # 5 g: the first mode -4.7 % (91.3 Hz), composite_tuned's loop past its tolerance (the model
         # check refuses it; with model_check: warn its growth guard trips it), composite's
         # within: what learning had diverged on before it learnt the lead-in from what repeats
-        # (README, "Learning from a stale model").
+        # (docs/beyond.md, "Learning from a stale model").
         - name: payload_stale_5g
           profile: payload
           identified_with: {payload: {payload_kg: 0.0}}

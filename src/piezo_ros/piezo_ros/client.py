@@ -13,7 +13,7 @@ rmw_fastrtps documents for services).  :meth:`ActionCaller.call` therefore first
 the result of a goal nobody sent, through the client's own endpoints, until it answers; and asks
 again for the result of a goal that the status topic says is over but whose result has not come.
 (The rare goal left unanswered when the whole graph is stopped by SIGINT is not this: there the
-goal's final status is lost too; see the README's reliability table.)
+goal's final status is lost too; see the reliability table in docs/reliability.md.)
 
 Feedback has a race of its own: a fresh client's feedback reader can match the server's writer
 only after the first feedback was sent, and then receives it repaired, late -- after the result,
