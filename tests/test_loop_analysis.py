@@ -23,7 +23,7 @@ def test_paper_without_notch_continuous():
 
 def _control_tf(design, dt=None):
     s = control.tf("s")
-    L = control.tf(list(design.num), list(design.den)) * (design.kp + design.ki / s)
+    L = design.plant_gain * control.tf(list(design.num), list(design.den)) * (design.kp + design.ki / s)
     for n in design.notches:
         b, a = notch_tf(n)
         L = L * control.tf(b, a)
@@ -32,7 +32,7 @@ def _control_tf(design, dt=None):
     fs = design.sample_rate_hz
     G = control.sample_system(control.tf(list(design.num), list(design.den)), 1 / fs, method="zoh")
     z = control.tf([1.0, 0.0], [1.0], 1 / fs)
-    Lz = G * (design.kp + design.ki / fs / (z - 1))
+    Lz = design.plant_gain * G * (design.kp + design.ki / fs / (z - 1))
     for row in notch_sos(design.notches, fs):
         Lz = Lz * control.tf(row[:3], row[3:], 1 / fs)
     for _ in range(design.delay_samples):
@@ -40,7 +40,7 @@ def _control_tf(design, dt=None):
     return Lz
 
 
-@pytest.mark.parametrize("design", [NO_NOTCH, WITH_NOTCH])
+@pytest.mark.parametrize("design", [NO_NOTCH, WITH_NOTCH, LoopDesign(NUM, DEN, (NOTCH,), 0.73, 280.0, plant_gain=1.34)])
 def test_continuous_margins_and_bandwidth_equal_python_control(design):
     a = analyse_loop(design)
     L = _control_tf(design)
@@ -53,9 +53,9 @@ def test_continuous_margins_and_bandwidth_equal_python_control(design):
     assert np.allclose(open_loop_response(design, w / (2 * math.pi)), resp, rtol=1e-9)
 
 
-@pytest.mark.parametrize("delay", [0, 2])
-def test_discrete_margins_equal_python_control(delay):
-    d = LoopDesign(NUM, DEN, (NOTCH,), 0.73, 280.0, 20000.0, delay)
+@pytest.mark.parametrize("delay, gain", [(0, 1.0), (2, 1.0), (2, 1.34)])
+def test_discrete_margins_equal_python_control(delay, gain):
+    d = LoopDesign(NUM, DEN, (NOTCH,), 0.73, 280.0, 20000.0, delay, gain)
     a = analyse_loop(d, discrete=True)
     L = _control_tf(d, dt=True)
     gm, pm, sm, wpc, wgc, wms = control.stability_margins(L)
@@ -171,3 +171,56 @@ def test_pi_tuning_does_not_rest_on_a_stability_verdict_below_root_finding_preci
     gm, pm, *_ = control.stability_margins(L)
     assert pm == pytest.approx(45.0, abs=0.5) and 20 * math.log10(gm) >= 6.0
     assert np.all(np.abs(control.poles(control.feedback(L, 1))) < 1)
+
+
+def test_the_loop_the_stage_closes_has_the_hysteresis_gain_in_front_of_g():
+    """The PI's output is a voltage; G (identified from the displacement asked of H^-1 to the
+    position) takes um.  So H's slope is a gain of the loop.  PI gains tuned for 45 deg on G alone
+    (what ``tune_pi`` did before ``plant_gain``) run on the simulated paper stage at rest, 10 s at
+    6 um: the sensitivity its white sensor noise shows -- the error's spectrum over its level at high
+    frequency, where |S| = 1 -- peaks well above what G alone predicts and stays below the loop with
+    the model's mean hysteresis slope in front of G (the design value: the Bouc-Wen's slope at 6 um
+    is lower than over the whole range).  Tuned with that gain, python-control's loop with it has the
+    45 deg and 6 dB asked for."""
+    import dataclasses
+    import json
+    import scipy.signal
+    from piezo_core.model_file import default_model_dict, validate_model
+    from piezo_feedback.ilc import LoopTrialRunner, TrialRequest
+    from piezo_feedback.loop_analysis import hysteresis_gain_um_per_v, model_design
+    from piezo_feedback.runner import LoopRunner, SimulatedPlant
+    from piezo_ident.design import tune_pi
+    model = validate_model(dict(default_model_dict(), model_version=1))
+    lin, notches = model["linear"], [NotchParams(**n) for n in model["notches"]]
+    alone = tune_pi(lin["num"], lin["den"], notches, 20000.0, model["loop_delay_samples"], 45.0)
+    model = validate_model(dict(model, pi_tuned={"kp": alone.kp, "ki": alone.ki}))
+    k = hysteresis_gain_um_per_v(model)
+    assert 1.30 < k < 1.38                          # 0-10 V of the paper's Bouc-Wen: about 13.4 um
+    design = model_design(model, "pi_tuned")
+    assert design.plant_gain == k
+    rest = {"kind": "step", "amplitude": 0.0, "offset": 6.0, "t_step_s": 0.3, "ramp_s": 0.2, "transition_s": 0.01,
+            "duration_s": 10.5}
+    rec = LoopTrialRunner(LoopRunner(SimulatedPlant("paper_stage"), model)).run_trial(
+        TrialRequest(json.dumps(rest), "composite_tuned", None, 0.5))
+    e = (rec.position_um - rec.reference_um)[10000:]
+    f, p = scipy.signal.welch(e - e.mean(), fs=20000.0, nperseg=4096)
+    f, p = f[1:], p[1:]
+
+    def sens(d):
+        return np.abs(1.0 / (1.0 + open_loop_response(d, f, discrete=True)))
+
+    with_k, g_alone = sens(design), sens(dataclasses.replace(design, plant_gain=1.0))
+    high = (f > 2500.0) & (f < 9000.0)
+    measured = np.sqrt(p / np.median(p[high] / with_k[high] ** 2))
+    band = (f > 20.0) & (f < 1000.0)
+    peak = measured[band].max()                     # here 3.50; with k 4.26, G alone 2.64
+    assert 1.2 * g_alone[band].max() < peak < 1.05 * with_k[band].max()
+    near = band & (with_k > 2.0)                    # around the peak, bin by bin
+    assert 0.8 < np.median(measured[near] / with_k[near]) < 1.1
+    assert np.median(measured[near] / g_alone[near]) > 1.08
+    assert analyse_loop(design, discrete=True).phase_margin_deg < 30.0       # 45 deg on G alone
+    tuned = tune_pi(lin["num"], lin["den"], notches, 20000.0, model["loop_delay_samples"], 45.0, plant_gain=k)
+    assert tuned.kp < alone.kp and tuned.ki < alone.ki
+    L = _control_tf(dataclasses.replace(design, kp=tuned.kp, ki=tuned.ki), dt=True)
+    gm, pm, *_ = control.stability_margins(L)
+    assert pm == pytest.approx(45.0, abs=0.5) and 20 * math.log10(gm) >= 6.0

@@ -82,9 +82,9 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
         - payload              # 40 g, identified as it is: identification finds the mode where it is
         # The paper stage identified bare, then a 3 g sample mounted without identifying again: the
         # first mode moves 95.8 -> 93.0 Hz (-2.9 %), inside what the loops tolerate (the bare
-        # model says -6.3 % for composite's PI, -3.9 % for composite_tuned's; the simulated stage
-        # agrees: composite_tuned holds 3.5 g and trips at 5 g, pi_notch holds 7 g and trips at
-        # 9 g), so the notch and G^-1 are detuned but the loops stable: learning must beat a stale
+        # model says -6.7 % for composite's PI, -3.7 % for composite_tuned's; the simulated stage
+        # agrees: composite_tuned holds 3.5 g and trips at 4 g, pi_notch holds 7 g and trips at
+        # 7.5 g), so the notch and G^-1 are detuned but the loops stable: learning must beat a stale
         # model.
         - name: payload_stale
           profile: payload

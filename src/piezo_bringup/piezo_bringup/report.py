@@ -5,6 +5,7 @@ frequency response and Levy fit, fig08 feed-forward-only tracking, fig09-11 Bode
 G / N_f G, open and closed loop with and without the notch, fig12-14 tracking errors.
 """
 import base64
+import dataclasses
 import json
 import math
 import os
@@ -22,21 +23,17 @@ def _finite(x):
 
 def analyse_design(model):
     """Loop analysis from the identified model and the design, continuous (as Eqs. 5, 8, 9 state
-    it) and discrete (as implemented: 20 kHz, forward-Euler PI, Tustin notch, ZOH, loop delay)."""
-    from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, model_design
-    lin = model["linear"]
-    designs = {
-        "without_notch": LoopDesign(lin["num"], lin["den"], (), model["pi_without_notch"]["kp"],
-                                    model["pi_without_notch"]["ki"], model["sample_rate_hz"],
-                                    model["loop_delay_samples"]),
-        "with_notch": model_design(model, "pi"),
-    }
+    it: G alone) and discrete (as implemented: 20 kHz, forward-Euler PI, Tustin notch, ZOH, loop
+    delay, and the hysteresis' gain in front of G, ``loop_analysis.hysteresis_gain_um_per_v``)."""
+    from piezo_feedback.loop_analysis import analyse_loop, model_design
+    designs = {"without_notch": model_design(model, "pi_without_notch"), "with_notch": model_design(model, "pi")}
     if "pi_tuned" in model:
         designs["tuned"] = model_design(model, "pi_tuned")
-    out = {"designs": designs, "continuous": {}, "discrete": {}}
+    out = {"designs": designs, "continuous": {}, "discrete": {},
+           "plant_gain_um_per_v": designs["with_notch"].plant_gain}
     for name, d in designs.items():
         for kind, disc in (("continuous", False), ("discrete", True)):
-            a = analyse_loop(d, discrete=disc)
+            a = analyse_loop(d if disc else dataclasses.replace(d, plant_gain=1.0), discrete=disc)
             out[kind][name] = {"phase_margin_deg": _finite(a.phase_margin_deg),
                                "gain_margin_db": _finite(a.gain_margin_db), "bandwidth_hz": _finite(a.bandwidth_hz),
                                "peak_sensitivity_db": _finite(a.peak_sensitivity_db), "stable": a.stable}
@@ -65,7 +62,8 @@ def summary_dict(cfg, profile, model, analysis, rows, ff_row, wall_s):
                    "pi": dict(m["pi"]), "pi_without_notch": dict(m["pi_without_notch"]),
                    "pi_tuned": dict(m.get("pi_tuned", {})), "loop_delay_samples": m["loop_delay_samples"],
                    "preview_samples": m["inverse"]["preview_samples"]},
-        "loop_analysis": {"continuous": analysis["continuous"], "discrete": analysis["discrete"]},
+        "loop_analysis": {"continuous": analysis["continuous"], "discrete": analysis["discrete"],
+                          "plant_gain_um_per_v": analysis["plant_gain_um_per_v"]},
         "tracking": [{k: r[k] for k in ("reference", "frequencies_hz", "amplitude_um", "controller", "e_pv_um",
                                         "e_rms_um", "n_samples", "bag")} for r in rows],
         "feedforward_only": {k: ff_row[k] for k in ("reference", "frequencies_hz", "amplitude_um", "e_pv_um",
@@ -168,9 +166,10 @@ def figures(out, model, analysis, rows, ff_row, records):
         fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
         for name, d in analysis["designs"].items():
             for disc, style in ((False, "-"), (True, ":")):
-                L = open_loop_response(d, fr, discrete=disc)
+                L = open_loop_response(d if disc else dataclasses.replace(d, plant_gain=1.0), fr, discrete=disc)
                 X = fn(L)
-                lab = "%s (%s)" % (name, "discrete + delay" if disc else "continuous")
+                kind = "discrete, delay, k_h %.2f um/V" % d.plant_gain if disc else "continuous, G alone"
+                lab = "%s (%s)" % (name, kind)
                 ax[0].semilogx(fr, 20 * np.log10(np.abs(X)), style, lw=1, label=lab)
                 ax[1].semilogx(fr, np.degrees(np.unwrap(np.angle(X))), style, lw=1)
         ax[0].set(ylabel="magnitude [dB]", title="Fig. %s: %s" % (fig_no[3:], title))
@@ -288,9 +287,12 @@ def write_report(out, cfg, profile, model, analysis, rows, ff_row, wall_s, node_
            "With Eqs. 5, 8, 9 as stated and k = (f_d/f_n)^2 the continuous loop gives about 63 deg and 41 Hz instead: "
            "no single notch gain gives both of the paper's numbers, and a loop delay lowers the margin but also the "
            "bandwidth; the paper's figure was most likely measured on the hardware. The discrete loop as implemented "
-           "(%d samples of delay) costs a few degrees more; **without the notch the paper's PI (kp 0.73, ki 20) has a "
-           "4 deg margin in continuous time, which the loop delay turns negative: it is unstable on this stage**, "
-           "and its tracking rows show it." % model["loop_delay_samples"], "",
+           "has %d samples of delay and, in front of G, the hysteresis' gain (%.3f um/V: the PI's output is a "
+           "voltage, and G, identified from the displacement H^-1 was asked for, takes um), which the paper's analysis "
+           "(the continuous columns, G alone) leaves out; both cost margin; **without the notch the paper's PI "
+           "(kp 0.73, ki 20) has a 4 deg margin in continuous time, which the discrete loop turns negative: it is "
+           "unstable on this stage**, and its tracking rows show it."
+           % (model["loop_delay_samples"], la["plant_gain_um_per_v"]), "",
            "![](%s) ![](%s) ![](%s)" % (figs["fig09"], figs["fig10"], figs["fig11"]), "",
            "## Feed-forward only (Fig. 8)", "",
            "40 Hz sine, H^-1 G^-1 feed-forward alone: e_pv %.3f um, e_rms %.3f um." % (

@@ -29,7 +29,7 @@ rise, not eight.  Chirps and recorded references are not watched: their error ma
 A loop that grows more slowly than ``factor`` per span is judged over longer spans too: the same
 rule over ten windows of SCALE (4) times the length, and so on, LEVELS (4) spans in all (0.5, 2, 8
 and 32 s by default), each window of a span the sum of SCALE of the one below (still constant
-memory).  ``pi_notch`` with 7.5 g on a model identified bare (its tolerance 7.0 g) grows about
+memory).  ``pi_notch`` with 7.5 g on a model identified bare (it holds 7.0 g) grows about
 x1.45 per 0.5 s: over 2 s it trips at 2.7 s, at 0.13 um rms, where the following error took 8 s.
 A span holding a window whose command clipped (range or slew) in more than SATURATED_SHARE (1 %)
 of its samples is not judged: a loop bounded by its actuator does not grow out of the noise, and

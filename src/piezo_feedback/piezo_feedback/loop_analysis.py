@@ -3,10 +3,21 @@
 Two views of the same design:
 
 * **continuous**, as the paper states it: ``L(s) = C(s) N_f(s) G(s)`` with Eqs. 5, 8, 9;
-* **discrete**, as implemented: ``L(z) = C(z) N_f(z) z^-d G_zoh(z)`` at the sample rate, with
+* **discrete**, as implemented: ``L(z) = C(z) N_f(z) z^-d k_h G_zoh(z)`` at the sample rate, with
   the forward-Euler PI of :mod:`piezo_feedback.pi`, the pre-warped Tustin notch of
   :mod:`piezo_feedback.notch`, the loop delay d (samples) and the zero-order-hold equivalent of
   G (the measurement y_k is taken before u_k is applied, so G_zoh is strictly proper).
+
+``k_h`` (``LoopDesign.plant_gain``, um/V) is the hysteresis between them: the PI's output is a
+voltage, which reaches G (um in, um out: identified from the displacement H^-1 was asked for to
+the position) through the stage's H, so H's slope is a gain of the loop too.  The paper's
+analysis, G alone, leaves it out (``plant_gain`` 1, the default here).  :func:`model_design`
+takes it from the model: H's mean static slope over the command range
+(:func:`hysteresis_gain_um_per_v`; 1.34 um/V on the campaign's ``paper_stage`` model, whose
+Bouc-Wen slope runs 1.20-1.34 along that sweep: the design value is the high end).  Measured on
+the simulated ``paper_stage`` at rest, from the sensor noise that the loop shapes (30 s at 6 um):
+composite's peak sensitivity is 2.24, where the loop with k_h predicts 2.30 and G alone 1.86;
+composite_tuned (tuned for 45 deg on G alone, which with k_h is 19 deg) 4.05 against 4.39 and 2.64.
 
 Margins are taken over every crossing on a dense logarithmic grid refined by bisection:
 the phase margin is the smallest over all gain crossovers (a resonant loop crosses 0 dB
@@ -15,6 +26,7 @@ bandwidth is the first frequency where ``|T| = |L / (1 + L)|`` falls 3 dB (10^(-
 python-control's ``bandwidth``) below its DC value.
 Stability is checked from the closed-loop characteristic polynomial.
 """
+import dataclasses
 import math
 from dataclasses import dataclass, asdict
 
@@ -29,7 +41,7 @@ DB3 = 10.0 ** (-3.0 / 20.0)
 
 __all__ = ["LoopDesign", "LoopAnalysis", "analyse_loop", "open_loop_response", "frequency_grid",
            "first_mode_scaled", "with_mass_ratio", "model_design", "is_stable", "mass_tolerance",
-           "describe_tolerance",
+           "describe_tolerance", "hysteresis_sweep_um", "hysteresis_gain_um_per_v",
            "pi_tf", "zoh_tf"]
 
 
@@ -44,6 +56,7 @@ class LoopDesign:
     ki: float
     sample_rate_hz: float = 20000.0
     delay_samples: int = 0
+    plant_gain: float = 1.0         # um/V in front of G: the hysteresis' small-signal slope (1: G alone)
 
     def __post_init__(self):
         object.__setattr__(self, "num", tuple(require_finite_array("G num", np.atleast_1d(self.num)).tolist()))
@@ -51,6 +64,7 @@ class LoopDesign:
         object.__setattr__(self, "notches", tuple(self.notches))
         require_positive("sample_rate_hz", self.sample_rate_hz)
         object.__setattr__(self, "delay_samples", require_int_in_range("delay_samples", self.delay_samples, 0, 64))
+        object.__setattr__(self, "plant_gain", require_positive("plant_gain [um/V]", self.plant_gain))
         if self.kp < 0 or self.ki < 0 or not math.isfinite(self.kp) or not math.isfinite(self.ki):
             raise PiezoValueError("PI gains must be finite and >= 0, got kp=%r ki=%r" % (self.kp, self.ki))
 
@@ -90,7 +104,8 @@ def zoh_tf(num, den, sample_rate_hz):
 
 
 def _cont_parts(design):
-    parts = [(np.asarray(design.num, float), np.asarray(design.den, float)), pi_tf(design.kp, design.ki)]
+    parts = [(design.plant_gain * np.asarray(design.num, float), np.asarray(design.den, float)),
+             pi_tf(design.kp, design.ki)]
     for n in design.notches:
         parts.append(notch_tf(n))
     return parts
@@ -99,7 +114,8 @@ def _cont_parts(design):
 def _disc_parts(design):
     fs = design.sample_rate_hz
     T = 1.0 / fs
-    parts = [zoh_tf(design.num, design.den, fs),
+    bz, az = zoh_tf(design.num, design.den, fs)
+    parts = [(design.plant_gain * bz, az),
              (np.array([design.kp, design.ki * T - design.kp]), np.array([1.0, -1.0]))]  # kp + ki T/(z-1)
     for row in notch_sos(design.notches, fs):
         parts.append((row[:3], row[3:]))
@@ -248,17 +264,40 @@ def first_mode_scaled(num, den, mass_ratio):
 def with_mass_ratio(design, mass_ratio):
     """``design`` with its plant's first mode moved as :func:`first_mode_scaled` moves it."""
     n, d = first_mode_scaled(design.num, design.den, mass_ratio)
-    return LoopDesign(n, d, design.notches, design.kp, design.ki, design.sample_rate_hz, design.delay_samples)
+    return dataclasses.replace(design, num=n, den=d)
 
 
-def model_design(model, gains="pi"):
-    """The loop of a model dict (``piezo_core.model_file``) with its notches and the PI gains under
-    ``gains`` (``pi``: composite and pi_notch; ``pi_tuned``: composite_tuned)."""
+def hysteresis_sweep_um(model, sweep_samples=4000):
+    """(voltage, H's output) of ``model``'s Bouc-Wen (Eq. 1) over a slow sweep of its command range,
+    u_min -> u_max -> u_min -> u_max, from u_min (um; G not applied).  Needs the model's
+    ``limits`` and ``bouc_wen`` only."""
+    from piezo_core.bouc_wen import BoucWen, BoucWenParams
+    lim, bw = model["limits"], model["bouc_wen"]
+    up = np.linspace(lim["u_min_v"], lim["u_max_v"], sweep_samples)
+    v = np.concatenate([up, up[::-1], up])
+    return v, BoucWen(BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"]), v0_v=v[0]).process(v)
+
+
+def hysteresis_gain_um_per_v(model):
+    """H's mean static slope over the command range, um/V: the travel the sweep of
+    :func:`hysteresis_sweep_um` reaches over the voltage span -- the gain the hysteresis puts in the
+    loop in front of G (``LoopDesign.plant_gain``)."""
+    v, h = hysteresis_sweep_um(model)
+    return float((h.max() - h.min()) / (v.max() - v.min()))
+
+
+def model_design(model, gains="pi", plant_gain=None):
+    """The loop of a model dict (``piezo_core.model_file``) as it closes: its G behind the
+    hysteresis' gain (``plant_gain``, default :func:`hysteresis_gain_um_per_v` of the model; 1.0 for G
+    alone, as the paper analyses it), its notches and the PI gains under ``gains`` (``pi``:
+    composite and pi_notch; ``pi_tuned``: composite_tuned; ``pi_without_notch``: the paper's PI
+    without the notch, which has none)."""
     from .notch import NotchParams
     lin = model["linear"]
-    return LoopDesign(lin["num"], lin["den"], tuple(NotchParams(**n) for n in model["notches"]),
-                      model[gains]["kp"], model[gains]["ki"], float(model["sample_rate_hz"]),
-                      int(model["loop_delay_samples"]))
+    notches = () if gains == "pi_without_notch" else tuple(NotchParams(**n) for n in model["notches"])
+    k = hysteresis_gain_um_per_v(model) if plant_gain is None else plant_gain
+    return LoopDesign(lin["num"], lin["den"], notches, model[gains]["kp"], model[gains]["ki"],
+                      float(model["sample_rate_hz"]), int(model["loop_delay_samples"]), k)
 
 
 def is_stable(design):

@@ -91,11 +91,9 @@ def model_travel_um(model, margin=TRAVEL_MARGIN, sweep_samples=4000):
     """(low, high) positions, um, that ``model``'s command range reaches: its Bouc-Wen (Eq. 1) over
     a slow voltage sweep u_min -> u_max -> u_min -> u_max, times the linear model's DC gain, widened
     by ``margin`` of the span."""
-    from piezo_core.bouc_wen import BoucWen, BoucWenParams
-    lim, bw, lin = model["limits"], model["bouc_wen"], model["linear"]
-    up = np.linspace(lim["u_min_v"], lim["u_max_v"], sweep_samples)
-    v = np.concatenate([up, up[::-1], up])
-    w = BoucWen(BoucWenParams(bw["alpha"], bw["beta"], bw["gamma"], bw["d"]), v0_v=v[0]).process(v)
+    from .loop_analysis import hysteresis_sweep_um
+    lin = model["linear"]
+    _, w = hysteresis_sweep_um(model, sweep_samples)
     x = w * (lin["num"][-1] / lin["den"][-1])
     span = float(x.max() - x.min())
     return float(x.min()) - margin * span, float(x.max()) + margin * span

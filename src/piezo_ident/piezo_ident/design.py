@@ -4,7 +4,8 @@
   zeta_d and f_d are chosen values (paper: 0.39 and 135 Hz); k gives unit DC gain unless set.
 * PI (Eq. 9): the paper's hand-tuned gains are reported as they are; going beyond the paper,
   :func:`tune_pi` finds gains for a target phase margin on the *discrete* loop as implemented
-  (forward-Euler PI, Tustin notch, ZOH plant, loop delay).  Among all (kp, ki) reaching the
+  (forward-Euler PI, Tustin notch, ZOH plant, loop delay, and the hysteresis' gain in front of G:
+  ``plant_gain``, see :mod:`piezo_feedback.loop_analysis`).  Among all (kp, ki) reaching the
   target it takes the largest integral gain (the best low-frequency disturbance rejection)
   that also keeps a gain margin of at least ``min_gain_margin_db``.
 """
@@ -41,8 +42,10 @@ class TunedPI:
 
 
 def tune_pi(num, den, notches, sample_rate_hz=20000.0, delay_samples=0, target_pm_deg=45.0,
-            min_gain_margin_db=6.0, kp_range=(0.02, 5.0), n_kp=28):
-    """PI gains reaching ``target_pm_deg`` on the discrete loop with the largest ki.
+            min_gain_margin_db=6.0, kp_range=(0.02, 5.0), n_kp=28, plant_gain=1.0):
+    """PI gains reaching ``target_pm_deg`` on the discrete loop with the largest ki.  ``plant_gain``
+    (um/V) is the hysteresis' gain in front of G (``loop_analysis.hysteresis_gain_um_per_v``; 1: G
+    alone).
 
     Raises
     ------
@@ -55,7 +58,8 @@ def tune_pi(num, den, notches, sample_rate_hz=20000.0, delay_samples=0, target_p
     grid = frequency_grid(0.05, 0.45 * fs, 3000, fs)
 
     def analyse(kp, ki, f=grid, refine=False):
-        return analyse_loop(LoopDesign(num, den, tuple(notches), kp, ki, fs, delay_samples), discrete=True, f_hz=f,
+        return analyse_loop(LoopDesign(num, den, tuple(notches), kp, ki, fs, delay_samples, plant_gain),
+                            discrete=True, f_hz=f,
                             refine=refine)
 
     def ok(a):

@@ -32,7 +32,7 @@ from piezo_core.model_file import SCHEMA_VERSION, validate_model
 from piezo_core.signals import BandLimitedNoise, Multisine, Sine
 from piezo_core.sos import zoh_sos
 from piezo_core.validation import PiezoValueError, require_in_range, require_positive
-from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, mass_tolerance
+from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, hysteresis_gain_um_per_v, mass_tolerance
 from piezo_feedforward.hysteresis import DirectInverseCompensator
 
 from .bouc_wen_fit import DEFAULT_BOUNDS, fit_bouc_wen
@@ -307,7 +307,8 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     modes = model_modes(lf.den)
     notches = [design_notch(fm, zm, s.zeta_d, s.f_d_ratio * fm)
                for fm, zm in modes if zm < s.notch_max_zeta][:s.max_notches]
-    tuned = tune_pi(lf.num, lf.den, notches, fs, s.loop_delay_samples, s.target_phase_margin_deg)
+    k_h = hysteresis_gain_um_per_v({"limits": dict(s.limits), "bouc_wen": bw.as_dict()})
+    tuned = tune_pi(lf.num, lf.den, notches, fs, s.loop_delay_samples, s.target_phase_margin_deg, plant_gain=k_h)
     model = {
         "schema_version": SCHEMA_VERSION,
         "model_version": int(model_version),
@@ -338,17 +339,18 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     if holdout["rel_rms_error"] > s.holdout_max_error:
         warnings.append("the model predicts a held-out record with %.1f %% rms error (threshold %.0f %%): it does "
                         "not describe this stage well" % (100 * holdout["rel_rms_error"], 100 * s.holdout_max_error))
-    pi_check = _loop_check(lf, notches, s.pi, fs, s.loop_delay_samples)
+    pi_check = _loop_check(lf, notches, s.pi, fs, s.loop_delay_samples, k_h)
     if not pi_check["stable"]:
         warnings.append("the paper's PI (kp %g, ki %g) with the designed notches is unstable on this model: use "
                         "composite_tuned" % s.pi)
     tolerance = {name: mode_shift_tolerance(LoopDesign(lf.num, lf.den, tuple(notches), gains[0], gains[1], fs,
-                                                       s.loop_delay_samples))
+                                                       s.loop_delay_samples, k_h))
                  for name, gains in (("pi", s.pi), ("pi_tuned", (tuned.kp, tuned.ki)))}
     model["identification"] = {"order": order["order"], "resonances_hz": order["resonances_hz"],
                                "fit_band_hz": order["fit_band_hz"], "rel_error_by_order": order["rel_error_by_order"],
                                "modes": [{"f_n_hz": f, "zeta": z} for f, z in modes],
                                "holdout_rel_rms_error": holdout["rel_rms_error"], "warnings": list(warnings),
+                               "hysteresis_gain_um_per_v": k_h,
                                "mode_shift_tolerance": tolerance}
     report = {"bouc_wen_fit": fit, "bouc_wen_fit_static": fit0, "hysteresis_record": (v, y),
               "hysteresis_compensation": comp, "compensation_records": comp_records, "frf": frf,
@@ -370,8 +372,8 @@ def _inverse_settings(lf, s):
     return {"method": "epsilon", "epsilon_s": 1.0 / s.sample_rate_hz, "preview_samples": preview + rel_degree}
 
 
-def _loop_check(lf, notches, pi, fs, delay):
-    a = analyse_loop(LoopDesign(lf.num, lf.den, tuple(notches), pi[0], pi[1], fs, delay), discrete=True,
+def _loop_check(lf, notches, pi, fs, delay, plant_gain):
+    a = analyse_loop(LoopDesign(lf.num, lf.den, tuple(notches), pi[0], pi[1], fs, delay, plant_gain), discrete=True,
                      refine=False)
     return {"stable": a.stable, "phase_margin_deg": a.phase_margin_deg, "gain_margin_db": a.gain_margin_db}
 
