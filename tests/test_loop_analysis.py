@@ -224,3 +224,24 @@ def test_the_loop_the_stage_closes_has_the_hysteresis_gain_in_front_of_g():
     L = _control_tf(dataclasses.replace(design, kp=tuned.kp, ki=tuned.ki), dt=True)
     gm, pm, *_ = control.stability_margins(L)
     assert pm == pytest.approx(45.0, abs=0.5) and 20 * math.log10(gm) >= 6.0
+
+
+def test_pi_tuning_keeps_the_gain_margin_where_it_binds_before_the_phase_margin():
+    """The model identified on ``second_mode`` (fourth order, a notch on each mode) with the
+    hysteresis' gain: there the 6 dB gain margin binds before the 45 deg phase margin.  The tuning's
+    last, refined step used to check the phase margin only and ended 10 % past the gain-margin edge
+    (5.2 dB); python-control's loop with the gains it returns has both."""
+    from piezo_ident.design import tune_pi
+    num, den = [2418483574727.9844], [1.0, 107.88715708876694, 6995617.951942752, 264749093.1583584,
+                                      2399811265939.377]
+    notches = [NotchParams(zeta_n=0.029922757031, f_n_hz=95.744742226, zeta_d=0.39, f_d_hz=134.98130913876648,
+                           k=1.9875469817991402),
+               NotchParams(zeta_n=0.013957755964, f_n_hz=409.839556544, zeta_d=0.39, f_d_hz=577.7933972455565,
+                           k=1.9875469817991402)]
+    k = 1.3394958277944453
+    t = tune_pi(num, den, notches, 20000.0, 2, 45.0, plant_gain=k)
+    L = _control_tf(LoopDesign(num, den, tuple(notches), t.kp, t.ki, 20000.0, 2, k), dt=True)
+    gm, pm, *_ = control.stability_margins(L)
+    assert 20 * math.log10(gm) >= 6.0 - 0.01 and pm >= 45.0 - 0.5
+    assert t.analysis.gain_margin_db == pytest.approx(6.0, abs=0.05)          # it binds: on the edge
+    assert np.all(np.abs(control.poles(control.feedback(L, 1))) < 1)

@@ -86,13 +86,14 @@ def tune_pi(num, den, notches, sample_rate_hz=20000.0, delay_samples=0, target_p
         raise PiezoValueError("no PI gains with kp in [%g, %g] reach a %g deg phase margin with %g dB gain margin"
                               % (kp_range[0], kp_range[1], target, gm_min))
     kp, ki = best
-    # the search interpolated on a coarse grid; settle the boundary on the refined analysis
+    # the search interpolated on a coarse grid; settle the boundary on the refined analysis, with
+    # both margins (a loop whose gain margin binds first -- a second mode's -- ended 10 % past it
+    # when this looked at the phase margin alone: 5.2 dB)
     fine = frequency_grid(sample_rate_hz=fs)
     lo, hi = ki * 0.9, ki * 1.1
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        a = analyse(kp, mid, fine, True)
-        if a.stable and a.phase_margin_deg >= target:
+        if ok(analyse(kp, mid, fine, True)):
             lo = mid
         else:
             hi = mid
