@@ -302,3 +302,21 @@ def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still
             setattr(m, k, v)
         with pytest.raises(ValueError, match=words):
             msg_to_check(m)
+
+
+def test_a_tolerance_stored_before_the_hysteresis_gain_is_computed_again():
+    """A model file written before identification put the hysteresis' gain into the loop analysis
+    (no ``identification.hysteresis_gain_um_per_v``) carries first-mode tolerances computed on G
+    alone; the verdict computes them again on the loop as it closes, and trusts a stored one only
+    from a model that has the gain."""
+    from piezo_core.model_file import default_model_dict, validate_model
+    from piezo_feedback.loop_analysis import describe_tolerance, model_design
+    from piezo_ident.check import identification_verdict
+    from piezo_ident.identify import mode_shift_tolerance
+    model = validate_model(dict(default_model_dict(), model_version=1))
+    fresh = describe_tolerance(mode_shift_tolerance(model_design(model, "pi")))
+    old = {"f_shift_down_pct": 1.0, "f_shift_up_pct": 2.0, "scanned_mass_ratio": [0.25, 4.0]}
+    stale = dict(model, identification={"mode_shift_tolerance": {"pi": old}})
+    assert identification_verdict(stale)["controllers"]["composite"]["tolerance"] == fresh != "-1.0 % to +2.0 %"
+    kept = dict(model, identification={"mode_shift_tolerance": {"pi": old}, "hysteresis_gain_um_per_v": 1.34})
+    assert identification_verdict(kept)["controllers"]["composite"]["tolerance"] == "-1.0 % to +2.0 %"

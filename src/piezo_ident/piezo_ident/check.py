@@ -86,7 +86,10 @@ def _verdict(model, f_model, f_now, z_now, order, basis):
     shift = 100.0 * (f_now / f_model - 1.0)
     if not math.isfinite(shift):
         raise PiezoValueError("the first-mode comparison is not finite (%r Hz measured)" % f_now)
-    stored = model.get("identification", {}).get("mode_shift_tolerance", {})
+    ident = model.get("identification", {})
+    # a tolerance stored before identification had the hysteresis' gain in the loop (no
+    # ``hysteresis_gain_um_per_v``) was computed on G alone, optimistic: computed again here
+    stored = ident.get("mode_shift_tolerance", {}) if "hysteresis_gain_um_per_v" in ident else {}
     out = {"f_model_hz": f_model, "f_measured_hz": f_now, "zeta_measured": z_now, "shift_pct": shift,
            "order": int(order), "controllers": {}, "warnings": [], "basis": basis}
     beyond = []
