@@ -182,11 +182,13 @@ QUICK = dict(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
 
 
 @pytest.mark.parametrize("profile, order, warned", [
-    ("paper_stage", 2, False), ("second_mode", 4, False), ("payload", 2, None), ("play_hysteresis", 2, True),
-    ("rate_dependent", 2, False), ("realistic", 4, True)])
+    ("paper_stage", 2, set()), ("second_mode", 4, {"margins"}), ("payload", 2, None),
+    ("play_hysteresis", 2, {"bound", "held-out"}), ("rate_dependent", 2, set()),
+    ("realistic", 4, {"bound", "held-out", "margins"})])
 def test_identification_on_every_profile_finds_order_notches_and_warns(profile, order, warned):
     """The order and the notches come from the measurement; the warnings say when Bouc-Wen does not
-    describe the stage.  The profile's truth is only read here, to check the answer."""
+    describe the stage, and where the paper's fixed PI keeps thin margins (the second mode, under
+    30 deg and 6 dB).  The profile's truth is only read here, to check the answer."""
     from piezo_core.stage import load_stage_profile
     from piezo_ident.identify import IdentificationSettings, SimulatedRunner, identify
     truth = load_stage_profile(profile).effective_modes
@@ -200,11 +202,16 @@ def test_identification_on_every_profile_finds_order_notches_and_warns(profile, 
     for n, (f, _) in zip(model["notches"], rep["modes"]):
         assert n["f_n_hz"] == pytest.approx(f) and n["f_d_hz"] == pytest.approx(f * 135.0 / 95.758)
     assert model["frf"]["f_hz"] and len(model["frf"]["re"]) == len(model["frf"]["f_hz"])
+    kinds = {"bound": "search bound", "held-out": "held-out", "margins": "phase margin"}
+    found = {k for k, words in kinds.items() if any(words in w for w in rep["warnings"])}
+    assert all(any(words in w for words in kinds.values()) for w in rep["warnings"]), rep["warnings"]
+    assert model["identification"]["warnings"] == rep["warnings"]
     if warned is not None:
-        assert bool(rep["warnings"]) == warned, rep["warnings"]
-    if warned:
-        assert any("search bound" in w for w in rep["warnings"])
-        assert any("held-out" in w for w in rep["warnings"]) and rep["holdout"]["rel_rms_error"] > 0.1
+        assert found == warned, rep["warnings"]
+    if "held-out" in (warned or ()):
+        assert rep["holdout"]["rel_rms_error"] > 0.1
+    pm, gm = rep["paper_pi_check"]["phase_margin_deg"], rep["paper_pi_check"]["gain_margin_db"]
+    assert ("margins" in found) == (pm < 30.0 or gm < 6.0), (pm, gm)
 
 
 def test_predicted_mode_shift_tolerance_holds_on_the_simulated_stage(tmp_path):

@@ -12,7 +12,8 @@ from piezo_core.learned import CorrectionStore, LearnedCorrection, load_correcti
 from piezo_core.model_file import default_model_dict
 from piezo_core.stage import load_stage_profile
 from piezo_feedback.ilc import (IlcSettings, IterativeLearning, LearningFilter, LoopTrialRunner, band_reach,
-                                clip_learned_command, model_slope_um_per_v)
+                                clip_learned_command)
+from piezo_feedback.loop_analysis import hysteresis_gain_um_per_v
 from piezo_feedback.notch import notch_sos
 from piezo_feedback.runner import ExperimentIO, ExperimentRequest, LoopRunner, SimulatedPlant
 
@@ -33,7 +34,7 @@ def _slow_process_sensitivity(model, f):
     w = 2 * math.pi * f / fs
     bz, az, _ = scipy.signal.cont2discrete((model["linear"]["num"], model["linear"]["den"]), 1 / fs, method="zoh")
     _, G = scipy.signal.freqz(np.squeeze(bz), az, worN=w)
-    P = model_slope_um_per_v(model) * G * np.exp(-1j * w * model["loop_delay_samples"])
+    P = hysteresis_gain_um_per_v(model) * G * np.exp(-1j * w * model["loop_delay_samples"])
     kp, ki = model["pi"]["kp"], model["pi"]["ki"]
     with np.errstate(divide="ignore", invalid="ignore"):
         _, C = scipy.signal.freqz([kp, ki / fs - kp], [1.0, -1.0], worN=w)
@@ -43,8 +44,12 @@ def _slow_process_sensitivity(model, f):
     return PS
 
 
-def test_learning_update_matches_a_slow_reference_implementation():
+@pytest.mark.parametrize("g_dc", [1.0, 0.8])
+def test_learning_update_matches_a_slow_reference_implementation(g_dc):
+    """P = k_h G z^-d: the hysteresis' gain once, G's own DC gain once (0.8 as identified on the
+    play-hysteresis stages; the learning filter once took it twice)."""
     model = _model()
+    model["linear"]["num"] = [g_dc * x for x in model["linear"]["num"]]
     n, pad = 700, 300
     s = IlcSettings(pad_samples=pad, q_cutoff_hz=300.0, gain=0.8, regularization=0.05, q_order=8)
     filt = LearningFilter(model, "composite", n, s)
@@ -463,31 +468,38 @@ def test_harmonic_estimate_backs_off_where_learning_made_the_error_grow():
     assert sat.unresponsive[[0, 2]].tolist() == [1, 1] and np.all(sat.backoff == 1)
 
 
-def test_harmonic_estimate_lets_learning_converge_where_the_small_signal_model_stalls():
-    """realistic, 150 Hz sine: the loop at the scan's amplitude responds twice as much as the
-    identified (small-signal) P_S near its crossover, so L from the model alone stalls (|1 - L P_S|
-    ~ 1 at 150 Hz); with the harmonic estimate learning reaches 2 x the sensor noise."""
-    from piezo_ident.identify import IdentificationSettings, SimulatedRunner, identify
-    quick = IdentificationSettings(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
-    model, _ = identify(SimulatedRunner("realistic"), quick)
-    noise = load_stage_profile("realistic").noise_std_um
-    ref = json.dumps({"kind": "sine", "frequency_hz": 150, "amplitude": 2, "offset": 6, "duration_s": 1.3,
+def test_harmonic_estimate_lets_learning_converge_where_the_models_gain_is_wrong():
+    """A model that says the stage moves half as far as it does (G's gain halved: identified with
+    a miscalibrated amplifier, say; no measured response to check it against): above the loop's
+    crossover its P_S is about half the loop's, L twice too large, |1 - L P_S| ~ 1 at 150 Hz, and
+    learning from the model alone stalls.  The harmonic estimate measures the loop's P_S at the
+    harmonics -- within 15 % and 12 deg of the closed form, the model's loop with its plant doubled
+    (:func:`piezo_feedback.loop_analysis.process_sensitivity`) -- and learning reaches its floor."""
+    from piezo_feedback.ilc import plant_response, process_sensitivity
+    model = _model()
+    wrong = dict(model, linear=dict(model["linear"], num=[0.5 * x for x in model["linear"]["num"]]))
+    assert "frf" not in wrong
+    noise = load_stage_profile("paper_stage").noise_std_um
+    ref = json.dumps({"kind": "sine", "frequency_hz": 150, "amplitude": 1, "offset": 3, "duration_s": 1.3,
                       "ramp_s": 0.2, "fade_s": 0.1})
     out = {}
     for on in (False, True):
-        runner = LoopTrialRunner(LoopRunner(SimulatedPlant("realistic"), model))
-        res = IterativeLearning(model, "composite", ref, settle_s=0.5,
-                                settings=IlcSettings(trials=8, harmonic_update=on)).run(runner)
+        runner = LoopTrialRunner(LoopRunner(SimulatedPlant("paper_stage"), wrong))
+        res = IterativeLearning(wrong, "composite", ref, settle_s=0.5,
+                                settings=IlcSettings(trials=8, harmonic_update=on, q_cutoff_hz=374.0)).run(runner)
         out[on] = (res, [t.e_rms_um for t in res.trials])
     plain, learned = out[False][1], out[True][1]
-    assert min(plain) > 5 * noise, plain                               # stalls far above the noise
-    assert learned[-1] <= 2 * noise and min(learned) < min(plain) / 3, learned
-    h = out[True][0].harmonic
+    assert min(plain) > 10 * noise, plain                              # stalls far above the noise
+    res = out[True][0]
+    assert min(learned) < min(plain) / 5, learned
+    assert learned[-1] <= 1.1 * res.trials[-1].floor_um, (learned, res.trials[-1].floor_um)
+    h = res.harmonic
     i = h["f_hz"].index(150.0)
-    assert 1.4 < h["ratio_abs"][i] < 2.6 and abs(h["ratio_deg"][i]) < 30, h
-    # the error grew at 150 Hz from trial 1 to 2 (L too large there): the gain halved, and from
-    # trial 2 on no trial is worse than the one before, within a tenth of the noise
-    assert 150.0 in h["backoff_f_hz"], h
+    ratio = (process_sensitivity(wrong, "composite", [150.0], plant=2 * plant_response(wrong, [150.0]))
+             / process_sensitivity(wrong, "composite", [150.0]))[0]
+    assert h["ratio_abs"][i] == pytest.approx(abs(ratio), rel=0.15), (h, ratio)
+    assert abs(h["ratio_deg"][i] - math.degrees(np.angle(ratio))) < 12.0, (h, ratio)
+    # from trial 2 on no trial is worse than the one before, within a tenth of the noise
     assert all(b <= a + 0.1 * noise for a, b in zip(learned[2:], learned[3:])), learned
 
 

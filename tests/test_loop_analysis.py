@@ -5,7 +5,8 @@ import control
 import numpy as np
 import pytest
 
-from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, open_loop_response
+from piezo_feedback.loop_analysis import (LoopDesign, analyse_loop, open_loop_response, plant_response,
+                                          process_sensitivity)
 from piezo_feedback.notch import NotchParams, notch_sos, notch_tf
 
 NUM, DEN = (3.62e5,), (1.0, 35.6, 3.62e5)
@@ -67,6 +68,27 @@ def test_discrete_margins_equal_python_control(delay, gain):
     assert np.max(np.abs(ours - theirs) / np.abs(theirs)) < 1e-4
     poles = control.poles(control.feedback(L, 1))
     assert a.stable == bool(np.all(np.abs(poles) < 1))
+
+
+@pytest.mark.parametrize("notches, gain", [((NOTCH,), 1.0), ((NOTCH,), 1.34), ((), 1.2)])
+def test_process_sensitivity_is_python_controls_plant_over_one_plus_the_loop(notches, gain):
+    """P_S = P / (1 + C N P), the plant the feed-forward drives with the feedback running (ILC's
+    learning filter inverts it): against python-control's feedback(P, C N), and exactly 0 at DC."""
+    d = LoopDesign(NUM, DEN, notches, 0.73, 280.0, 20000.0, 2, gain)
+    fs = d.sample_rate_hz
+    z = control.tf([1.0, 0.0], [1.0], 1 / fs)
+    P = gain * control.sample_system(control.tf(list(NUM), list(DEN)), 1 / fs, method="zoh") / (z * z)
+    CN = d.kp + d.ki / fs / (z - 1)
+    for row in notch_sos(notches, fs):
+        CN = CN * control.tf(row[:3], row[3:], 1 / fs)
+    f = np.logspace(-1, math.log10(9000.0), 300)
+    x = np.exp(2j * math.pi * f / fs)
+    assert np.max(np.abs(plant_response(d, f) / P(x) - 1)) < 1e-9
+    theirs = control.feedback(P, CN)(x)
+    assert np.max(np.abs(process_sensitivity(d, f) / theirs - 1)) < 1e-4   # one expanded polynomial near z = 1
+    assert process_sensitivity(d, [0.0])[0] == 0.0
+    meas = 1.1 * plant_response(d, f)                                      # a measured plant replaces the model's
+    assert np.max(np.abs(process_sensitivity(d, f, plant=meas) / control.feedback(1.1 * P, CN)(x) - 1)) < 1e-4
 
 
 def test_delay_costs_phase_and_can_destabilise_the_no_notch_loop():

@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.fft
 
+from piezo_core.controller_table import controller_kind
 from piezo_core.learned import LearnedCorrection, canonical_reference
 from piezo_core.metrics import period_average, repeatable_error, scan_metrics, whole_periods
 from piezo_core.model_file import validate_model
@@ -63,13 +64,14 @@ from piezo_core.signals import make_signal, period_samples
 from piezo_core.validation import PiezoValueError, require_in_range, require_int_in_range, require_positive
 
 from .controller_config import controller_config
-from .loop_analysis import zoh_tf
-from .notch import notch_sos
+from .loop_analysis import hysteresis_gain_um_per_v, model_design
+from .loop_analysis import plant_response as loop_plant_response
+from .loop_analysis import process_sensitivity as loop_process_sensitivity
 
 __all__ = ["IlcSettings", "LearningFilter", "HarmonicEstimate", "ConvergenceReport", "TrialRequest", "TrialRecord",
            "TrialRunner", "TrialFault", "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics",
-           "plant_response", "controller_parts", "process_sensitivity", "model_slope_um_per_v",
-           "measured_plant_response", "clip_learned_command", "coherent_band_top"]
+           "loop_design", "plant_response", "process_sensitivity", "measured_plant_response", "clip_learned_command",
+           "coherent_band_top"]
 
 
 @dataclass(frozen=True)
@@ -133,30 +135,24 @@ class IlcSettings:
             require_in_range("ILC stop_at_floor (0, or a factor >= 1)", self.stop_at_floor, 1.0, 10.0)
 
 
-# ---- frequency responses of the identified loop ---------------------------------------------------
-def model_slope_um_per_v(model):
-    """Mean static slope of the model's hysteresis, um/V: the travel its command range reaches
-    (Bouc-Wen swept over [u_min, u_max], times G's DC gain) over that range."""
-    from .runner import model_travel_um
-    lo, hi = model_travel_um(model, margin=0.0)
-    lim = model["limits"]
-    return (hi - lo) / (lim["u_max_v"] - lim["u_min_v"])
-
-
-def _unit_circle(f_hz, fs):
-    return np.exp(2j * math.pi * np.asarray(f_hz, dtype=float) / fs)
+# ---- frequency responses of the identified loop (piezo_feedback.loop_analysis) ---------------------
+def loop_design(model, controller):
+    """The :class:`~piezo_feedback.loop_analysis.LoopDesign` of ``controller``'s loop on ``model``
+    (the hysteresis' gain in front of G), or None for a controller whose feedback is off."""
+    m = validate_model(model)
+    if not controller_config(m, controller).feedback:       # raises for an unknown controller or gains
+        return None
+    return model_design(m, controller_kind(controller).gains)
 
 
 def plant_response(model, f_hz):
     """P(e^{jwT}) = k_h G_zoh z^-d of the identified model (um/V) at ``f_hz``."""
-    fs = model["sample_rate_hz"]
-    z = _unit_circle(f_hz, fs)
-    bz, az = zoh_tf(model["linear"]["num"], model["linear"]["den"], fs)
-    return model_slope_um_per_v(model) * np.polyval(bz, z) / np.polyval(az, z) * z ** (-model["loop_delay_samples"])
+    return loop_plant_response(model_design(validate_model(model), "pi"), f_hz)
 
 
 def measured_plant_response(model):
-    """(f_hz, P_meas, coherence) from the model's measured frequency response, or None without one."""
+    """(f_hz, P_meas, coherence) from the model's measured frequency response (from the hysteresis'
+    output to the position), times the hysteresis' gain k_h; None without one."""
     frf = model.get("frf")
     if not frf:
         return None
@@ -165,31 +161,17 @@ def measured_plant_response(model):
     coh = np.asarray(frf["coherence"], dtype=float)
     if not (f.shape == H.shape == coh.shape) or f.size == 0 or not np.all(np.isfinite(H)):
         raise PiezoValueError("model frf needs f_hz, re, im and coherence of one length, finite")
-    return f, model_slope_um_per_v(model) * H, coh
-
-
-def controller_parts(config, f_hz, fs):
-    """(numerator kp (z-1) + ki T, notch product N) of the controller at ``f_hz``: C = num N / (z - 1)."""
-    z = _unit_circle(f_hz, fs)
-    T = 1.0 / fs
-    num = config.pi.kp * (z - 1.0) + config.pi.ki * T
-    N = np.ones_like(z)
-    for b0, b1, b2, _, a1, a2 in notch_sos(config.notches, fs):
-        N *= (b0 + b1 / z + b2 / z ** 2) / (1.0 + a1 / z + a2 / z ** 2)
-    return z, num, N
+    return f, hysteresis_gain_um_per_v(model) * H, coh
 
 
 def process_sensitivity(model, controller, f_hz, plant=None):
     """P_S = P / (1 + P C) at ``f_hz`` (um/V): from a feed-forward change to the position with the
-    feedback of ``controller`` running.  ``plant`` replaces the model's P (e.g. a measured one).
-    Written as P (z - 1) / ((z - 1) + P N (kp (z - 1) + ki T)): exact at DC, where it is 0."""
-    m = validate_model(model)
-    cfg = controller_config(m, controller)
-    if not cfg.feedback:
-        return plant_response(m, f_hz) if plant is None else np.asarray(plant)
-    z, num, N = controller_parts(cfg, f_hz, m["sample_rate_hz"])
-    P = plant_response(m, f_hz) if plant is None else np.asarray(plant)
-    return P * (z - 1.0) / ((z - 1.0) + P * N * num)
+    feedback of ``controller`` running (:func:`piezo_feedback.loop_analysis.process_sensitivity`;
+    P itself where the feedback is off).  ``plant`` replaces the model's P (e.g. a measured one)."""
+    design = loop_design(model, controller)
+    if design is None:
+        return plant_response(model, f_hz) if plant is None else np.asarray(plant)
+    return loop_process_sensitivity(design, f_hz, plant)
 
 
 def coherent_band_top(f_hz, coherence, min_coherence, run=5):
@@ -384,9 +366,11 @@ class HarmonicEstimate:
     """The process sensitivity a periodic reference's trials measure at its harmonics.
 
     The identified P_S is a small-signal response: at a scan's amplitude the hysteresis' incremental
-    slope differs, and near the loop's crossover a 20 % gain error can double P_S (measured: x2.0 at
-    150 Hz on ``realistic``), which stalls the model-based L (``|1 - L P_S|`` ~ 1).  Two trials that
-    ran with different corrections measure it: over the steady part, averaged period by period, the
+    slope differs, and a model's gain can be wrong; above the loop's crossover P_S follows the
+    plant's gain, and where the loop's is twice the model's (``paper_stage`` with G's gain halved in
+    the model: P_S x1.70 at 42 deg at 150 Hz in closed form, x1.50 at 33 deg measured; tested) the
+    model-based L stalls (``|1 - L P_S|`` ~ 1).  Two trials that ran with different corrections
+    measure it: over the steady part, averaged period by period, the
     change of the position over the change of the feed-forward at harmonic h,
     ``P_h = dY_h / dU_h`` (a secant of the loop at this reference).  Estimates accumulate over trial
     pairs by least squares with a forgetting factor, a harmonic only where its response change -- the

@@ -42,7 +42,7 @@ DB3 = 10.0 ** (-3.0 / 20.0)
 __all__ = ["LoopDesign", "LoopAnalysis", "analyse_loop", "open_loop_response", "frequency_grid",
            "first_mode_scaled", "with_mass_ratio", "model_design", "is_stable", "mass_tolerance",
            "describe_tolerance", "hysteresis_sweep_um", "hysteresis_gain_um_per_v",
-           "pi_tf", "zoh_tf"]
+           "plant_response", "process_sensitivity", "pi_tf", "zoh_tf"]
 
 
 @dataclass(frozen=True)
@@ -135,6 +135,33 @@ def open_loop_response(design, f_hz, discrete=False):
     for b, a in (_disc_parts(design) if discrete else _cont_parts(design)):
         L *= np.polyval(b, x) / np.polyval(a, x)
     return L
+
+
+def _unit_circle(f_hz, fs):
+    return np.exp(2j * math.pi * np.asarray(f_hz, dtype=float) / fs)
+
+
+def plant_response(design, f_hz):
+    """The plant of the loop as implemented at ``f_hz``: P = k_h G_zoh(z) z^-d (um/V; complex)."""
+    z = _unit_circle(f_hz, design.sample_rate_hz)
+    bz, az = zoh_tf(design.num, design.den, design.sample_rate_hz)
+    return design.plant_gain * np.polyval(bz, z) / np.polyval(az, z) * z ** (-design.delay_samples)
+
+
+def process_sensitivity(design, f_hz, plant=None):
+    """P_S = P / (1 + C N P) of the loop as implemented at ``f_hz`` (um/V; complex): from a change
+    of the feed-forward voltage to the position, with the feedback running.  ``plant`` replaces
+    :func:`plant_response` (e.g. a measured response, um/V, at the same points).  Written as
+    P (z - 1) / ((z - 1) + P N (kp (z - 1) + ki T)), the PI's integrator multiplied out: exact at
+    DC, where it is 0."""
+    fs = design.sample_rate_hz
+    z = _unit_circle(f_hz, fs)
+    P = plant_response(design, f_hz) if plant is None else np.asarray(plant, dtype=complex)
+    N = np.ones_like(z)
+    for row in notch_sos(design.notches, fs):
+        N *= np.polyval(row[:3], z) / np.polyval(row[3:], z)
+    num = design.kp * (z - 1.0) + design.ki / fs
+    return P * (z - 1.0) / ((z - 1.0) + P * N * num)
 
 
 def _characteristic_roots(design, discrete):

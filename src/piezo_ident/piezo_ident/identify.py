@@ -13,9 +13,11 @@
    ``max_notches``, the lowest first; the vendor boxes have two), each designed like the paper's
    (zeta_d, and f_d at the paper's ratio f_d / f_n = 135 / 95.76), the paper's PI, and a PI
    auto-tuned to a phase margin on the resulting model.
-4. Checks that end up as warnings in the report: a Bouc-Wen parameter on its search bound, and
-   the model's prediction error on a held-out record (a voltage multisine it was not fitted to)
-   above ``holdout_max_error`` (10 %) of the record's rms motion.
+4. Checks that end up as warnings in the report: a Bouc-Wen parameter on its search bound, the
+   model's prediction error on a held-out record (a voltage multisine it was not fitted to)
+   above ``holdout_max_error`` (10 %) of the record's rms motion, and the paper's PI unstable on
+   the model or keeping less than ``pi_warn_phase_margin_deg`` (30 deg) of phase margin or
+   ``pi_warn_gain_margin_db`` (6 dB) of gain margin there.
 
 Experiments come from a :class:`ExperimentRunner`: in-process on the simulated stage
 (:class:`SimulatedRunner`), or through the ROS graph (the identification node).
@@ -84,10 +86,16 @@ class IdentificationSettings:
     pi: tuple = (0.73, 280.0)               # paper, with notch
     pi_without_notch: tuple = (0.73, 20.0)  # paper, without notch
     target_phase_margin_deg: float = 45.0
+    # the paper's PI is warned about where its discrete loop (the hysteresis' gain in front of G)
+    # keeps less than these: the textbook minimum (GM 2, PM 30 deg)
+    pi_warn_phase_margin_deg: float = 30.0
+    pi_warn_gain_margin_db: float = 6.0
     limits: dict = field(default_factory=lambda: {"u_min_v": 0.0, "u_max_v": 10.0, "slew_rate_v_per_s": 10000.0})
 
     def __post_init__(self):
         require_in_range("sine_frequency_hz", self.sine_frequency_hz, 0.01, 20.0)
+        require_in_range("pi_warn_phase_margin_deg", self.pi_warn_phase_margin_deg, 0.0, 89.0)
+        require_in_range("pi_warn_gain_margin_db", self.pi_warn_gain_margin_db, 0.0, 60.0)
         require_positive("sine_amplitude_v", self.sine_amplitude_v)
         require_positive("noise_rms_um", self.noise_rms_um)
         if self.noise_duration_s * self.sample_rate_hz < 2 * self.nperseg:
@@ -343,6 +351,13 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     if not pi_check["stable"]:
         warnings.append("the paper's PI (kp %g, ki %g) with the designed notches is unstable on this model: use "
                         "composite_tuned" % s.pi)
+    elif pi_check["phase_margin_deg"] < s.pi_warn_phase_margin_deg or \
+            pi_check["gain_margin_db"] < s.pi_warn_gain_margin_db:
+        warnings.append("the paper's PI (kp %g, ki %g) with the designed notches keeps %.1f deg of phase margin and "
+                        "%.1f dB of gain margin on this model (warned below %g deg or %g dB): its loop rings and "
+                        "tolerates little change; composite_tuned is tuned for at least %g deg and 6 dB"
+                        % (s.pi + (pi_check["phase_margin_deg"], pi_check["gain_margin_db"],
+                                   s.pi_warn_phase_margin_deg, s.pi_warn_gain_margin_db, s.target_phase_margin_deg)))
     tolerance = {name: mode_shift_tolerance(LoopDesign(lf.num, lf.den, tuple(notches), gains[0], gains[1], fs,
                                                        s.loop_delay_samples, k_h))
                  for name, gains in (("pi", s.pi), ("pi_tuned", (tuned.kp, tuned.ki)))}
