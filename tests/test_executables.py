@@ -61,6 +61,8 @@ def test_executable_starts_and_exits_cleanly_on_sigint(ros, tmp_path, pkg, exe):
             while "graph up" not in line and p.poll() is None and time.monotonic() < end:
                 line = p.stdout.readline()
             assert "graph up" in line, line
+            # the domain it runs on, for piezo_ctl to attach to (tools/with-env.sh picks one per command)
+            assert "on ROS_DOMAIN_ID %s " % os.environ.get("ROS_DOMAIN_ID", "0") in line, line
         assert wait_for(lambda: node_name in ros.get_node_names() or p.poll() is not None, 60)
         assert p.poll() is None, p.stdout.read()
         if PARAM.get(exe):

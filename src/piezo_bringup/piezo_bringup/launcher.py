@@ -300,8 +300,9 @@ def main(argv=None):
     launcher.start_graph(a.graph, _parse_overrides(a.set))
     try:
         launcher.wait_ready()
-        print("launch_graph: %s graph up in %s (%s); Ctrl-C to stop"
-              % (a.graph, launcher.namespace, ", ".join(launcher.procs)), flush=True)
+        print("launch_graph: %s graph up in %s on ROS_DOMAIN_ID %s (%s); Ctrl-C to stop"
+              % (a.graph, launcher.namespace, os.environ.get("ROS_DOMAIN_ID", "0"), ", ".join(launcher.procs)),
+              flush=True)
         signal.sigwait([signal.SIGINT, signal.SIGTERM])
     except KeyboardInterrupt:
         pass

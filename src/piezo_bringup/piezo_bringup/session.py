@@ -212,8 +212,10 @@ class Session:
                    else "loop_node" not in nodes_up(node)):
                 if time.monotonic() > end:
                     raise TimeoutError("no loop node %s in %s (is the graph running on ROS_DOMAIN_ID %s, in that "
-                                       "namespace?)" % ("publishes telemetry" if telemetry else "is up",
-                                                        self.namespace, os.environ.get("ROS_DOMAIN_ID", "0")))
+                                       "namespace? launch_graph prints its domain; export ROS_DOMAIN_ID to it "
+                                       "before attaching, since tools/with-env.sh gives each command a free one "
+                                       "otherwise)" % ("publishes telemetry" if telemetry else "is up",
+                                                       self.namespace, os.environ.get("ROS_DOMAIN_ID", "0")))
                 time.sleep(0.02)
             # the nodes started (each seen up by the launcher); attached: those this node has discovered
             if self.launcher:
