@@ -128,3 +128,53 @@ def test_a_sample_lost_in_the_last_second_of_its_writer_is_repaired(tmp_path):
     (tmp_path / "default_hb.xml").write_text(default_hb)
     out = _burst(dict(shm, FASTRTPS_DEFAULT_PROFILES_FILE=str(tmp_path / "default_hb.xml")), 1000, 2000)
     assert "last after" not in out, "with a 3 s heartbeat the last sample arrived too: the test shows nothing"
+
+
+WITH_ENV = os.path.join(os.path.dirname(__file__), "..", "tools", "with-env.sh")
+
+
+def _free_domain():
+    """A domain in 10..99 that no run holds now (its lock taken and given back)."""
+    import fcntl
+    for d in range(99, 9, -1):
+        with open("/tmp/piezo-ros-domain-%d.lock" % d, "w") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                continue
+            return d
+    pytest.skip("every domain 10..99 is held")
+
+
+def test_with_env_holds_a_domain_the_caller_chose_shared_and_says_when_a_run_owns_it():
+    """tools/with-env.sh gives each command a free domain, held exclusively.  A domain the caller
+    exports (the README's first session: a graph and the piezo_ctl commands on it) is held shared
+    for each command's lifetime: they run on it together, no run that picks a free domain takes it,
+    and where one already has it the command says so (it still runs)."""
+    import fcntl
+    d = _free_domain()
+    env = {k: v for k, v in os.environ.items() if k != "PIEZO_DOMAIN_HELD"}
+    env["ROS_DOMAIN_ID"] = str(d)
+    lock = "/tmp/piezo-ros-domain-%d.lock" % d
+    code = "import os, sys; print('up', os.environ['ROS_DOMAIN_ID'], flush=True); sys.stdin.read()"
+    held = subprocess.Popen([WITH_ENV, sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert held.stdout.readline().split() == ["up", str(d)]
+        with open(lock, "w") as f:
+            with pytest.raises(OSError):                                 # no automatic pick takes it
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)               # another command of that domain does
+        again = subprocess.run([WITH_ENV, "true"], env=env, capture_output=True, text=True, timeout=60)
+        assert again.returncode == 0 and again.stderr == ""
+    finally:
+        held.stdin.close()
+        assert held.wait(60) == 0
+        assert held.stderr.read() == ""
+    with open(lock, "w") as f:                                           # a run that picked it as its own
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        p = subprocess.run([WITH_ENV, "true"], env=env, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0 and "ROS_DOMAIN_ID %d is in use by another run" % d in p.stderr, p.stderr
+        inner = subprocess.run([WITH_ENV, "true"], env=dict(env, PIEZO_DOMAIN_HELD=str(d)), capture_output=True,
+                               text=True, timeout=60)                    # inside that run: its own, no warning
+        assert inner.returncode == 0 and inner.stderr == ""

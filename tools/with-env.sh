@@ -2,7 +2,7 @@
 # Run a command in the environment every node of the project needs: the venv (an ament prefix),
 # the colcon install space, DDS kept on loopback, and a ROS_DOMAIN_ID of its own for this run.
 # The domain id is held by an flock for the lifetime of the command, so parallel runs on one
-# machine never share a domain.
+# machine never share a domain; an exported ROS_DOMAIN_ID is held shared (below).
 set -eo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
@@ -34,9 +34,20 @@ export PIEZO_NUMBA_CACHE="$ROOT/build/numba-cache"
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   for id in $(seq 10 99 | shuf --random-source=<(yes "$$")); do
     exec {lockfd}>"/tmp/piezo-ros-domain-$id.lock"
-    if flock -n "$lockfd"; then export ROS_DOMAIN_ID="$id"; break; fi
+    if flock -n "$lockfd"; then export ROS_DOMAIN_ID="$id" PIEZO_DOMAIN_HELD="$id"; break; fi
     exec {lockfd}>&-
   done
   [ -n "${ROS_DOMAIN_ID:-}" ] || { echo "with-env: no free ROS_DOMAIN_ID in 10..99" >&2; exit 2; }
+elif [[ "$ROS_DOMAIN_ID" =~ ^[0-9]+$ ]] && [ "${PIEZO_DOMAIN_HELD:-}" != "$ROS_DOMAIN_ID" ]; then
+  # A domain the caller chose (a graph and the piezo_ctl commands that attach to it): held shared
+  # for the command's lifetime, so that every command of that domain runs on it together and no
+  # run that picks a free one takes it meanwhile.  (Inside a run of this script it is held already.)
+  exec {lockfd}>"/tmp/piezo-ros-domain-$ROS_DOMAIN_ID.lock"
+  if flock -s -n "$lockfd"; then
+    export PIEZO_DOMAIN_HELD="$ROS_DOMAIN_ID"
+  else
+    echo "with-env: ROS_DOMAIN_ID $ROS_DOMAIN_ID is in use by another run that picked it as its own (a test" \
+      "session, say): its traffic and this command's will meet; choose another" >&2
+  fi
 fi
 exec "$@"
