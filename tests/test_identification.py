@@ -211,7 +211,8 @@ def test_identification_on_every_profile_finds_order_notches_and_warns(profile, 
     if "held-out" in (warned or ()):
         assert rep["holdout"]["rel_rms_error"] > 0.1
     pm, gm = rep["paper_pi_check"]["phase_margin_deg"], rep["paper_pi_check"]["gain_margin_db"]
-    assert ("margins" in found) == (pm < 30.0 or gm < 6.0), (pm, gm)
+    st = IdentificationSettings()
+    assert ("margins" in found) == (pm < st.pi_warn_phase_margin_deg or gm < st.pi_warn_gain_margin_db), (pm, gm)
 
 
 def test_predicted_mode_shift_tolerance_holds_on_the_simulated_stage(tmp_path):

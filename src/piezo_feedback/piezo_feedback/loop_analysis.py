@@ -124,21 +124,21 @@ def _disc_parts(design):
     return parts
 
 
+def _unit_circle(f_hz, fs):
+    return np.exp(2j * math.pi * np.asarray(f_hz, dtype=float) / fs)
+
+
 def open_loop_response(design, f_hz, discrete=False):
     """L at ``f_hz`` (complex)."""
     f = np.asarray(f_hz, dtype=float)
     if discrete:
-        x = np.exp(1j * 2 * math.pi * f / design.sample_rate_hz)
+        x = _unit_circle(f, design.sample_rate_hz)
     else:
         x = 1j * 2 * math.pi * f
     L = np.ones_like(x)
     for b, a in (_disc_parts(design) if discrete else _cont_parts(design)):
         L *= np.polyval(b, x) / np.polyval(a, x)
     return L
-
-
-def _unit_circle(f_hz, fs):
-    return np.exp(2j * math.pi * np.asarray(f_hz, dtype=float) / fs)
 
 
 def plant_response(design, f_hz):

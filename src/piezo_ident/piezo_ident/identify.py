@@ -86,6 +86,7 @@ class IdentificationSettings:
     pi: tuple = (0.73, 280.0)               # paper, with notch
     pi_without_notch: tuple = (0.73, 20.0)  # paper, without notch
     target_phase_margin_deg: float = 45.0
+    min_gain_margin_db: float = 6.0         # composite_tuned keeps at least this too
     # the paper's PI is warned about where its discrete loop (the hysteresis' gain in front of G)
     # keeps less than these: the textbook minimum (GM 2, PM 30 deg)
     pi_warn_phase_margin_deg: float = 30.0
@@ -316,7 +317,8 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     notches = [design_notch(fm, zm, s.zeta_d, s.f_d_ratio * fm)
                for fm, zm in modes if zm < s.notch_max_zeta][:s.max_notches]
     k_h = hysteresis_gain_um_per_v({"limits": dict(s.limits), "bouc_wen": bw.as_dict()})
-    tuned = tune_pi(lf.num, lf.den, notches, fs, s.loop_delay_samples, s.target_phase_margin_deg, plant_gain=k_h)
+    tuned = tune_pi(lf.num, lf.den, notches, fs, s.loop_delay_samples, s.target_phase_margin_deg,
+                    min_gain_margin_db=s.min_gain_margin_db, plant_gain=k_h)
     model = {
         "schema_version": SCHEMA_VERSION,
         "model_version": int(model_version),
@@ -355,9 +357,10 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
             pi_check["gain_margin_db"] < s.pi_warn_gain_margin_db:
         warnings.append("the paper's PI (kp %g, ki %g) with the designed notches keeps %.1f deg of phase margin and "
                         "%.1f dB of gain margin on this model (warned below %g deg or %g dB): its loop rings and "
-                        "tolerates little change; composite_tuned is tuned for at least %g deg and 6 dB"
+                        "tolerates little change; composite_tuned is tuned for at least %g deg and %g dB"
                         % (s.pi + (pi_check["phase_margin_deg"], pi_check["gain_margin_db"],
-                                   s.pi_warn_phase_margin_deg, s.pi_warn_gain_margin_db, s.target_phase_margin_deg)))
+                                   s.pi_warn_phase_margin_deg, s.pi_warn_gain_margin_db, s.target_phase_margin_deg,
+                                   s.min_gain_margin_db)))
     tolerance = {name: mode_shift_tolerance(LoopDesign(lf.num, lf.den, tuple(notches), gains[0], gains[1], fs,
                                                        s.loop_delay_samples, k_h))
                  for name, gains in (("pi", s.pi), ("pi_tuned", (tuned.kp, tuned.ki)))}
