@@ -18,6 +18,15 @@ def test_reference_specs_build_signals_of_the_right_length():
         json.dumps(spec)
 
 
+@pytest.mark.parametrize("name, label", [("sine_40hz", "sine 40 Hz"), ("multisine_10_50hz", "multisine 10\u201350 Hz"),
+                                         ("raster_50hz", "raster 50 Hz"),
+                                         ("sine_20hz_sine_50hz", "sine 20 Hz sine 50 Hz"), ("step_2um", "step 2um"),
+                                         ("chz_1", "chz 1")])
+def test_figures_label_each_campaign_reference_readably(name, label):
+    from piezo_bringup.beyond import reference_label
+    assert reference_label(name) == label
+
+
 def test_analyse_design_reproduces_the_paper_without_notch():
     from piezo_bringup.report import analyse_design
     a = analyse_design(default_model_dict())

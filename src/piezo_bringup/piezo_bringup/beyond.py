@@ -19,6 +19,7 @@ smooth step of 5 ms) its rise time, overshoot and settling times, on the measure
 import json
 import math
 import os
+import re
 
 import numpy as np
 
@@ -498,6 +499,7 @@ def beyond_figures(result, out, save):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
     figs = {}
     stages = [s["name"] for s in result["stages"]]
     if not stages:
@@ -519,6 +521,7 @@ def beyond_figures(result, out, save):
         ax.axhline(noise, color="k", lw=0.8, ls=":", label="sensor noise")
         ax.axhline(2 * noise, color="k", lw=0.8, ls="--", label="2 x noise")
         ax.set(title=st, xlabel="trial (0: composite alone)", ylabel="e_rms [um]")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))      # trials are whole
         ax.grid(True, which="both", alpha=0.3)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
@@ -612,6 +615,13 @@ def _learned(result):
         yield st, ref, lr, comp, ilc[-1] if ilc else None
 
 
+def reference_label(name):
+    """A reference's name as a figure labels it: ``multisine_10_50hz`` -> ``multisine 10-50 Hz``,
+    ``sine_40hz`` -> ``sine 40 Hz``."""
+    name = re.sub(r"(\d+)_(\d+)hz(?![a-z0-9])", "\\1\u2013\\2 Hz", name)
+    return re.sub(r"(\d+)hz(?![a-z0-9])", "\\1 Hz", name).replace("_", " ")
+
+
 def _gain_axes(pts, goal, diagonal, vertical):
     """Log-log axes of ``pts`` {stage: [(x, y, reference, within envelope)]}: the diagonal and the
     ``goal`` lines (labelled ``diagonal``, ``vertical``), references off the crowd near 1 labelled,
@@ -631,7 +641,7 @@ def _gain_axes(pts, goal, diagonal, vertical):
                 ax.plot([m], [r], "x", ms=8, color=line.get_color())
             if m < 2.0 and r < goal and w:  # the crowd near 1 (composite already at its floor) unlabelled
                 continue
-            ax.annotate(ref.replace("multisine_", "ms ").replace("raster_", "raster ").replace("sine_", ""), (m, r),
+            ax.annotate(reference_label(ref), (m, r),
                         textcoords="offset points", xytext=(4, -3), fontsize=6, color=line.get_color())
     ax.set(xscale="log", yscale="log", xlim=(lo, hi), ylim=(lo, hi))
     ax.grid(True, which="both", alpha=0.3)
