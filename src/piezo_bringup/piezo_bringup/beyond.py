@@ -633,6 +633,7 @@ def _gain_axes(pts, goal, diagonal, vertical):
     ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, label=diagonal)
     ax.axhline(goal, color="k", lw=0.8, ls="--", label="%gx below composite" % goal)
     ax.axvline(goal, color="k", lw=0.8, ls=":", label=vertical)
+    labelled = []                       # (log10 x, log10 y) of the points labelled so far
     for st, p in pts.items():
         inside = [(m, r) for m, r, _, w in p if w]
         line, = ax.plot([m for m, _ in inside], [r for _, r in inside], "o", ms=5, label=st)
@@ -641,8 +642,15 @@ def _gain_axes(pts, goal, diagonal, vertical):
                 ax.plot([m], [r], "x", ms=8, color=line.get_color())
             if m < 2.0 and r < goal and w:  # the crowd near 1 (composite already at its floor) unlabelled
                 continue
-            ax.annotate(reference_label(ref), (m, r),
-                        textcoords="offset points", xytext=(4, -3), fontsize=6, color=line.get_color())
+            at = (math.log10(m), math.log10(r))
+            near = sum(abs(at[0] - a) < 0.06 and abs(at[1] - b) < 0.06 for a, b in labelled)
+            labelled.append(at)
+            # labels of neighbouring points alternate below right and above left (off figB4's
+            # diagonal, where its points lie), stacked
+            side, level = (1, -1) if near % 2 == 0 else (-1, 1), near // 2
+            ax.annotate(reference_label(ref), (m, r), textcoords="offset points",
+                        xytext=(4 * side[0], 3 * side[1] + 7 * level * side[1]), ha="left" if side[0] > 0 else "right",
+                        va="center", fontsize=6, color=line.get_color())
     ax.set(xscale="log", yscale="log", xlim=(lo, hi), ylim=(lo, hi))
     ax.grid(True, which="both", alpha=0.3)
     return fig, ax
