@@ -176,6 +176,10 @@ def test_malformed_settings_refuse_a_too_short_noise_record():
         IdentificationSettings(noise_duration_s=2.0)
     with pytest.raises(ValueError, match="voltage range"):
         IdentificationSettings(sine_amplitude_v=8.0)
+    with pytest.raises(ValueError, match="min_gain_margin_db"):
+        IdentificationSettings(min_gain_margin_db=-1.0)
+    with pytest.raises(ValueError, match="target_phase_margin_deg"):
+        IdentificationSettings(target_phase_margin_deg=float("nan"))
 
 
 QUICK = dict(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)

@@ -95,6 +95,8 @@ class IdentificationSettings:
 
     def __post_init__(self):
         require_in_range("sine_frequency_hz", self.sine_frequency_hz, 0.01, 20.0)
+        require_in_range("target_phase_margin_deg", self.target_phase_margin_deg, 1.0, 89.0)
+        require_in_range("min_gain_margin_db", self.min_gain_margin_db, 0.0, 60.0)
         require_in_range("pi_warn_phase_margin_deg", self.pi_warn_phase_margin_deg, 0.0, 89.0)
         require_in_range("pi_warn_gain_margin_db", self.pi_warn_gain_margin_db, 0.0, 60.0)
         require_positive("sine_amplitude_v", self.sine_amplitude_v)
