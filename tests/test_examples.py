@@ -304,19 +304,19 @@ def _learned(out):
 
 
 def test_check_after_mounting_a_sample_example(tmp_path):
-    """3 g: every loop tolerates it (a detuned warning), all three controllers run, and learning
+    """3 g: every loop tolerates it (a detuned warning), all four controllers run, and learning
     around the detuned model takes composite's 100 Hz error to the noise floor (the stage's 10 nm,
     within 2x); 6 g: composite_tuned's loop does not, so the session refuses it and says why, the
-    other two run, and learning still removes most of composite's error."""
+    other three run, and learning still removes most of composite's error."""
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "3"], tmp_path)
     assert re.search(r"with 3 g: first mode 93\.\d\d Hz \(-2\.[5-9]\d %\)", out), out
-    assert out.count("100 Hz sine e_rms_um=") == 3 and "NOT" not in out and "detuned" in out
+    assert out.count("100 Hz sine e_rms_um=") == 4 and "NOT" not in out and "detuned" in out
     errs, again = _learned(out)
     assert (len(errs) == 11 or "at its floor" in out) and errs[0] > 0.2 and errs[-1] < 0.02 and again < 0.02, \
         (errs, again)
     out = _run([os.path.join(EXAMPLES, "check_after_mounting_a_sample.py"), "6"], tmp_path)
     assert re.search(r"composite_tuned +tolerates .* NOT$", out, re.M), out
-    assert out.count("100 Hz sine e_rms_um=") == 2 and "beyond what the loop of composite_tuned" in out
+    assert out.count("100 Hz sine e_rms_um=") == 3 and "beyond what the loop of composite_tuned" in out
     assert re.search(r"^composite_tuned +refused: the model check measured the first mode at "
                      r"9[01]\.\d\d Hz, -[4-6]\.\d % from model v\d+'s 95\.\d\d Hz", out, re.M), out
     errs, again = _learned(out)

@@ -169,7 +169,8 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         assert fb and max(f.progress for f in fb) == pytest.approx(1.0)
         assert unset_fields([f for f in fb if f.stage == "pso"][-1]) == []
         assert unset_fields(res, {"model.header.frame_id", "model.u_min_v", "model.pi.kb", "model.pi_tuned.kb",
-                                  "model.pi_without_notch.kb", "model.header.stamp.nanosec"}) == []
+                                  "model.pi_quiet.kb", "model.pi_without_notch.kb",
+                                  "model.header.stamp.nanosec"}) == []
         model = load_model(model_path)
         assert model["model_version"] == res.model.model_version >= 1
         assert re.fullmatch(r"identification by /ident_node, started 20\d\d-\d\d-\d\dT\d\d:\d\d:\d\dZ",
@@ -180,9 +181,11 @@ def test_identification_through_the_graph_feeds_the_next_experiment(ros, tmp_pat
         v, = [v for v in verdicts if v.model_version == model["model_version"]]
         assert v.basis == "identification" and v.shift_pct == 0.0 and all(v.within) and not v.warnings
         assert v.f_measured_hz == v.f_model_hz == pytest.approx(model["linear"]["f_n_hz"], rel=1e-9)
-        assert sorted(v.controllers) == ["composite", "composite_tuned", "pi_notch"]
+        assert sorted(v.controllers) == ["composite", "composite_quiet", "composite_tuned", "pi_notch"]
         r = run_experiment(ros, "after-ident", "composite_tuned")    # needs pi_tuned: only the new model has it
         assert r.success, r.message
+        quiet = run_experiment(ros, "after-ident-quiet", "composite_quiet")     # and pi_quiet
+        assert quiet.success, quiet.message
         assert wait_for(lambda: any(s.experiment_id == "after-ident" for s in tel.specs), 20), \
             [s.experiment_id for s in tel.specs]
         spec = [s for s in tel.specs if s.experiment_id == "after-ident"]

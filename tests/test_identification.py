@@ -180,6 +180,8 @@ def test_malformed_settings_refuse_a_too_short_noise_record():
         IdentificationSettings(min_gain_margin_db=-1.0)
     with pytest.raises(ValueError, match="target_phase_margin_deg"):
         IdentificationSettings(target_phase_margin_deg=float("nan"))
+    with pytest.raises(ValueError, match="quiet_crossover_hz"):
+        IdentificationSettings(quiet_crossover_hz=0.0)
 
 
 QUICK = dict(swarm_size=20, iterations=25, noise_duration_s=4.0, nperseg=16384)
@@ -217,6 +219,33 @@ def test_identification_on_every_profile_finds_order_notches_and_warns(profile, 
     pm, gm = rep["paper_pi_check"]["phase_margin_deg"], rep["paper_pi_check"]["gain_margin_db"]
     st = IdentificationSettings()
     assert ("margins" in found) == (pm < st.pi_warn_phase_margin_deg or gm < st.pi_warn_gain_margin_db), (pm, gm)
+    # composite_quiet's PI: the paper's scaled to cross over at 5 Hz on this model's discrete loop; in
+    # the model file and the PiezoModel message alike
+    from piezo_feedback.controller_config import controller_config
+    from piezo_feedback.loop_analysis import model_design
+    from piezo_ros.conversions import model_to_msg, msg_to_model
+    q = analyse_loop(model_design(model, "pi_quiet"), discrete=True)
+    assert model["pi_quiet"]["crossover_hz"] == st.quiet_crossover_hz == 5.0
+    assert q.stable and q.phase_crossover_hz == pytest.approx(5.0, rel=1e-6) and q.phase_margin_deg > 80.0
+    assert model["pi_quiet"]["ki"] / model["pi_quiet"]["kp"] == pytest.approx(st.pi[1] / st.pi[0], rel=1e-12)
+    cfg = controller_config(model, "composite_quiet")
+    assert (cfg.pi.kp, cfg.pi.ki) == (model["pi_quiet"]["kp"], model["pi_quiet"]["ki"]) and cfg.feedforward
+    assert len(cfg.notches) == len(model["notches"])
+    assert msg_to_model(model_to_msg(model))["pi_quiet"] == model["pi_quiet"]
+
+
+def test_a_quiet_crossover_too_near_the_mode_leaves_composite_quiet_out_and_says_why():
+    """25 Hz is more than a fifth of the 95.8 Hz mode: the model goes without pi_quiet (warned), the
+    rest of the identification as ever, and composite_quiet is refused on it by name."""
+    from piezo_feedback.controller_config import controller_config
+    model, rep = identify(SimulatedRunner("paper_stage"), IdentificationSettings(quiet_crossover_hz=25.0, **QUICK))
+    assert "pi_quiet" not in model and "pi_tuned" in model
+    assert set(model["identification"]["mode_shift_tolerance"]) == {"pi", "pi_tuned"}
+    w, = [w for w in rep["warnings"] if "composite_quiet" in w]
+    assert w.startswith("no composite_quiet on this model: a quiet crossover of 25 Hz is not far below the first "
+                        "resonance (95."), w
+    with pytest.raises(ValueError, match="controller 'composite_quiet' needs 'pi_quiet' in the model"):
+        controller_config(model, "composite_quiet")
 
 
 def test_predicted_mode_shift_tolerance_holds_on_the_simulated_stage(tmp_path):
@@ -229,7 +258,7 @@ def test_predicted_mode_shift_tolerance_holds_on_the_simulated_stage(tmp_path):
     from piezo_feedback.runner import LoopRunner, SimulatedPlant
     model, _ = identify(SimulatedRunner("paper_stage"), IdentificationSettings(**QUICK))
     tol = model["identification"]["mode_shift_tolerance"]
-    assert set(tol) == {"pi", "pi_tuned"}
+    assert set(tol) == {"pi", "pi_tuned", "pi_quiet"}
     t = tol["pi_tuned"]
     assert 1.02 < t["mass_ratio_max"] < 1.3 and 0.0 < t["f_shift_down_pct"] < 15.0
     assert tol["pi"]["mass_ratio_max"] > t["mass_ratio_max"]            # the paper's slower PI tolerates more
@@ -271,6 +300,7 @@ def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still
     assert len(res[3]["warnings"]) == 1 and "detuned" in res[3]["warnings"][0]
     six = res[6]["controllers"]
     assert six["composite"]["within"] and six["pi_notch"]["within"] and not six["composite_tuned"]["within"]
+    assert six["composite_quiet"]["within"]                 # a loop at 5 Hz does not mind the mode moving
     assert len(res[6]["warnings"]) == 1 and "composite_tuned (" in res[6]["warnings"][0]
     assert "composite (" not in res[6]["warnings"][0]
     # a model without a stored tolerance (an older file, the default model) gets it computed: same verdicts
@@ -307,7 +337,7 @@ def test_model_check_measures_how_far_the_first_mode_moved_and_which_loops_still
     old = check_to_msg(res[6], model["model_version"])
     old.basis = ""                                        # a publisher from before the field: a check
     assert msg_to_check(old)["basis"] == "check"
-    for bad, words in ((dict(within=[True]), "3 controllers, 1 within"), (dict(basis="guess"), "basis 'guess' is none"),
+    for bad, words in ((dict(within=[True]), "4 controllers, 1 within"), (dict(basis="guess"), "basis 'guess' is none"),
                        (dict(f_measured_hz=math.nan), "first modes"), (dict(f_model_hz=0.0), "first modes")):
         m = check_to_msg(res[6], model["model_version"])
         for k, v in bad.items():

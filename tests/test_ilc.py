@@ -675,3 +675,52 @@ def test_a_correction_learned_on_a_short_run_holds_a_long_scan():
     assert long_.metrics.e_rms_um < plain.metrics.e_rms_um / 2.5, (long_.metrics, plain.metrics)
     tail = e_long[-20000:]                                               # the last second
     assert float(np.sqrt(np.mean(tail * tail))) <= 1.15 * short.metrics.e_rms_um
+
+
+def test_learning_on_the_quiet_loop_leaves_the_stage_far_less_sensor_noise():
+    """Learned under composite_quiet (the same feed-forward, the loop crossing over at 5 Hz), a
+    scan reaches the same floor on the measurement as learned under composite, but the stage's true
+    position -- which only a simulated stage tells, and nothing in control reads -- carries far
+    less error: the loop at 150 Hz feeds the sensor noise into the stage (the complementary
+    sensitivity T), the quiet one all but not.  The prediction, sigma^2 times the mean of |T|^2 over
+    the band (Parseval), says how much each feeds in.  On the stage the model describes: the quiet
+    loop holds drift only slowly, so a feed-forward far off the stage leaves it a drift to follow
+    (docs/beyond.md); the campaign runs it on identified models."""
+    from piezo_feedback.loop_analysis import model_design, open_loop_response
+    from piezo_ident.design import quiet_pi
+    model = _model()
+    d = model_design(model, "pi")
+    q = quiet_pi(d.num, d.den, d.notches, d.kp, d.ki, 5.0, FS, d.delay_samples, plant_gain=d.plant_gain)
+    model["pi_quiet"] = {"kp": q.kp, "ki": q.ki, "crossover_hz": 5.0}
+    stage = "paper_stage"
+    noise = load_stage_profile(stage).noise_std_um
+    sine = json.dumps({"kind": "sine", "frequency_hz": 40, "amplitude": 2, "offset": 6, "duration_s": 1.8,
+                       "ramp_s": 0.2, "fade_s": 0.1})                 # the campaign's: 0.3 s lead-in, 0.5 s settling
+    settle = 16000
+    f = np.linspace(0.0, FS / 2, 20001)[1:]
+    fed = {}
+    for ctrl, gains in (("composite", "pi"), ("composite_quiet", "pi_quiet")):
+        L = open_loop_response(model_design(model, gains), f, discrete=True)
+        fed[ctrl] = noise * float(np.sqrt(np.mean(np.abs(L / (1 + L)) ** 2)))
+    assert fed["composite_quiet"] < 0.05 * noise < 0.1 * noise < fed["composite"], fed
+    true_e, meas_e = {}, {}
+    for ctrl in ("composite", "composite_quiet"):
+        loop = LoopRunner(SimulatedPlant(stage), model)
+        res = IterativeLearning(model, ctrl, sine, settle_s=0.8, settings=IlcSettings(trials=6, stop_at_floor=1.05)
+                                ).run(LoopTrialRunner(loop))
+        assert not res.stopped and res.best is not None, res.stopped
+        loop.offer_correction(res.best)
+        blocks = []
+
+        class IO(ExperimentIO):
+            def block(self, record, seq, final):
+                blocks.append(record)
+        r = loop.run(ExperimentRequest(ctrl, sine, settle_s=0.8, correction_id=res.best.correction_id), io=IO())
+        assert r.success, r.message
+        x = np.concatenate([b.true_position_um for b in blocks])[:r.n_samples]
+        ref = np.concatenate([b.reference_um for b in blocks])[:r.n_samples]
+        true_e[ctrl] = float(np.sqrt(np.mean((x - ref)[settle:] ** 2)))
+        meas_e[ctrl] = r.metrics.e_rms_um
+    assert meas_e["composite_quiet"] <= 1.1 * noise and meas_e["composite"] <= 1.1 * noise, meas_e
+    assert true_e["composite"] > fed["composite"]                    # at least the noise it feeds in
+    assert true_e["composite_quiet"] < 0.4 * true_e["composite"], true_e

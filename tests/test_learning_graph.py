@@ -85,6 +85,7 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     cfg = load_campaign_config()
     entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"] if isinstance(x, dict))
     cfg["beyond"]["controllers"] = ["composite"]
+    cfg["beyond"]["learning_controllers"] = ["composite"]
     cfg["beyond"]["modes"]["mini"] = {"stages": [entry], "references": ["sine_100hz"], "trials": 2,
                                       "identify": {"swarm_size": 20, "iterations": 25, "noise_duration_s": 4.0,
                                                    "nperseg": 16384}}
@@ -112,7 +113,7 @@ def test_a_stage_identified_bare_then_run_with_a_payload_uses_the_stale_model(ro
     assert "continued to 20 s" in scan["ilc"]["message"]
     assert scan["ilc"]["e_rms_um"] <= 1.2 * scan["best_trial_e_um"] < scan["composite"]["e_rms_um"] / 2.5
     assert scan["ilc"]["e_rms_last_second_um"] <= 1.2 * scan["best_trial_e_um"]
-    assert any(ln.startswith("| %s | sine_100hz | 1.8 s |" % entry["name"]) for ln in beyond_markdown(res))
+    assert any(ln.startswith("| %s | sine_100hz | composite | 1.8 s |" % entry["name"]) for ln in beyond_markdown(res))
     figs = beyond_figures(res, str(tmp_path), lambda fig, name: (fig.savefig(str(tmp_path / name)), name)[1])
     assert (tmp_path / figs["figB3"]).stat().st_size > 10000              # the loop as the mode moves
     # what learning gained against the most it could: the floor is the part that does not repeat,
@@ -144,6 +145,7 @@ def test_a_loop_past_its_tolerance_is_refused_or_trips_and_the_campaign_goes_on(
     entry = next(x for x in cfg["beyond"]["modes"]["full"]["stages"]
                  if isinstance(x, dict) and x["name"] == "payload_stale_5g")
     cfg["beyond"]["controllers"] = ["composite_tuned", "composite"]
+    cfg["beyond"]["learning_controllers"] = ["composite"]
     cfg["beyond"]["model_check"] = policy
     cfg["beyond"]["modes"]["mini"] = {"stages": [entry], "references": ["sine_100hz"], "trials": 1,
                                       "identify": {"swarm_size": 20, "iterations": 25, "noise_duration_s": 4.0,
@@ -173,6 +175,52 @@ def test_a_loop_past_its_tolerance_is_refused_or_trips_and_the_campaign_goes_on(
         assert any(ln.startswith("- payload_stale_5g, sine_100hz, composite_tuned: ") for ln in md)
     assert by["composite"]["status"] == "ok" and not tripped(by["composite"])
     assert [r["trial"] for r in res["beyond"] if r["controller"] == "composite_ilc"] == [0, 1]
+
+
+def test_the_campaign_learns_under_composite_and_on_the_quiet_loop(ros, tmp_path):
+    """The campaign's learning controllers through the graph: one stage identified, one reference
+    learned under composite and under composite_quiet (its model's pi_quiet), each trial in its own
+    bag, each learned table scanned under the controller it was learned under against one run of
+    composite alone; on the stage's true position the quiet loop leaves less; the report's table
+    and figure of it."""
+    from piezo_bringup.beyond import beyond_figures, beyond_markdown, run_beyond
+    from piezo_bringup.campaign import load_campaign_config
+    cfg = load_campaign_config()
+    assert cfg["beyond"]["learning_controllers"] == ["composite", "composite_quiet"]
+    cfg["beyond"]["controllers"] = ["composite"]
+    cfg["beyond"]["scan_s"] = 4.0
+    cfg["beyond"]["modes"]["mini"] = {"stages": ["rate_dependent"], "references": ["sine_40hz"], "trials": 4,
+                                      "identify": {"swarm_size": 20, "iterations": 25, "noise_duration_s": 4.0,
+                                                   "nperseg": 16384}}
+    lines = []
+    res = run_beyond(str(tmp_path), cfg, "mini", say=lines.append)
+    from piezo_core.model_file import load_model
+    model = load_model(str(tmp_path / "beyond" / "rate_dependent" / "model.yaml"))
+    assert model["pi_quiet"]["crossover_hz"] == 5.0 and model["pi_quiet"]["kp"] < 0.2 * model["pi"]["kp"]
+    assert [x["controller"] for x in res["learning"]] == ["composite", "composite_quiet"]
+    assert all(x["status"] == "ok" and x["at_floor"] for x in res["learning"]), res["learning"]
+    comp, = [r for r in res["beyond"] if r["controller"] == "composite"]
+    last = {}
+    for ctrl, bag in (("composite_ilc", "ilc_sine_40hz"), ("composite_quiet_ilc", "composite_quiet_ilc_sine_40hz")):
+        trials = [r for r in res["beyond"] if r["controller"] == ctrl]
+        assert [r["trial"] for r in trials] == list(range(len(trials))) and len(trials) >= 3
+        assert all((tmp_path / "beyond" / "rate_dependent" / "bags" / ("%s_trial%02d" % (bag, r["trial"]))).is_dir()
+                   for r in trials)
+        last[ctrl] = trials[-1]
+        assert trials[-1]["e_rms_um"] < 1.1 * 0.01 < comp["e_rms_um"]            # the 10 nm sensor
+    assert last["composite_quiet_ilc"]["e_true_rms_um"] < 0.6 * last["composite_ilc"]["e_true_rms_um"], last
+    a, b = res["scans"]
+    assert (a["controller"], b["controller"]) == ("composite", "composite_quiet")
+    assert a["composite"] is b["composite"] and a["ilc"]["status"] == b["ilc"]["status"] == "ok"   # composite run once
+    assert b["ilc"]["e_true_rms_um"] < a["ilc"]["e_true_rms_um"] < a["composite"]["e_true_rms_um"]
+    assert any("ILC (composite_quiet)" in ln for ln in lines)
+    md = beyond_markdown(res)
+    assert any(ln.startswith("Learning on a quiet loop") for ln in md)
+    assert any(ln.startswith("| rate_dependent | sine_40hz | 0.0") and ln.count("|") == 7 for ln in md
+               if "(%d)" % last["composite_quiet_ilc"]["trial"] in ln)
+    assert any(ln.startswith("| rate_dependent | sine_40hz | composite_quiet | 1.8 s |") for ln in md)
+    figs = beyond_figures(res, str(tmp_path), lambda fig, name: (fig.savefig(str(tmp_path / name)), name)[1])
+    assert (tmp_path / figs["figB6"]).stat().st_size > 10000
 
 
 def _first_mode_hz(path):

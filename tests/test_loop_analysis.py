@@ -70,6 +70,33 @@ def test_discrete_margins_equal_python_control(delay, gain):
     assert a.stable == bool(np.all(np.abs(poles) < 1))
 
 
+@pytest.mark.parametrize("fc", [2.0, 5.0, 15.0])
+def test_quiet_pi_crosses_over_where_asked_on_python_controls_discrete_loop(fc):
+    """composite_quiet's PI (piezo_ident.design.quiet_pi): the paper's PI scaled by one factor (its
+    zero stays), so that the discrete loop with the delay and the hysteresis' gain crosses over at
+    ``fc``: python-control's margins of that loop put the gain crossover there, say it is stable and
+    give the phase margin the design reports."""
+    from piezo_ident.design import quiet_pi
+    q = quiet_pi(NUM, DEN, [NOTCH], 0.73, 280.0, fc, 20000.0, 2, plant_gain=1.34)
+    assert q.ki / q.kp == pytest.approx(280.0 / 0.73, rel=1e-12) and q.kp < 0.73
+    L = _control_tf(LoopDesign(NUM, DEN, (NOTCH,), q.kp, q.ki, 20000.0, 2, 1.34), dt=True)
+    gm, pm, sm, wpc, wgc, wms = control.stability_margins(L)
+    assert wgc / (2 * math.pi) == pytest.approx(fc, rel=1e-3)
+    assert abs(L(np.exp(2j * math.pi * fc / 20000.0))) == pytest.approx(1.0, abs=1e-3)
+    assert pm == pytest.approx(q.analysis.phase_margin_deg, abs=0.05) and pm > 80.0
+    assert q.analysis.stable and np.all(np.abs(control.poles(control.feedback(L, 1))) < 1)
+
+
+def test_quiet_pi_refuses_a_crossover_near_the_mode_and_bad_gains():
+    from piezo_ident.design import quiet_pi
+    with pytest.raises(ValueError, match="fifth of it"):
+        quiet_pi(NUM, DEN, [NOTCH], 0.73, 280.0, 20.0, 20000.0, 2)          # 95.8 Hz / 5 = 19.2 Hz
+    with pytest.raises(ValueError, match="quiet crossover"):
+        quiet_pi(NUM, DEN, [NOTCH], 0.73, 280.0, float("nan"), 20000.0, 2)
+    with pytest.raises(ValueError, match="ki > 0"):
+        quiet_pi(NUM, DEN, [NOTCH], 0.73, 0.0, 5.0, 20000.0, 2)
+
+
 @pytest.mark.parametrize("notches, gain", [((NOTCH,), 1.0), ((NOTCH,), 1.34), ((), 1.2)])
 def test_process_sensitivity_is_python_controls_plant_over_one_plus_the_loop(notches, gain):
     """P_S = P / (1 + C N P), the plant the feed-forward drives with the feedback running (ILC's

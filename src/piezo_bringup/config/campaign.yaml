@@ -55,6 +55,10 @@ beyond:                        # beyond the paper (piezo_bringup.beyond)
   # 1.8 s trials holds for minutes (0: no long scans)
   scan_s: 20.0
   controllers: [pi_notch, composite, composite_tuned]
+  # every periodic reference is learned under each of these: composite (its loop crosses over at
+  # 140-170 Hz) and composite_quiet (the same feed-forward, the loop at 5 Hz: the learned
+  # feed-forward makes the motion, and next to none of the sensor noise reaches the stage)
+  learning_controllers: [composite, composite_quiet]
   references:
     - {name: sine_40hz, kind: sine, frequency_hz: 40.0, amplitude: 2.0}
     - {name: sine_100hz, kind: sine, frequency_hz: 100.0, amplitude: 2.0}

@@ -38,6 +38,7 @@
     loop_delay_samples: 2
     target_phase_margin_deg: 45.0  # composite_tuned's PI, tuned on the identified model for this
     min_gain_margin_db: 6.0        # and at least this gain margin
+    quiet_crossover_hz: 5.0        # composite_quiet's loop (learned references) crosses over here
     bag_dir: ""                    # record the identification experiments (replay: reidentify)
 /**/learning_node:
   ros__parameters:

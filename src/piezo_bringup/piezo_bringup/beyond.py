@@ -152,7 +152,6 @@ def _stage_row(profile, model, mounted=None):
 def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
     """Run the beyond-the-paper experiments (``mode``: a key of ``cfg["beyond"]["modes"]``) with results
     under ``out``; returns ``{"stages": [...], "beyond": [...], "learning": [...], "records": {...}}``."""
-    from .bags import read_telemetry
     from .session import Session
     c = cfg["beyond"]
     if mode not in c["modes"]:
@@ -161,6 +160,10 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
     refs = [r for r in c["references"] if plan["references"] == "all" or r["name"] in plan["references"]]
     settle_s = cfg["ramp_s"] + cfg["fade_s"] + c["settle_s"]
     policy = c.get("model_check", "refuse")
+    learners = list(c.get("learning_controllers", ["composite"]))
+    if not learners or any(not isinstance(x, str) for x in learners):
+        raise ValueError("beyond.learning_controllers must be a non-empty list of controller names, got %r"
+                         % (learners,))
     if policy not in ("refuse", "warn"):
         raise ValueError("beyond.model_check must be refuse or warn, got %r" % (policy,))
     fs = None
@@ -223,47 +226,10 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
                         if status == "ok" else "%-16s %-18s %-16s %s" % (sname, ref["name"], ctrl, status))
                 if ref["kind"] not in PERIODIC_KINDS:
                     continue
-                prefix = os.path.join(base, "bags", "ilc_%s" % ref["name"])
-                try:
-                    res = s.learn(spec, "composite", trials=plan["trials"], settle_s=settle_s, bag_prefix=prefix,
-                                  quiet=True, ignore_model_check=policy == "warn")
-                except Exception as exc:
-                    learning.append({"stage": sname, "reference": ref["name"], "status": str(exc)})
-                    say("%-16s %-18s ILC failed: %s" % (sname, ref["name"], exc))
-                    _recover(s, say)              # trial 0 may have tripped the guard (the loop alone unstable)
-                    continue
-                if res.message != "ok":           # stopped early: a tripped trial leaves the fault latched
-                    _recover(s, say)
-                within, why = _envelope(ref, model)
-                learning.append({"stage": sname, "reference": ref["name"], "status": res.message,
-                                 "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,
-                                 "convergence_basis": res.convergence_basis, "monotonic": bool(res.monotonic),
-                                 "best_trial": int(res.best_trial), "correction_id": res.correction_id,
-                                 "within_envelope": within, "envelope": why, "warnings": list(res.warnings),
-                                 "at_floor": res.at_floor, "last_trial": int(res.trial[-1]),
-                                 "harmonic_estimate": {"f_hz": list(res.harmonic_f_hz),
-                                                       "ratio_abs": list(res.harmonic_ratio_abs),
-                                                       "ratio_deg": list(res.harmonic_ratio_deg),
-                                                       "backoff_f_hz": list(res.harmonic_backoff_f_hz),
-                                                       "backoff": list(res.harmonic_backoff)}})
-                for k in res.trial:
-                    t = read_telemetry("%s_trial%02d" % (prefix, k))
-                    met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs, t["true_position_um"])
-                    rows.append(dict(stage=sname, reference=ref["name"], controller="composite_ilc", trial=int(k),
-                                     status="ok", **met))
-                    if k == res.trial[-1]:
-                        records[(sname, ref["name"], "ilc")] = t["error_um"]
-                if res.correction_id and c.get("scan_s"):
-                    scans.append(_long_scan(s, sname, ref, spec, res, c["scan_s"], settle, settle_s, fs, rows, say))
-                last = [x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == sname
-                        and x["reference"] == ref["name"]]
-                key = "e_rms_linear_um" if "e_rms_linear_um" in last[0] else "e_rms_um"
-                say("%-16s %-18s ILC   %s um (bandwidth %.0f Hz, margin %.2f, %s; repeatable %.4f -> %.4f um)%s%s%s" % (
-                    sname, ref["name"], " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
-                    res.convergence_margin, res.convergence_basis, last[0].get("e_rep_um", math.nan),
-                    last[-1].get("e_rep_um", math.nan),
-                    "".join("; " + m for m in (res.message if res.message != "ok" else "", res.at_floor) if m),
-                    "; " + why if why else "", "".join("; warning: " + w for w in res.warnings)))
+                baseline = {}                     # the long scan of composite alone, once per reference
+                for lc in learners:
+                    _learn(s, sname, ref, spec, lc, plan, base, settle, settle_s, fs, model, policy, c, rows,
+                           learning, records, scans, baseline, say)
     from piezo_feedback.loop_params import PARAMS
     loop = dict(cfg.get("loop_node", {}), **c.get("loop_node", {}))
     keys = ("following_error_um", "following_error_window_s", "growth_factor", "growth_span_s")
@@ -273,21 +239,86 @@ def run_beyond(out, cfg, mode="quick", say=print, params_file=None):
             "guard": guard, "model_check": policy}
 
 
-def _long_scan(s, sname, ref, spec, res, scan_s, settle, settle_s, fs, rows, say):
-    """The learned reference run ``scan_s`` long under composite with the best correction, which the
-    loop continues periodically past the learned run's length (``piezo_core.learned``), and the
-    same scan without it: a row of ``scans``."""
+def ilc_name(controller):
+    """The rows' name of learning under ``controller``: ``composite_ilc``, ``composite_quiet_ilc``."""
+    return controller + "_ilc"
+
+
+def _learn(s, sname, ref, spec, lc, plan, base, settle, settle_s, fs, model, policy, c, rows, learning, records, scans,
+           baseline, say):
+    """Learn one periodic reference under controller ``lc`` through the session: a ``learning``
+    entry, a row per trial (from its bag), the last trial's error in ``records``, the long scan."""
+    from .bags import read_telemetry
+    tag = ilc_name(lc)
+    # bags: ilc_<reference>_trialNN under composite (as before there was a choice), else <tag>_<reference>_...
+    prefix = os.path.join(base, "bags", "ilc_%s" % ref["name"] if lc == "composite" else "%s_%s" % (tag, ref["name"]))
+    label = "ILC" if lc == "composite" else "ILC (%s)" % lc
+    try:
+        res = s.learn(spec, lc, trials=plan["trials"], settle_s=settle_s, bag_prefix=prefix,
+                      quiet=True, ignore_model_check=policy == "warn")
+    except Exception as exc:
+        learning.append({"stage": sname, "reference": ref["name"], "controller": lc, "status": str(exc)})
+        say("%-16s %-18s %s failed: %s" % (sname, ref["name"], label, exc))
+        _recover(s, say)              # trial 0 may have tripped the guard (the loop alone unstable)
+        return
+    if res.message != "ok":           # stopped early: a tripped trial leaves the fault latched
+        _recover(s, say)
+    within, why = _envelope(ref, model)
+    learning.append({"stage": sname, "reference": ref["name"], "controller": lc, "status": res.message,
+                     "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,
+                     "convergence_basis": res.convergence_basis, "monotonic": bool(res.monotonic),
+                     "best_trial": int(res.best_trial), "correction_id": res.correction_id,
+                     "within_envelope": within, "envelope": why, "warnings": list(res.warnings),
+                     "at_floor": res.at_floor, "last_trial": int(res.trial[-1]),
+                     "harmonic_estimate": {"f_hz": list(res.harmonic_f_hz),
+                                           "ratio_abs": list(res.harmonic_ratio_abs),
+                                           "ratio_deg": list(res.harmonic_ratio_deg),
+                                           "backoff_f_hz": list(res.harmonic_backoff_f_hz),
+                                           "backoff": list(res.harmonic_backoff)}})
+    for k in res.trial:
+        t = read_telemetry("%s_trial%02d" % (prefix, k))
+        met = _metrics(spec, t["reference_um"], t["position_um"], settle, fs, t["true_position_um"])
+        rows.append(dict(stage=sname, reference=ref["name"], controller=tag, trial=int(k),
+                         status="ok", **met))
+        if k == res.trial[-1]:
+            records[(sname, ref["name"], "ilc" if lc == "composite" else tag)] = t["error_um"]
+    if res.correction_id and c.get("scan_s"):
+        scans.append(_long_scan(s, sname, ref, spec, res, c["scan_s"], settle, settle_s, fs, rows, say, lc,
+                                baseline))
+    last = [x for x in rows if x["controller"] == tag and x["stage"] == sname
+            and x["reference"] == ref["name"]]
+    key = "e_rms_linear_um" if "e_rms_linear_um" in last[0] else "e_rms_um"
+    say("%-16s %-18s %s   %s um (bandwidth %.0f Hz, margin %.2f, %s; repeatable %.4f -> %.4f um)%s%s%s" % (
+        sname, ref["name"], label, " -> ".join("%.4f" % x[key] for x in last), res.q_cutoff_hz,
+        res.convergence_margin, res.convergence_basis, last[0].get("e_rep_um", math.nan),
+        last[-1].get("e_rep_um", math.nan),
+        "".join("; " + m for m in (res.message if res.message != "ok" else "", res.at_floor) if m),
+        "; " + why if why else "", "".join("; warning: " + w for w in res.warnings)))
+
+
+def _long_scan(s, sname, ref, spec, res, scan_s, settle, settle_s, fs, rows, say, controller="composite",
+               baseline=None):
+    """The learned reference run ``scan_s`` long under ``controller`` (the one it was learned under)
+    with the best correction, which the loop continues periodically past the learned run's length
+    (``piezo_core.learned``), and the same scan under composite without it (run once per reference:
+    ``baseline`` keeps it for the next learning controller): a row of ``scans``."""
     long_spec = dict(spec, duration_s=float(scan_s))
     key = "e_rms_linear_um" if ref["kind"] == "raster" else "e_rms_um"
-    trial = next(x for x in rows if x["controller"] == "composite_ilc" and x["stage"] == sname
+    trial = next(x for x in rows if x["controller"] == ilc_name(controller) and x["stage"] == sname
                  and x["reference"] == ref["name"] and x["trial"] == int(res.best_trial))
-    out = {"stage": sname, "reference": ref["name"], "learned_s": spec["duration_s"], "scan_s": float(scan_s),
-           "correction_id": res.correction_id, "best_trial": int(res.best_trial), "metric": key,
-           "best_trial_e_um": trial.get(key)}
+    out = {"stage": sname, "reference": ref["name"], "controller": controller, "learned_s": spec["duration_s"],
+           "scan_s": float(scan_s), "correction_id": res.correction_id, "best_trial": int(res.best_trial),
+           "metric": key, "best_trial_e_um": trial.get(key)}
+    baseline = {} if baseline is None else baseline
     for name, cid in (("ilc", res.correction_id), ("composite", "")):
+        if name == "composite" and "composite" in baseline:
+            out[name] = baseline["composite"]
+            continue
         try:
-            r = s.run(long_spec, "composite", settle_s=settle_s, correction_id=cid, timeout_s=600, quiet=True,
-                      experiment_id="%s-scan_%s_%s" % (sname, ref["name"], name))
+            alone = name == "composite"       # the baseline: composite without a correction
+            r = s.run(long_spec, "composite" if alone else controller, settle_s=settle_s, correction_id=cid,
+                      timeout_s=600, quiet=True, experiment_id="%s-scan_%s_%s" % (
+                          sname, ref["name"], name if alone or controller == "composite" else ilc_name(controller)))
         except Exception as exc:           # noqa: BLE001 -- a result too, said in the report
             out[name] = {"status": str(exc)}
             _recover(s, say)
@@ -297,9 +328,11 @@ def _long_scan(s, sname, ref, spec, res, scan_s, settle, settle_s, fs, rows, say
         last_s = e[-int(round(fs)):]
         out[name] = dict(met, status="ok", message=r.message,
                          e_rms_last_second_um=float(np.sqrt(np.mean(last_s * last_s))))
-    say("%-16s %-18s a %.0f s scan on the correction learned on %.1f s: %s %.4f um (best trial %.4f; composite "
-        "alone %.4f)" % (sname, ref["name"], scan_s, spec["duration_s"], key, out["ilc"].get(key, math.nan),
-                         out["best_trial_e_um"], out["composite"].get(key, math.nan)))
+    baseline.setdefault("composite", out["composite"])
+    say("%-16s %-18s a %.0f s scan on the correction learned on %.1f s under %s: %s %.4f um (best trial %.4f; "
+        "composite alone %.4f)" % (sname, ref["name"], scan_s, spec["duration_s"], controller, key,
+                                   out["ilc"].get(key, math.nan), out["best_trial_e_um"],
+                                   out["composite"].get(key, math.nan)))
     return out
 
 
@@ -355,10 +388,11 @@ def beyond_markdown(result):
     lines = ["## Beyond the paper: stages the model does not describe, scans, learning control", "",
              "Mode `%s`. Each stage is identified through the graph (the order, notches and warnings come from the "
              "measurement); then every reference runs with each controller, and the periodic ones are learned by "
-             "ILC under `composite` (each trial recorded). Rasters: e_rms over the linear part of each line. "
+             "ILC under %s (each trial recorded). Rasters: e_rms over the linear part of each line. "
              "e_rms includes the sensor noise, the floor no controller can go below; \"the stage itself\" is "
              "e_rms of the simulated stage's true position, which nothing in control sees (the sensor noise is "
-             "not in it; the loop's response to it is)." % result["mode"], "",
+             "not in it; the loop's response to it is)." % (
+                 result["mode"], " and ".join("`%s`" % x for x in _learning_controllers(result))), "",
              "| stage | noise rms | model order | notches | first mode truth / identified | first-mode shift "
              "composite tolerates | composite_tuned tolerates | warnings |",
              "|---|---|---|---|---|---|---|---|"]
@@ -387,7 +421,7 @@ def beyond_markdown(result):
               "ILC | the stage itself: composite -> ILC, composite / ILC | ILC bandwidth, margin |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
-    learn = {(x["stage"], x["reference"]): x for x in result["learning"]}
+    learn = {(x["stage"], x["reference"]): x for x in result["learning"] if _under(x) == "composite"}
     steps = []
     keys = []
     for r in result["beyond"]:
@@ -448,24 +482,27 @@ def beyond_markdown(result):
     warned = [x for x in result["learning"] if x.get("warnings")]
     if warned:
         lines += ["", "ILC warnings:", ""]
-        lines += ["- %s, %s: %s" % (x["stage"], x["reference"], "; ".join(x["warnings"])) for x in warned]
+        lines += ["- %s, %s%s: %s" % (x["stage"], x["reference"], _under_text(x), "; ".join(x["warnings"]))
+                  for x in warned]
     stopped = [x for x in result["learning"] if "q_cutoff_hz" in x and x.get("status", "ok") != "ok"]
     if stopped:
         lines += ["", "ILC stopped early, the best trial's correction kept (\"ILC last\" is the last trial run):", ""]
-        lines += ["- %s, %s: %s" % (x["stage"], x["reference"], x["status"]) for x in stopped]
+        lines += ["- %s, %s%s: %s" % (x["stage"], x["reference"], _under_text(x), x["status"]) for x in stopped]
     ended = [x for x in result["learning"] if x.get("at_floor")]
     if ended:
         lines += ["", "ILC ended at its floor before its last trial (two trials in a row within the learning node's "
                   "`stop_at_floor` of the error that does not repeat): %s." % "; ".join(
-                      "%s %s after trial %d" % (x["stage"], x["reference"], x["last_trial"])
+                      "%s %s%s after trial %d" % (x["stage"], x["reference"], _under_text(x), x["last_trial"])
                       for x in ended)]
     if result.get("scans"):
         lines += ["", "Long scans: each learned reference run %g s long on its best correction, which the loop "
                   "repeats past the learned run's length (the mean of its last periods; `piezo_core.learned`), "
-                  "against composite alone on the same scan (rasters: e_rms on the linear part):" % (
+                  "under the controller it was learned under, against composite alone on the same scan (rasters: "
+                  "e_rms on the linear part; the stage itself: the true position's):" % (
                       result["scans"][0]["scan_s"]), "",
-                  "| stage | reference | learned on | best trial | scan | scan, last second | composite alone |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| stage | reference | learned under | learned on | best trial | scan | scan, last second | "
+                  "composite alone | the stage itself: scan, composite alone |",
+                  "|---|---|---|---|---|---|---|---|---|"]
 
         def e(x, key):
             if x.get("status") != "ok":
@@ -473,9 +510,13 @@ def beyond_markdown(result):
             return "%.4f um" % x[key]
         for x in result["scans"]:
             k = x["metric"]
-            lines.append("| %s | %s | %.1f s | %d: %.4f um | %s | %s | %s |" % (
-                x["stage"], x["reference"], x["learned_s"], x["best_trial"], x["best_trial_e_um"], e(x["ilc"], k),
-                e(x["ilc"], "e_rms_last_second_um"), e(x["composite"], k)))
+            tk = "e_true_rms_um"
+            lines.append("| %s | %s | %s | %.1f s | %d: %.4f um | %s | %s | %s | %s |" % (
+                x["stage"], x["reference"], x.get("controller", "composite"), x["learned_s"], x["best_trial"],
+                x["best_trial_e_um"], e(x["ilc"], k), e(x["ilc"], "e_rms_last_second_um"), e(x["composite"], k),
+                "%s, %s" % (e(x["ilc"], tk), e(x["composite"], tk)) if tk in x["ilc"] and tk in x["composite"]
+                else "--"))
+    lines += quiet_markdown(result)
     if steps:
         def ms(x):
             return "not settled" if x is None or not math.isfinite(x) else "%.1f ms" % (1e3 * x)
@@ -495,7 +536,8 @@ def beyond_markdown(result):
 
 
 def beyond_figures(result, out, save):
-    """figB1 error vs trial per stage, figB2 the last trial's error against composite's; returns names."""
+    """figB1 error vs trial per stage, figB2 the last trial's error against composite's, figB3 the loops
+    as the first mode moves, figB4-B6 learning's gains (measured, true, quiet loop); returns names."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -517,9 +559,16 @@ def beyond_figures(result, out, save):
         for ref in refs:
             tr = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref
                   and r["controller"] == "composite_ilc"]
-            ax.semilogy([r["trial"] for r in tr], [_main_e(r) for r in tr], "o-", ms=3, label=ref)
+            line, = ax.semilogy([r["trial"] for r in tr], [_main_e(r) for r in tr], "o-", ms=3, label=ref)
+            tq = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref
+                  and r["controller"] == "composite_quiet_ilc"]
+            if tq:
+                ax.semilogy([r["trial"] for r in tq], [_main_e(r) for r in tq], "s--", ms=2.5, lw=0.8,
+                            color=line.get_color())
         ax.axhline(noise, color="k", lw=0.8, ls=":", label="sensor noise")
         ax.axhline(2 * noise, color="k", lw=0.8, ls="--", label="2 x noise")
+        if any(r["controller"] == "composite_quiet_ilc" and r["stage"] == st for r in result["beyond"]):
+            ax.plot([], [], "s--", ms=2.5, lw=0.8, color="0.4", label="learned under composite_quiet")
         ax.set(title=st, xlabel="trial (0: composite alone)", ylabel="e_rms [um]")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))      # trials are whole
         ax.grid(True, which="both", alpha=0.3)
@@ -540,7 +589,8 @@ def beyond_figures(result, out, save):
             continue
         ref = pick[0][1]
         settle = result["settle_samples"]
-        for label, key in (("composite", (st, ref, "composite")), ("composite + ILC, last trial", (st, ref, "ilc"))):
+        for label, key in (("composite", (st, ref, "composite")), ("composite + ILC, last trial", (st, ref, "ilc")),
+                           ("composite_quiet + ILC, last trial", (st, ref, "composite_quiet_ilc"))):
             e = result["records"].get(key)
             if e is not None:
                 e = np.asarray(e)[settle:]
@@ -559,6 +609,9 @@ def beyond_figures(result, out, save):
     fig = true_gain_figure(result)
     if fig is not None:
         figs["figB5"] = save(fig, "figB5_true_position_gain.png")
+    fig = quiet_gain_figure(result)
+    if fig is not None:
+        figs["figB6"] = save(fig, "figB6_quiet_loop_gain.png")
     return figs
 
 
@@ -586,18 +639,32 @@ def true_gain_figure(result, goal=5.0):
         ("ILC's gain over composite: measured and true (simulated stages; x: beyond twice the first mode)", 9))
 
 
-def _gain_figure(result, goal, point, lines, labels, title):
+def quiet_gain_figure(result, goal=5.0, quiet="composite_quiet"):
+    """figB6: per stage and periodic reference learned under both, learning's gain over composite on
+    the stage's true position under composite (x) and under ``quiet`` (y), log-log.  None without."""
+    return _gain_figure(
+        result, goal, lambda comp, last: (true_gain(comp, last[0]), true_gain(comp, last[1])),
+        ("the same gain under both", "%gx under composite" % goal),
+        ("learning under composite: composite / ILC's last trial, on the true position",
+         "learning under %s: the same" % quiet),
+        ("ILC's gain over composite on the stage itself: learned under composite and under %s" % quiet, 9),
+        learned=_learned_both(result, quiet), label_if=lambda m, r, w: r < 1.5 * goal or r < m or not w)
+
+
+def _gain_figure(result, goal, point, lines, labels, title, learned=None, label_if=None):
     """A gain figure: ``point(composite row, last ILC row)`` -> (x, y) of each learned reference
     (skipped where not finite), drawn by :func:`_gain_axes` with the diagonal and vertical ``lines``'
-    labels, the axes' ``labels`` and ``title`` (text, font size).  None without a point."""
+    labels, the axes' ``labels`` and ``title`` (text, font size).  ``learned``: what
+    :func:`_learned` yields (default: learning under composite); ``label_if(x, y, within envelope)``
+    which points get their reference's name (default: all but the crowd near 1).  None without a point."""
     pts = {}
-    for st, ref, lr, comp, last in _learned(result):
+    for st, ref, lr, comp, last in (_learned(result) if learned is None else learned):
         x, y = point(comp, last)
         if math.isfinite(x) and math.isfinite(y):
             pts.setdefault(st, []).append((x, y, ref, lr.get("within_envelope", True)))
     if not pts:
         return None
-    fig, ax = _gain_axes(pts, goal, *lines)
+    fig, ax = _gain_axes(pts, goal, *lines, label_if=label_if)
     ax.set(xlabel=labels[0], ylabel=labels[1])
     ax.set_title(title[0], fontsize=title[1])
     ax.legend(fontsize=7, loc="upper left")
@@ -605,14 +672,72 @@ def _gain_figure(result, goal, point, lines, labels, title):
     return fig
 
 
-def _learned(result):
-    """(stage, reference, learning entry, composite's row, the last ILC trial's row) of every learned reference."""
+def _under(entry):
+    """The controller a learning entry learned under (entries before there was a choice: composite)."""
+    return entry.get("controller", "composite")
+
+
+def _under_text(entry):
+    return "" if _under(entry) == "composite" else " (under %s)" % _under(entry)
+
+
+def _learning_controllers(result):
+    out = []
+    for x in result["learning"]:
+        if _under(x) not in out:
+            out.append(_under(x))
+    return out or ["composite"]
+
+
+def _learned(result, controller="composite"):
+    """(stage, reference, learning entry, composite's row, the last trial's row of learning under
+    ``controller``) of every reference learned under it."""
     for lr in result["learning"]:
+        if _under(lr) != controller:
+            continue
         st, ref = lr["stage"], lr["reference"]
         rs = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref]
         comp = next((r for r in rs if r["controller"] == "composite" and r["trial"] is None), None)
-        ilc = [r for r in rs if r["controller"] == "composite_ilc"]
+        ilc = [r for r in rs if r["controller"] == ilc_name(controller)]
         yield st, ref, lr, comp, ilc[-1] if ilc else None
+
+
+def _learned_both(result, quiet="composite_quiet"):
+    """(stage, reference, learning entry, composite's row, (last trial under composite, last trial
+    under ``quiet``)) of every reference learned under both."""
+    other = {(st, ref): last for st, ref, _, _, last in _learned(result, quiet)}
+    for st, ref, lr, comp, last in _learned(result):
+        if (st, ref) in other:
+            yield st, ref, lr, comp, (last, other[(st, ref)])
+
+
+def quiet_markdown(result, quiet="composite_quiet"):
+    """The report's lines on learning under ``quiet`` beside learning under composite (none without it)."""
+    both = list(_learned_both(result, quiet))
+    if not both:
+        return []
+    noise = {s["name"]: s["noise_std_um"] for s in result["stages"]}
+    lines = ["", "Learning on a quiet loop: `%s` has composite's feed-forward and notches and its PI scaled to cross "
+             "over at a few Hz (`pi_quiet` of the model). With the learned correction making the motion, its loop only "
+             "holds drift, and the sensor noise it feeds into the stage -- the part of the stage's error that no "
+             "learned feed-forward removes -- all but vanishes. e_rms on the measurement (/ sensor noise) and on the "
+             "stage itself, the last trial of each:" % quiet, "",
+             "| stage | reference | composite: measured, itself | composite + ILC: measured, itself | "
+             "%s + ILC: measured, itself (last trial) | the stage itself: composite / %s + ILC (composite + ILC "
+             "/ %s + ILC) |" % (quiet, quiet, quiet), "|---|---|---|---|---|---|"]
+
+    def m(r, st):
+        if r is None or not math.isfinite(_main_e(r)):
+            return "--"
+        t = r.get("e_true_rms_um", math.nan)
+        return "%.4f (%.2f), %s" % (_main_e(r), _main_e(r) / noise[st], "%.4f" % t if math.isfinite(t) else "--")
+    for st, ref, lr, comp, (lc, lq) in both:
+        g, gc = true_gain(comp, lq), true_gain(comp, lc)
+        lines.append("| %s | %s%s | %s | %s | %s (%s) | %s |" % (
+            st, ref, "" if lr.get("within_envelope", True) else " (beyond 2 f1)", m(comp, st), m(lc, st), m(lq, st),
+            lq["trial"] if lq else "--",
+            "%.1f (%.1f)" % (g, g / gc) if math.isfinite(g) and math.isfinite(gc) else "--"))
+    return lines
 
 
 def reference_label(name):
@@ -622,10 +747,12 @@ def reference_label(name):
     return re.sub(r"(\d+)hz(?![a-z0-9])", "\\1 Hz", name).replace("_", " ")
 
 
-def _gain_axes(pts, goal, diagonal, vertical):
+def _gain_axes(pts, goal, diagonal, vertical, label_if=None):
     """Log-log axes of ``pts`` {stage: [(x, y, reference, within envelope)]}: the diagonal and the
-    ``goal`` lines (labelled ``diagonal``, ``vertical``), references off the crowd near 1 labelled,
-    those beyond the envelope as x."""
+    ``goal`` lines (labelled ``diagonal``, ``vertical``), references off the crowd near 1 labelled
+    (or those ``label_if(x, y, within)`` says), those beyond the envelope as x."""
+    if label_if is None:                # the crowd near 1 (composite already at its floor) unlabelled
+        label_if = lambda m, r, w: not (m < 2.0 and r < goal and w)  # noqa: E731
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7.5, 6.0))
     allv = [v for p in pts.values() for m, r, _, _ in p for v in (m, r)]
@@ -640,7 +767,7 @@ def _gain_axes(pts, goal, diagonal, vertical):
         for m, r, ref, w in p:
             if not w:
                 ax.plot([m], [r], "x", ms=8, color=line.get_color())
-            if m < 2.0 and r < goal and w:  # the crowd near 1 (composite already at its floor) unlabelled
+            if not label_if(m, r, w):
                 continue
             at = (math.log10(m), math.log10(r))
             near = sum(abs(at[0] - a) < 0.06 and abs(at[1] - b) < 0.06 for a, b in labelled)

@@ -33,6 +33,8 @@ import sys
 
 import numpy as np
 
+from piezo_core.controller_table import CONTROLLERS
+
 __all__ = ["main", "parse_reference", "parse_fields"]
 
 EXIT_REFUSED, EXIT_USAGE, EXIT_NO_GRAPH, EXIT_INTERRUPTED = 1, 2, 3, 130
@@ -320,7 +322,7 @@ def parser():
     p.add_argument("--wait", type=float, default=5.0, metavar="S", help="seconds to wait for the diagnostics")
     ref_help = "a JSON signal spec, @FILE holding one, or a .npy / .csv / .txt file of samples (um; V for open_loop)"
     p = add("run", "run one experiment", timeout=600.0)
-    p.add_argument("controller", help="pi, pi_notch, composite, composite_tuned, feedforward, open_loop")
+    p.add_argument("controller", help=", ".join(CONTROLLERS))
     p.add_argument("reference", help=ref_help)
     p.add_argument("--settle", type=float, default=0.0, metavar="S", help="seconds left out of the metrics")
     p.add_argument("--bag", default=None, metavar="DIR", help="record the experiment into this bag")
@@ -335,7 +337,8 @@ def parser():
     p = add("check", "measure the model's first mode against the stage", timeout=600.0)
     p.add_argument("fields", nargs="*", metavar="FIELD=VALUE", help="CheckModel goal fields (noise_duration_s=4)")
     p = add("learn", "iterative learning control for a periodic reference", timeout=1800.0)
-    p.add_argument("controller")
+    p.add_argument("controller", help="composite, or composite_quiet (its loop crosses over at a few Hz: the "
+                   "learned feed-forward makes the motion and next to no sensor noise reaches the stage)")
     p.add_argument("reference", help="a JSON signal spec or @FILE holding one")
     p.add_argument("--trials", type=int, default=0, help="learning trials (0: the learning node's default)")
     p.add_argument("--settle", type=float, default=0.0, metavar="S")

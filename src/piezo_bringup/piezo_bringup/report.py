@@ -29,6 +29,8 @@ def analyse_design(model):
     designs = {"without_notch": model_design(model, "pi_without_notch"), "with_notch": model_design(model, "pi")}
     if "pi_tuned" in model:
         designs["tuned"] = model_design(model, "pi_tuned")
+    if "pi_quiet" in model:
+        designs["quiet"] = model_design(model, "pi_quiet")
     out = {"designs": designs, "continuous": {}, "discrete": {},
            "plant_gain_um_per_v": designs["with_notch"].plant_gain}
     for name, d in designs.items():
@@ -60,7 +62,8 @@ def summary_dict(cfg, profile, model, analysis, rows, ff_row, wall_s):
         },
         "design": {"notch": {k: n0.get(k) for k in ("zeta_n", "f_n_hz", "zeta_d", "f_d_hz", "k")},
                    "pi": dict(m["pi"]), "pi_without_notch": dict(m["pi_without_notch"]),
-                   "pi_tuned": dict(m.get("pi_tuned", {})), "loop_delay_samples": m["loop_delay_samples"],
+                   "pi_tuned": dict(m.get("pi_tuned", {})), "pi_quiet": dict(m.get("pi_quiet", {})),
+                   "loop_delay_samples": m["loop_delay_samples"],
                    "preview_samples": m["inverse"]["preview_samples"]},
         "loop_analysis": {"continuous": analysis["continuous"], "discrete": analysis["discrete"],
                           "plant_gain_um_per_v": analysis["plant_gain_um_per_v"]},

@@ -7,9 +7,14 @@ name                notch   PI gains (model key)           feed-forward
 ``pi_notch``        yes     ``pi`` (0.73, 280)             no
 ``composite``       yes     ``pi``                         H^-1 . G^-1
 ``composite_tuned`` yes     ``pi_tuned`` (auto-tuned)      H^-1 . G^-1
+``composite_quiet`` yes     ``pi_quiet`` (a few Hz)        H^-1 . G^-1
 ``feedforward``     --      feedback off                   H^-1 . G^-1
 ``open_loop``       --      feedback off                   the voltage itself
 =================== ======= ============================== ==================
+
+``composite_quiet`` is for references learned trial to trial (ILC): the learned feed-forward makes
+the motion, the loop (``pi`` scaled to cross over at a few Hz, ``piezo_ident.design.quiet_pi``) only
+holds slow drift, and puts next to none of the sensor noise into the stage.
 """
 from dataclasses import dataclass
 
@@ -33,6 +38,7 @@ CONTROLLERS = {k.name: k for k in (
     ControllerKind("pi_notch", True, "pi", True, False, False),
     ControllerKind("composite", True, "pi", True, True, False),
     ControllerKind("composite_tuned", True, "pi_tuned", True, True, False),
+    ControllerKind("composite_quiet", True, "pi_quiet", True, True, False),
     ControllerKind("feedforward", True, "pi", False, True, False),
     ControllerKind("open_loop", False, "pi", False, False, True),
 )}

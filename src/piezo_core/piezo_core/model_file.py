@@ -14,6 +14,7 @@ Schema (version 1), units in the key names::
     pi: {kp: 0.73, ki: 280.0}                    # with the notch (paper Sect. 3.3.2)
     pi_without_notch: {kp: 0.73, ki: 20.0}
     pi_tuned: {kp: ..., ki: ...}                 # optional: auto-tuned to a phase margin
+    pi_quiet: {kp: ..., ki: ..., crossover_hz: 5.0}   # optional: pi scaled to cross over at a few Hz
     anti_windup: {mode: conditional, kb: 0.0}
     limits: {u_min_v: 0.0, u_max_v: 10.0, slew_rate_v_per_s: 10000.0}
     frf: {f_hz: [...], re: [...], im: [...], coherence: [...]}   # optional: the measured response
@@ -129,7 +130,7 @@ def validate_model(doc, where="model"):
             if n.get("k") is None:
                 n["k"] = (n["f_d_hz"] / n["f_n_hz"]) ** 2
             n["k"] = _num("notches[%d].k" % i, n["k"], 1e-12)
-        for sec in ("pi", "pi_without_notch", "pi_tuned"):
+        for sec in ("pi", "pi_without_notch", "pi_tuned", "pi_quiet"):
             if sec not in m or m[sec] is None:
                 m.pop(sec, None)
                 continue

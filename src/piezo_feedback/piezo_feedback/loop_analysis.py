@@ -317,8 +317,8 @@ def model_design(model, gains="pi", plant_gain=None):
     """The loop of a model dict (``piezo_core.model_file``) as it closes: its G behind the
     hysteresis' gain (``plant_gain``, default :func:`hysteresis_gain_um_per_v` of the model; 1.0 for G
     alone, as the paper analyses it), its notches and the PI gains under ``gains`` (``pi``:
-    composite and pi_notch; ``pi_tuned``: composite_tuned; ``pi_without_notch``: the paper's PI
-    without the notch, which has none)."""
+    composite and pi_notch; ``pi_tuned``: composite_tuned; ``pi_quiet``: composite_quiet;
+    ``pi_without_notch``: the paper's PI without the notch, which has none)."""
     from .notch import NotchParams
     lin = model["linear"]
     notches = () if gains == "pi_without_notch" else tuple(NotchParams(**n) for n in model["notches"])

@@ -24,7 +24,8 @@ __all__ = ["check_first_mode", "check_settings", "identification_verdict", "DETU
 
 DETUNED_PCT = 1.0          # a shift beyond this is worth a warning even inside the tolerance
 SEED_OFFSET = 1000         # the check's noise is not identification's: an independent record
-# the closed loops with the model's notches (their tolerance is the model's): pi_notch, composite, composite_tuned
+# the closed loops with the model's notches (their tolerance is the model's): pi_notch, composite, composite_tuned,
+# composite_quiet
 _CHECKED = [(k.name, k.gains) for k in CONTROLLERS.values() if k.feedback and k.notch]
 
 
@@ -50,7 +51,8 @@ def check_first_mode(runner, model, settings=None):
 
     Returns a dict: ``f_model_hz``, ``f_measured_hz``, ``zeta_measured``, ``shift_pct`` (measured
     over model, - 1, in %), ``order`` of the fit, ``controllers`` ({name: {"tolerance": text,
-    "within": bool}} for composite, pi_notch and composite_tuned) and ``warnings``: the mode moved
+    "within": bool}} for each closed loop with the notches: pi_notch, composite, composite_tuned,
+    composite_quiet, where the model has its gains) and ``warnings``: the mode moved
     beyond what a controller's loop tolerates (do not close that loop: identify again), or by more
     than ``DETUNED_PCT`` inside it (the notch and G^-1 are detuned: tracking near the mode suffers).
     ``settings``: ``IdentificationSettings`` of the record (default :func:`check_settings`).

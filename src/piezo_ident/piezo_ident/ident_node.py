@@ -75,6 +75,8 @@ class IdentNode(Node):
             "loop_delay_samples": Param(2, "loop delay of the hardware (DAC + amplifier + ADC), samples", (0, 32)),
             "target_phase_margin_deg": Param(45.0, "phase margin of the auto-tuned PI, deg", (5.0, 85.0)),
             "min_gain_margin_db": Param(6.0, "gain margin the auto-tuned PI keeps at least, dB", (0.0, 60.0)),
+            "quiet_crossover_hz": Param(5.0, "where composite_quiet's loop (for learned references) crosses over, Hz",
+                                        (0.1, 200.0)),
             "bag_dir": Param("", "record every identification experiment into a bag here ('' = do not)"),
         })
         self.cb = ReentrantCallbackGroup()
@@ -105,7 +107,8 @@ class IdentNode(Node):
     def settings(self, goal):
         kw = dict(loop_delay_samples=self.params["loop_delay_samples"],
                   target_phase_margin_deg=self.params["target_phase_margin_deg"],
-                  min_gain_margin_db=self.params["min_gain_margin_db"])
+                  min_gain_margin_db=self.params["min_gain_margin_db"],
+                  quiet_crossover_hz=self.params["quiet_crossover_hz"])
         for field, key in (("sine_amplitude_v", "sine_amplitude_v"), ("sine_offset_v", "sine_offset_v"),
                            ("noise_rms_um", "noise_rms_um"), ("noise_band_hz", "noise_band_hz"),
                            ("noise_duration_s", "noise_duration_s")):

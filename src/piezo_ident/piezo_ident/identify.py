@@ -38,7 +38,7 @@ from piezo_feedback.loop_analysis import LoopDesign, analyse_loop, hysteresis_ga
 from piezo_feedforward.hysteresis import DirectInverseCompensator
 
 from .bouc_wen_fit import DEFAULT_BOUNDS, fit_bouc_wen
-from .design import design_notch, tune_pi
+from .design import design_notch, model_modes, quiet_pi, tune_pi
 from .frf import estimate_frf
 from .levy import levy_fit, second_order_parameters
 
@@ -87,6 +87,10 @@ class IdentificationSettings:
     pi_without_notch: tuple = (0.73, 20.0)  # paper, without notch
     target_phase_margin_deg: float = 45.0
     min_gain_margin_db: float = 6.0         # composite_tuned keeps at least this too
+    # composite_quiet, for learned references: the pi scaled to cross over here.  The sensor noise the
+    # loop puts into the stage grows with the square root of its bandwidth; the drift it must still
+    # hold (creep, seconds) is far slower: at 5 Hz a 1.5 s creep is held 47 times smaller.
+    quiet_crossover_hz: float = 5.0
     # the paper's PI is warned about where its discrete loop (the hysteresis' gain in front of G)
     # keeps less than these: the textbook minimum (GM 2, PM 30 deg)
     pi_warn_phase_margin_deg: float = 30.0
@@ -97,6 +101,7 @@ class IdentificationSettings:
         require_in_range("sine_frequency_hz", self.sine_frequency_hz, 0.01, 20.0)
         require_in_range("target_phase_margin_deg", self.target_phase_margin_deg, 1.0, 89.0)
         require_in_range("min_gain_margin_db", self.min_gain_margin_db, 0.0, 60.0)
+        require_in_range("quiet_crossover_hz", self.quiet_crossover_hz, 0.1, 200.0)
         require_in_range("pi_warn_phase_margin_deg", self.pi_warn_phase_margin_deg, 0.0, 89.0)
         require_in_range("pi_warn_gain_margin_db", self.pi_warn_gain_margin_db, 0.0, 60.0)
         require_positive("sine_amplitude_v", self.sine_amplitude_v)
@@ -180,14 +185,6 @@ def find_resonances(frf, f_min_hz, f_max_hz, min_coherence=0.8, prominence_db=6.
     mag = 20 * np.log10(np.maximum(np.abs(frf.H[m]), 1e-300))
     peaks, _ = scipy.signal.find_peaks(mag, prominence=prominence_db)
     return [float(frf.f_hz[m][i]) for i in peaks]
-
-
-def model_modes(den):
-    """[(f_n_hz, zeta)] of the complex pole pairs of ``den``, ascending in frequency."""
-    poles = np.roots(den)
-    out = sorted({(round(abs(p) / (2 * math.pi), 9), round(float(-p.real / abs(p)), 12))
-                  for p in poles if p.imag > 1e-9 * abs(p)})
-    return [(float(f), float(z)) for f, z in out]
 
 
 def fit_dynamics(runner, s, bw):
@@ -321,6 +318,11 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     k_h = hysteresis_gain_um_per_v({"limits": dict(s.limits), "bouc_wen": bw.as_dict()})
     tuned = tune_pi(lf.num, lf.den, notches, fs, s.loop_delay_samples, s.target_phase_margin_deg,
                     min_gain_margin_db=s.min_gain_margin_db, plant_gain=k_h)
+    try:
+        quiet, quiet_why = quiet_pi(lf.num, lf.den, notches, s.pi[0], s.pi[1], s.quiet_crossover_hz, fs,
+                                    s.loop_delay_samples, plant_gain=k_h), ""
+    except PiezoValueError as exc:      # the model goes without it: composite_quiet is refused on it
+        quiet, quiet_why = None, str(exc)
     model = {
         "schema_version": SCHEMA_VERSION,
         "model_version": int(model_version),
@@ -338,6 +340,8 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
         "limits": dict(s.limits),
         "frf": _decimated_frf(frf, s),
     }
+    if quiet is not None:
+        model["pi_quiet"] = {"kp": quiet.kp, "ki": quiet.ki, "crossover_hz": s.quiet_crossover_hz}
     model = validate_model(model, "identified model")
     say("holdout", 0.95, fit.fitness)
     v_h = holdout_excitation(s).evaluate()[0]
@@ -348,6 +352,8 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
     holdout = {"rel_rms_error": float(np.sqrt(np.mean(err ** 2)) / np.sqrt(np.mean(motion ** 2))),
                "e_rms_um": float(np.sqrt(np.mean(err ** 2))), "threshold": s.holdout_max_error}
     warnings = _bound_warnings(bw)
+    if quiet is None:
+        warnings.append("no composite_quiet on this model: %s" % quiet_why)
     if holdout["rel_rms_error"] > s.holdout_max_error:
         warnings.append("the model predicts a held-out record with %.1f %% rms error (threshold %.0f %%): it does "
                         "not describe this stage well" % (100 * holdout["rel_rms_error"], 100 * s.holdout_max_error))
@@ -363,9 +369,12 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
                         % (s.pi + (pi_check["phase_margin_deg"], pi_check["gain_margin_db"],
                                    s.pi_warn_phase_margin_deg, s.pi_warn_gain_margin_db, s.target_phase_margin_deg,
                                    s.min_gain_margin_db)))
+    loops = {"pi": s.pi, "pi_tuned": (tuned.kp, tuned.ki)}
+    if quiet is not None:
+        loops["pi_quiet"] = (quiet.kp, quiet.ki)
     tolerance = {name: mode_shift_tolerance(LoopDesign(lf.num, lf.den, tuple(notches), gains[0], gains[1], fs,
                                                        s.loop_delay_samples, k_h))
-                 for name, gains in (("pi", s.pi), ("pi_tuned", (tuned.kp, tuned.ki)))}
+                 for name, gains in loops.items()}
     model["identification"] = {"order": order["order"], "resonances_hz": order["resonances_hz"],
                                "fit_band_hz": order["fit_band_hz"], "rel_error_by_order": order["rel_error_by_order"],
                                "modes": [{"f_n_hz": f, "zeta": z} for f, z in modes],
@@ -374,7 +383,7 @@ def identify(runner, settings=None, progress=None, model_version=1, source="iden
                                "mode_shift_tolerance": tolerance}
     report = {"bouc_wen_fit": fit, "bouc_wen_fit_static": fit0, "hysteresis_record": (v, y),
               "hysteresis_compensation": comp, "compensation_records": comp_records, "frf": frf,
-              "frf_fit_data": data, "levy": lf, "tuned_pi": tuned, "settings": s, "order": order,
+              "frf_fit_data": data, "levy": lf, "tuned_pi": tuned, "quiet_pi": quiet, "settings": s, "order": order,
               "modes": modes, "holdout": holdout, "holdout_record": (v_h, y_h), "warnings": warnings,
               "paper_pi_check": pi_check}
     say("done", 1.0, fit.fitness)

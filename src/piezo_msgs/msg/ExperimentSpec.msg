@@ -2,7 +2,7 @@
 # reference and feed-forward nodes can produce its blocks ahead of time.
 std_msgs/Header header
 string experiment_id
-string controller             # pi | pi_notch | composite | composite_tuned | feedforward | open_loop
+string controller             # pi | pi_notch | composite | composite_tuned | composite_quiet | feedforward | open_loop
 string reference_json         # the reference as a JSON signal spec (piezo_core.signals.make_signal)
 float64[] samples             # the reference itself when reference_json is {"kind": "samples"}: um, or V (open_loop)
 uint64 total_samples

@@ -10,7 +10,7 @@ float64 f_measured_hz         # the first mode measured now (open loop), Hz
 float64 zeta_measured
 float64 shift_pct             # f_measured / f_model - 1, %
 uint32 order                  # of the fitted model
-string[] controllers          # the closed loops checked: pi_notch, composite, composite_tuned
+string[] controllers          # the closed loops checked: pi_notch, composite, composite_tuned, composite_quiet
 bool[] within                 # per controller: its loop tolerates the shift
 string[] tolerance            # per controller: the first-mode shift its loop tolerates, as text
 string[] warnings

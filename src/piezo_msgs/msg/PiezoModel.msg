@@ -17,6 +17,9 @@ PIParams pi_without_notch     # PI used without the notch (paper: kp 0.73, ki 20
 bool has_pi_tuned
 PIParams pi_tuned             # auto-tuned to a phase margin (valid when has_pi_tuned)
 float64 pi_tuned_target_phase_margin_deg
+bool has_pi_quiet
+PIParams pi_quiet             # pi scaled to cross over at a few Hz, for learned references (valid when has_pi_quiet)
+float64 pi_quiet_crossover_hz
 int32 loop_delay_samples      # loop delay assumed by the discrete design, samples
 float64 u_min_v               # amplifier command range, V
 float64 u_max_v

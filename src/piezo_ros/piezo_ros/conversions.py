@@ -58,6 +58,10 @@ def model_to_msg(model, stamp=None):
     if msg.has_pi_tuned:
         msg.pi_tuned = _pi_msg(m, "pi_tuned")
         msg.pi_tuned_target_phase_margin_deg = float(m["pi_tuned"].get("target_phase_margin_deg", float("nan")))
+    msg.has_pi_quiet = "pi_quiet" in m
+    if msg.has_pi_quiet:
+        msg.pi_quiet = _pi_msg(m, "pi_quiet")
+        msg.pi_quiet_crossover_hz = float(m["pi_quiet"].get("crossover_hz", float("nan")))
     lim = m["limits"]
     msg.loop_delay_samples = int(m["loop_delay_samples"])
     msg.u_min_v = lim["u_min_v"]
@@ -98,6 +102,10 @@ def msg_to_model(msg):
         m["pi_tuned"] = {"kp": msg.pi_tuned.kp, "ki": msg.pi_tuned.ki}
         if np.isfinite(msg.pi_tuned_target_phase_margin_deg):
             m["pi_tuned"]["target_phase_margin_deg"] = msg.pi_tuned_target_phase_margin_deg
+    if msg.has_pi_quiet:
+        m["pi_quiet"] = {"kp": msg.pi_quiet.kp, "ki": msg.pi_quiet.ki}
+        if np.isfinite(msg.pi_quiet_crossover_hz):
+            m["pi_quiet"]["crossover_hz"] = msg.pi_quiet_crossover_hz
     return validate_model(m, "PiezoModel message")
 
 
