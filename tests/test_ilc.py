@@ -28,8 +28,8 @@ def _model():
     return m
 
 
-def _slow_process_sensitivity(model, f):
-    """P / (1 + P C) from scipy's freqz of each part (not the module's formula)."""
+def _slow_process_sensitivity(model, f, plant=False):
+    """P / (1 + P C) from scipy's freqz of each part (not the module's formula); with ``plant``, also P."""
     fs = model["sample_rate_hz"]
     w = 2 * math.pi * f / fs
     bz, az, _ = scipy.signal.cont2discrete((model["linear"]["num"], model["linear"]["den"]), 1 / fs, method="zoh")
@@ -41,17 +41,19 @@ def _slow_process_sensitivity(model, f):
         _, N = scipy.signal.sosfreqz(notch_sos(model["notches"], fs), worN=w)
         PS = P / (1 + P * C * N)
     PS[f == 0] = 0.0
-    return PS
+    return (PS, P) if plant else PS
 
 
-@pytest.mark.parametrize("g_dc", [1.0, 0.8])
-def test_learning_update_matches_a_slow_reference_implementation(g_dc):
+@pytest.mark.parametrize("g_dc, basis", [(1.0, "auto"), (0.8, "peak"), (0.8, "plant")])
+def test_learning_update_matches_a_slow_reference_implementation(g_dc, basis):
     """P = k_h G z^-d: the hysteresis' gain once, G's own DC gain once (0.8 as identified on the
-    play-hysteresis stages; the learning filter once took it twice)."""
+    play-hysteresis stages; the learning filter once took it twice); the regularisation on either
+    basis (auto: composite's loop holds its low frequencies itself, peak)."""
     model = _model()
     model["linear"]["num"] = [g_dc * x for x in model["linear"]["num"]]
     n, pad = 700, 300
-    s = IlcSettings(pad_samples=pad, q_cutoff_hz=300.0, gain=0.8, regularization=0.05, q_order=8)
+    s = IlcSettings(pad_samples=pad, q_cutoff_hz=300.0, gain=0.8, regularization=0.05, q_order=8,
+                    regularization_basis=basis)
     filt = LearningFilter(model, "composite", n, s)
     M = filt.m
     assert M >= n + pad
@@ -59,9 +61,17 @@ def test_learning_update_matches_a_slow_reference_implementation(g_dc):
     u = rng.normal(0, 0.1, n)
     e = rng.normal(0, 0.02, n)
     f = np.arange(M // 2 + 1) * FS / M
-    PS = _slow_process_sensitivity(model, f)
-    beta = 0.05 * np.max(np.abs(PS))
+    PS, P = _slow_process_sensitivity(model, f, plant=True)
+    if basis == "plant":
+        beta = 0.05 * np.abs(P)                         # relative to the plant: |L P_S| = 0.8 |S|^2 / (|S|^2 + 0.05^2)
+        S2 = np.abs(PS[1:] / P[1:]) ** 2
+        assert np.allclose(np.abs(filt.L * filt._PS)[1:], 0.8 * S2 / (S2 + 0.05 ** 2), rtol=1e-9, atol=1e-12)
+        assert filt.L[0] == 0.0
+    else:
+        beta = 0.05 * np.max(np.abs(PS))
     L = 0.8 * np.conj(PS) / (np.abs(PS) ** 2 + beta ** 2)
+    assert filt.beta == pytest.approx(beta if np.isscalar(beta) else beta[0], rel=1e-9)
+    assert filt.report.regularization_basis == ("peak" if basis == "auto" else basis)
     Q = 1 / (1 + (f / 300.0) ** 16)
     ratio = 1.0 + 0.5 * np.exp(1j * f / 97.0)          # measured / model P_S, as the harmonic estimate gives
     L_corr = L / ratio
@@ -266,11 +276,17 @@ def test_learning_reaches_the_noise_floor_on_stages_the_model_does_not_describe(
         assert res.trials[-1].linear["fraction"] == pytest.approx(0.8, abs=0.01)
 
 
-def test_learning_measures_its_floor_and_ends_there():
+@pytest.mark.parametrize("basis, test", [("auto", "e_rms"), ("plant", "repeatable"), ("peak", "repeatable")])
+def test_learning_measures_its_floor_and_ends_there(basis, test):
     """Each trial of a periodic reference measures its floor, the error that does not repeat from
-    period to period (repeatable_error of the trial's own samples); with ``stop_at_floor`` learning
-    ends once two trials in a row are within that factor of it -- the same trials as without, up to
-    there, and not stopped (nothing went wrong); without a period there is no floor and no end."""
+    period to period, and its repeatable error, the period average's, beside what the floor leaves
+    in that average (repeatable_error of the trial's own samples); with ``stop_at_floor`` learning
+    ends once two trials in a row are within that factor of their floor -- e_rms against the floor
+    (composite's default, on the peak basis) or the repeatable error against its noise (the plant
+    basis' default) -- the same trials as without, up to there, and not stopped (nothing went
+    wrong); without a period there is no floor and no end.  Relative to max |P_S| (peak), L leaves
+    composite's low frequencies to the feedback and the repeatable error stays above its noise:
+    the repeatable test waits out every trial."""
     from piezo_core.metrics import repeatable_error
     from piezo_core.signals import period_samples
     model = _model()
@@ -281,31 +297,57 @@ def test_learning_measures_its_floor_and_ends_there():
         def run_trial(self, request):
             records.append(super().run_trial(request))
             return records[-1]
-    full = IterativeLearning(model, "composite", SINE, settle_s=0.25, settings=IlcSettings(trials=6)).run(
-        Keep(LoopRunner(SimulatedPlant("rate_dependent"), model)))
-    P = period_samples(IterativeLearning(model, "composite", SINE, settle_s=0.25).signal)
+    settings = dict(trials=6, regularization_basis=basis, floor_test="auto" if basis == "auto" else test)
+    learn = IterativeLearning(model, "composite", SINE, settle_s=0.25, settings=IlcSettings(**settings))
+    assert learn.floor_test == test
+    full = learn.run(Keep(LoopRunner(SimulatedPlant("rate_dependent"), model)))
+    P = period_samples(learn.signal)
     for t, rec in zip(full.trials, records):
-        want = repeatable_error(rec.position_um - rec.reference_um, 5000, P)["nonrep_um"]
-        assert t.floor_um == pytest.approx(want, rel=1e-12)
+        want = repeatable_error(rec.position_um - rec.reference_um, 5000, P)
+        assert t.floor_um == pytest.approx(want["nonrep_um"], rel=1e-12)
+        assert t.repeatable_um == pytest.approx(want["e_rms_um"], rel=1e-12)
+        assert t.repeatable_noise_um == pytest.approx(want["noise_um"], rel=1e-12)
         assert 0.8 * noise < t.floor_um < 1.5 * noise
-    ratios = [t.at_floor_ratio for t in full.trials]
-    assert ratios[0] > 1.2 and max(ratios[1:]) < 1.05, ratios      # composite above it, learning at it
+        assert t.repeatable_ratio == pytest.approx(want["e_rms_um"] / want["noise_um"], rel=1e-12)
+    assert full.trials[0].at_floor_ratio > 1.2 and max(t.at_floor_ratio for t in full.trials[1:]) < 1.05
+    ratios = [t.at_floor_ratio if test == "e_rms" else t.repeatable_ratio for t in full.trials]
+    assert full.trials[0].repeatable_ratio > 2                     # composite far above it
+    if basis == "peak":                                            # what repeats stays above its noise
+        assert min(ratios[1:]) > 1.1, ratios
+    else:
+        assert min(ratios[1:]) < 1.05, ratios                      # learning at it
     assert full.at_floor == ""                                       # not asked to end there
-    end = IterativeLearning(model, "composite", SINE, settle_s=0.25,
-                            settings=IlcSettings(trials=6, stop_at_floor=1.05)).run(
-        LoopTrialRunner(LoopRunner(SimulatedPlant("rate_dependent"), model)))
-    k = next(i for i in range(1, 7) if ratios[i - 1] <= 1.05 and ratios[i] <= 1.05)
-    assert k < 6 and len(end.trials) == k + 1 and not end.stopped
+    ilc = IterativeLearning(model, "composite", SINE, settle_s=0.25,
+                            settings=IlcSettings(stop_at_floor=1.05, **settings))
+    seen = []                                                      # the best so far, as progress sees it
+    end = ilc.run(LoopTrialRunner(LoopRunner(SimulatedPlant("rate_dependent"), model)),
+                  progress=lambda met: seen.append(ilc.best_trial))
+    k = next((i for i in range(1, 7) if ratios[i - 1] <= 1.05 and ratios[i] <= 1.05), 6)
+    assert (k < 6) == (basis != "peak") and len(end.trials) == k + 1 and not end.stopped
     assert [t.e_rms_um for t in end.trials] == [t.e_rms_um for t in full.trials[:k + 1]]
-    assert "at its floor" in end.at_floor and "trials %d and %d" % (k - 1, k) in end.at_floor
-    assert end.best_trial == int(np.argmin([t.e_rms_um for t in end.trials]))
+    if k < 6:
+        assert "at its floor" in end.at_floor and "trials %d and %d" % (k - 1, k) in end.at_floor
+        assert ("repeatable error within" in end.at_floor) == (test == "repeatable")
+    else:
+        assert end.at_floor == ""
+    # the best: the lowest e_rms, or with the repeatable test the lowest repeatable error (what a correction
+    # changes; e_rms that close to the floor differs by the noise)
+    score = [t.e_rms_um if test == "e_rms" else t.repeatable_um for t in end.trials]
+    assert end.best_trial == int(np.argmin(score)) and end.best.e_rms_um == end.trials[end.best_trial].e_rms_um
+    assert seen == [int(np.argmin(score[:i + 1])) for i in range(len(score))]
     step = json.dumps({"kind": "step", "amplitude": 1, "offset": 5, "duration_s": 0.3, "t_step_s": 0.1})
     res = IterativeLearning(model, "composite", step, settle_s=0.05,
-                            settings=IlcSettings(trials=2, stop_at_floor=1.05)).run(
+                            settings=IlcSettings(trials=2, stop_at_floor=1.05, floor_test=test)).run(
         LoopTrialRunner(LoopRunner(SimulatedPlant("paper_stage"), model)))
     assert len(res.trials) == 3 and res.at_floor == "" and all(math.isnan(t.floor_um) for t in res.trials)
+    assert all(math.isnan(t.repeatable_um) and math.isnan(t.repeatable_ratio) for t in res.trials)
+    assert res.best_trial == int(np.argmin([t.e_rms_um for t in res.trials]))   # no period: ranked by e_rms
     with pytest.raises(ValueError):
         IlcSettings(stop_at_floor=0.5)
+    with pytest.raises(ValueError, match="floor_test"):
+        IlcSettings(floor_test="rms")
+    with pytest.raises(ValueError, match="regularization_basis"):
+        IlcSettings(regularization_basis="max")
 
 
 def test_periodic_averaging_keeps_what_repeats_faded_in_over_the_lead_in():
@@ -683,9 +725,12 @@ def test_learning_on_the_quiet_loop_leaves_the_stage_far_less_sensor_noise():
     position -- which only a simulated stage tells, and nothing in control reads -- carries far
     less error: the loop at 150 Hz feeds the sensor noise into the stage (the complementary
     sensitivity T), the quiet one all but not.  The prediction, sigma^2 times the mean of |T|^2 over
-    the band (Parseval), says how much each feeds in.  On the stage the model describes: the quiet
-    loop holds drift only slowly, so a feed-forward far off the stage leaves it a drift to follow
-    (docs/beyond.md); the campaign runs it on identified models."""
+    the band (Parseval), says how much each feeds in.  On the stage the model describes, but creeping
+    10 % (its profile: 1 %): the quiet loop follows the creep with a lag (type 1 at 5 Hz), which
+    learning removes only regularised relative to the plant (its ``auto`` basis), not relative to
+    max |P_S| (``peak``: next to nothing learned below 2 Hz, and the stage no better off than under
+    composite).  The quiet loop holds drift only slowly, so a feed-forward far off the stage leaves
+    it a drift to follow (docs/beyond.md); the campaign runs it on identified models."""
     from piezo_feedback.loop_analysis import model_design, open_loop_response
     from piezo_ident.design import quiet_pi
     model = _model()
@@ -703,11 +748,11 @@ def test_learning_on_the_quiet_loop_leaves_the_stage_far_less_sensor_noise():
         L = open_loop_response(model_design(model, gains), f, discrete=True)
         fed[ctrl] = noise * float(np.sqrt(np.mean(np.abs(L / (1 + L)) ** 2)))
     assert fed["composite_quiet"] < 0.05 * noise < 0.1 * noise < fed["composite"], fed
-    true_e, meas_e = {}, {}
-    for ctrl in ("composite", "composite_quiet"):
-        loop = LoopRunner(SimulatedPlant(stage), model)
-        res = IterativeLearning(model, ctrl, sine, settle_s=0.8, settings=IlcSettings(trials=6, stop_at_floor=1.05)
-                                ).run(LoopTrialRunner(loop))
+    true_e, meas_e, offset = {}, {}, {}
+    for ctrl, basis in (("composite", "auto"), ("composite_quiet", "auto"), ("composite_quiet peak", "peak")):
+        loop = LoopRunner(SimulatedPlant(load_stage_profile(stage, creep_gain=0.1)), model)   # creeping 10 %
+        res = IterativeLearning(model, ctrl.split()[0], sine, settle_s=0.8, settings=IlcSettings(
+            trials=6, stop_at_floor=1.05, regularization_basis=basis)).run(LoopTrialRunner(loop))
         assert not res.stopped and res.best is not None, res.stopped
         loop.offer_correction(res.best)
         blocks = []
@@ -715,12 +760,18 @@ def test_learning_on_the_quiet_loop_leaves_the_stage_far_less_sensor_noise():
         class IO(ExperimentIO):
             def block(self, record, seq, final):
                 blocks.append(record)
-        r = loop.run(ExperimentRequest(ctrl, sine, settle_s=0.8, correction_id=res.best.correction_id), io=IO())
+        r = loop.run(ExperimentRequest(ctrl.split()[0], sine, settle_s=0.8, correction_id=res.best.correction_id),
+                     io=IO())
         assert r.success, r.message
         x = np.concatenate([b.true_position_um for b in blocks])[:r.n_samples]
         ref = np.concatenate([b.reference_um for b in blocks])[:r.n_samples]
         true_e[ctrl] = float(np.sqrt(np.mean((x - ref)[settle:] ** 2)))
+        offset[ctrl] = float(np.mean((x - ref)[settle:]))
         meas_e[ctrl] = r.metrics.e_rms_um
+    # the quiet loop follows the stage's creep with a lag (type 1, 5 Hz): learning relative to the plant
+    # learns it (auto), relative to max |P_S| next to nothing below 2 Hz does (peak)
+    assert abs(offset["composite_quiet"]) < 0.5 * abs(offset["composite_quiet peak"]), offset
+    assert true_e["composite_quiet"] < 0.8 * true_e["composite_quiet peak"], true_e
     assert meas_e["composite_quiet"] <= 1.1 * noise and meas_e["composite"] <= 1.1 * noise, meas_e
     assert true_e["composite"] > fed["composite"]                    # at least the noise it feeds in
     assert true_e["composite_quiet"] < 0.4 * true_e["composite"], true_e

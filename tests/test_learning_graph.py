@@ -57,6 +57,15 @@ def test_learning_through_the_graph_in_process_equals_topic_bit_for_bit(ros, tmp
     assert all(0.5 * 0.01 < f < 2 * 0.01 for f in a.floor_um), list(a.floor_um)
     assert a.e_rms_um[0] > 2 * a.floor_um[0]
     assert sum("x its floor" in ln for ln in lines_a) == 4
+    # and its repeatable error beside what the floor leaves in the period average (the 12 whole
+    # periods of the 50 Hz raster after 0.25 s: the floor / sqrt(12)), which stop_at_floor compares
+    assert list(a.repeatable_um) == list(b.repeatable_um) and len(a.repeatable_noise_um) == 4
+    assert all(x == pytest.approx(f / math.sqrt(12), rel=1e-9) for x, f in zip(a.repeatable_noise_um, a.floor_um))
+    assert a.repeatable_um[0] > 5 * a.repeatable_noise_um[0] and a.repeatable_um[-1] < a.repeatable_um[0] / 2
+    assert sum("x its noise" in ln for ln in lines_a) == 4
+    # the feedback's best trial is the one the result keeps (ranked as learning ranks)
+    fb_best = [int(ln.split("best trial ")[1].split(",")[0]) for ln in lines_a if "learning trial" in ln]
+    assert fb_best[-1] == a.best_trial
     # the trials' u_ff differ by exactly the corrections (trial 0: none)
     corr = load_correction(a.correction_path)
     assert corr.correction_id == a.correction_id and corr.trial == a.best_trial
@@ -198,7 +207,14 @@ def test_the_campaign_learns_under_composite_and_on_the_quiet_loop(ros, tmp_path
     model = load_model(str(tmp_path / "beyond" / "rate_dependent" / "model.yaml"))
     assert model["pi_quiet"]["crossover_hz"] == 5.0 and model["pi_quiet"]["kp"] < 0.2 * model["pi"]["kp"]
     assert [x["controller"] for x in res["learning"]] == ["composite", "composite_quiet"]
-    assert all(x["status"] == "ok" and x["at_floor"] for x in res["learning"]), res["learning"]
+    assert all(x["status"] == "ok" for x in res["learning"]), [(x["controller"], x["status"]) for x in res["learning"]]
+    # composite ends at its floor on e_rms; the quiet loop's learning waits for its repeatable error to come
+    # within 1.05 x the noise in its period average (floor_test auto, the plant basis): here in 4 trials or not
+    assert "e_rms within 1.05 x" in res["learning"][0]["at_floor"], res["learning"][0]["at_floor"]
+    quiet_rows = [r for r in res["beyond"] if r["controller"] == "composite_quiet_ilc"]
+    assert ("repeatable error within 1.05 x" in res["learning"][1]["at_floor"]
+            or (res["learning"][1]["at_floor"] == "" and len(quiet_rows) == 5)), res["learning"][1]["at_floor"]
+    assert quiet_rows[-1]["e_rep_um"] < 1.1 * quiet_rows[-1]["e_rep_noise_um"] < 0.2 * quiet_rows[0]["e_rep_um"]
     comp, = [r for r in res["beyond"] if r["controller"] == "composite"]
     last = {}
     for ctrl, bag in (("composite_ilc", "ilc_sine_40hz"), ("composite_quiet_ilc", "composite_quiet_ilc_sine_40hz")):

@@ -46,10 +46,13 @@
     trials: 10                     # learning trials after trial 0
     controller: composite
     margin: 0.2                    # convergence margin the learning bandwidth keeps
-    divergence_factor: 1.5         # a trial this much worse than the best stops learning
+    divergence_factor: 1.5         # a trial whose e_rms is this much above the lowest so far stops learning
     saturation_patience: 2         # stage saturated at a harmonic: trials without a new best before it stops
     learn_lead_in: false           # periodic references: the lead-in learns the steady part's error, faded in
     stop_at_floor: 1.05            # periodic references: two trials in a row within this of their floor end it (0: off)
+    floor_test: auto               # the floor: e_rms against the error that does not repeat, or repeatable (the
+    #                                period average against its noise); auto: repeatable on the plant basis
+    regularization_basis: auto     # L's regularisation: peak (max |P_S|), plant (|P|), auto (plant for composite_quiet)
     trial_timeout_s: 600.0
 /**/target_emulator:
   ros__parameters:

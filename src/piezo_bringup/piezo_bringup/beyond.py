@@ -491,7 +491,8 @@ def beyond_markdown(result):
     ended = [x for x in result["learning"] if x.get("at_floor")]
     if ended:
         lines += ["", "ILC ended at its floor before its last trial (two trials in a row within the learning node's "
-                  "`stop_at_floor` of the error that does not repeat): %s." % "; ".join(
+                  "`stop_at_floor` of their floor, `floor_test`: under composite e_rms against the error that does not "
+                  "repeat, under composite_quiet the repeatable error against its noise): %s." % "; ".join(
                       "%s %s%s after trial %d" % (x["stage"], x["reference"], _under_text(x), x["last_trial"])
                       for x in ended)]
     if result.get("scans"):
@@ -664,11 +665,12 @@ def _gain_figure(result, goal, point, lines, labels, title, learned=None, label_
             pts.setdefault(st, []).append((x, y, ref, lr.get("within_envelope", True)))
     if not pts:
         return None
-    fig, ax = _gain_axes(pts, goal, *lines, label_if=label_if)
+    fig, ax, todo = _gain_axes(pts, goal, *lines, label_if=label_if)
     ax.set(xlabel=labels[0], ylabel=labels[1])
     ax.set_title(title[0], fontsize=title[1])
-    ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
+    legend = ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()                  # then the labels, placed on the final layout
+    _place_labels(fig, ax, todo, [(m, r) for p in pts.values() for m, r, _, _ in p], avoid=[legend])
     return fig
 
 
@@ -749,8 +751,9 @@ def reference_label(name):
 
 def _gain_axes(pts, goal, diagonal, vertical, label_if=None):
     """Log-log axes of ``pts`` {stage: [(x, y, reference, within envelope)]}: the diagonal and the
-    ``goal`` lines (labelled ``diagonal``, ``vertical``), references off the crowd near 1 labelled
-    (or those ``label_if(x, y, within)`` says), those beyond the envelope as x."""
+    ``goal`` lines (labelled ``diagonal``, ``vertical``), those beyond the envelope as x; returns
+    (fig, ax, the labels to place: :func:`_place_labels`), the references off the crowd near 1 (or
+    those ``label_if(x, y, within)`` says)."""
     if label_if is None:                # the crowd near 1 (composite already at its floor) unlabelled
         label_if = lambda m, r, w: not (m < 2.0 and r < goal and w)  # noqa: E731
     import matplotlib.pyplot as plt
@@ -760,27 +763,46 @@ def _gain_axes(pts, goal, diagonal, vertical, label_if=None):
     ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, label=diagonal)
     ax.axhline(goal, color="k", lw=0.8, ls="--", label="%gx below composite" % goal)
     ax.axvline(goal, color="k", lw=0.8, ls=":", label=vertical)
-    labelled = []                       # (log10 x, log10 y) of the points labelled so far
+    todo = []                           # (x, y, label, colour) of the points to label
     for st, p in pts.items():
         inside = [(m, r) for m, r, _, w in p if w]
         line, = ax.plot([m for m, _ in inside], [r for _, r in inside], "o", ms=5, label=st)
         for m, r, ref, w in p:
             if not w:
                 ax.plot([m], [r], "x", ms=8, color=line.get_color())
-            if not label_if(m, r, w):
-                continue
-            at = (math.log10(m), math.log10(r))
-            near = sum(abs(at[0] - a) < 0.06 and abs(at[1] - b) < 0.06 for a, b in labelled)
-            labelled.append(at)
-            # labels of neighbouring points alternate below right and above left (off figB4's
-            # diagonal, where its points lie), stacked
-            side, level = (1, -1) if near % 2 == 0 else (-1, 1), near // 2
-            ax.annotate(reference_label(ref), (m, r), textcoords="offset points",
-                        xytext=(4 * side[0], 3 * side[1] + 7 * level * side[1]), ha="left" if side[0] > 0 else "right",
-                        va="center", fontsize=6, color=line.get_color())
+            if label_if(m, r, w):
+                todo.append((m, r, reference_label(ref), line.get_color()))
     ax.set(xscale="log", yscale="log", xlim=(lo, hi), ylim=(lo, hi))
     ax.grid(True, which="both", alpha=0.3)
-    return fig, ax
+    return fig, ax, todo
+
+
+def _place_labels(fig, ax, todo, points, avoid=()):
+    """Annotate each (x, y, text, colour) of ``todo`` beside its point where the text overlaps no label
+    placed before it, no other point of ``points`` and none of the artists ``avoid`` (a legend):
+    right, left, then above and below them, further out in steps; the first that fits, or the last
+    tried.  Call it on the final layout (after ``tight_layout``): it measures the text where it lands."""
+    renderer = fig.canvas.get_renderer()
+    marks = [ax.transData.transform((x, y)) for x, y in points]
+    placed = [a.get_window_extent(renderer) for a in avoid]   # display boxes taken so far
+    tries = [(dx, dy) for step in range(5) for dy in ((0,) if step == 0 else (7 * step, -7 * step))
+             for dx in (4, -4)]
+
+    def clear(box, own):
+        if any(box.overlaps(b) for b in placed):
+            return False
+        return not any(box.x0 - 3 < px < box.x1 + 3 and box.y0 - 3 < py < box.y1 + 3
+                       for px, py in marks if math.hypot(px - own[0], py - own[1]) > 0.5)
+    for x, y, text, colour in todo:
+        own = ax.transData.transform((x, y))
+        for dx, dy in tries:
+            ann = ax.annotate(text, (x, y), textcoords="offset points", xytext=(dx, dy), va="center",
+                              ha="left" if dx > 0 else "right", fontsize=6, color=colour)
+            box = ann.get_window_extent(renderer)
+            if clear(box, own) or (dx, dy) == tries[-1]:
+                placed.append(box)
+                break
+            ann.remove()
 
 
 def mode_shift_figure(result, out, shifts_pct=np.linspace(-10.0, 10.0, 81)):

@@ -210,9 +210,13 @@ def cmd_learn(s, args):
     res = s.learn(args.reference, args.controller, trials=args.trials, settle_s=args.settle,
                   bag_prefix=args.bag_prefix, correction_path=args.correction_path, gain=args.gain,
                   q_cutoff_hz=args.q_cutoff, timeout_s=args.timeout, ignore_model_check=args.ignore_model_check)
-    trials = [{"trial": int(k), "e_rms_um": float(e), "e_pv_um": float(p), "e_rms_pct": float(c),
-               "floor_um": None if not np.isfinite(f) else float(f)}
-              for k, e, p, c, f in zip(res.trial, res.e_rms_um, res.e_pv_um, res.e_rms_pct, res.floor_um)]
+
+    def num(x):
+        return None if not np.isfinite(x) else float(x)
+    trials = [{"trial": int(k), "e_rms_um": float(e), "e_pv_um": float(p), "e_rms_pct": float(c), "floor_um": num(f),
+               "repeatable_um": num(r), "repeatable_noise_um": num(n)}
+              for k, e, p, c, f, r, n in zip(res.trial, res.e_rms_um, res.e_pv_um, res.e_rms_pct, res.floor_um,
+                                             res.repeatable_um, res.repeatable_noise_um)]
     doc = {"message": res.message, "trials": trials, "best_trial": int(res.best_trial),
            "correction_id": res.correction_id, "correction_path": res.correction_path,
            "q_cutoff_hz": res.q_cutoff_hz, "convergence_margin": res.convergence_margin,

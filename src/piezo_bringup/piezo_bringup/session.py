@@ -536,8 +536,9 @@ class Session:
         def fb(msg):
             f = msg.feedback
             say("learning trial %2d: e_rms %.4f um (%.3f %% of the range)%s, best trial %d%s"
-                % (f.trial, f.e_rms_um, f.e_rms_pct, ", %.2f x its floor" % (f.e_rms_um / f.floor_um)
-                   if f.floor_um > 0 else "", f.best_trial,
+                % (f.trial, f.e_rms_um, f.e_rms_pct, ", %.2f x its floor, repeatable %.4f um (%.2f x its noise)"
+                   % (f.e_rms_um / f.floor_um, f.repeatable_um, f.repeatable_um / f.repeatable_noise_um)
+                   if f.floor_um > 0 and f.repeatable_noise_um > 0 else "", f.best_trial,
                    ", %d samples clipped" % f.n_clipped if f.n_clipped else ""))
         res = self._call(LearnReference, ACTION_LEARN, goal, timeout_s, fb)
         if not res.success:

@@ -10,10 +10,26 @@ with a learned correction u_k (V) added to the feed-forward; its error e_k = r -
   feed-forward moves the position with the feedback running -- ``P_S = P / (1 + P C)``:
   ``P = k_h G_zoh(z) z^-d`` (the model's mean static slope k_h of its hysteresis, um/V, times the
   zero-order-hold G and the loop delay d), ``C`` the controller's PI and notches as implemented.
-  The inverse is regularised, ``L = gain conj(P_S) / (|P_S|^2 + beta^2)`` with ``beta =
-  regularization max|P_S|``: P_S vanishes at DC (the PI's integrator already removes a constant
-  error), and L stays bounded there.  The whole trial is known, so L looks ahead: its phase
-  cancels the loop delay (the preview the delay needs) and the lag of the loop.
+  The inverse is regularised, ``L = gain conj(P_S) / (|P_S|^2 + beta^2)``, so that L stays bounded
+  where P_S vanishes, towards DC (the PI's integrator removes a constant error itself).  Two
+  bases (``regularization_basis``):
+
+  - ``peak``, ``beta = regularization max|P_S|``: learning fades out below the loop's crossover,
+    where the feedback holds the error down itself (composite: |L P_S| 0.46 at 10 Hz, 0.04 at 2
+    Hz).  What is learned there would be a slow swing of the command that the stage barely feels
+    (|P_S| = |P S| small) and that does not repeat past the trial: on a short run of a scan, the
+    other basis learned swings of 0.4 V on composite, and the scan continued from it had twice
+    the error.
+  - ``plant``, ``beta(f) = regularization |P(f)|``: as ``P_S = P S``, ``|L P_S| = gain |S|^2 /
+    (|S|^2 + regularization^2)``: L learns wherever the loop's sensitivity S leaves at least
+    ``regularization`` (2 %) of an error.  For a loop that leaves the low frequencies to the
+    learned feed-forward -- ``composite_quiet``, crossing over at 5 Hz, where the feedback follows
+    the stage's creep with a lag of 1-2 nm: ``peak`` (its max |P_S| the plant's resonance peak,
+    17x its DC gain) learned next to nothing below 2 Hz and left that lag.
+  - ``auto`` (default): ``plant`` for the loops of the ``pi_quiet`` gains, ``peak`` otherwise.
+
+  The whole trial is known, so L looks ahead: its phase cancels the loop delay (the preview the
+  delay needs) and the lag of the loop.
 * **Q** is a zero-phase low-pass, ``|Q| = 1 / (1 + (f / f_c)^(2 n))`` -- a Butterworth of order
   n run forward and backward.  Its cut-off f_c is the learning bandwidth.  With n = 8 it is
   flat where it learns: what Q leaves out of the update stays in the error (the fixed point keeps
@@ -41,11 +57,24 @@ Q has fallen to ``q_band_leak`` (5 %) at the top of the measured band (0.83 of i
 learning does not act where nothing was measured.  The report gives both curves.
 
 At run time a trial whose error (rms over the metrics window) exceeds ``divergence_factor`` times
-the best so far stops the learning; the best correction is kept.  Each trial of a periodic
+the lowest so far stops the learning; the best correction is kept (the lowest e_rms, or with the
+``repeatable`` floor test below the lowest repeatable error).  Each trial of a periodic
 reference also measures its floor (``TrialMetrics.floor_um``): the rms of the error that does not
 repeat from period to period -- the loop's response to the sensor noise, which a correction
-learned from what repeats cannot remove.  With ``stop_at_floor`` learning ends once two trials in
-a row come within that factor of it (``IlcResult.at_floor`` says so).  The learned command u_ff + u
+learned from what repeats cannot remove -- and its repeatable error (``repeatable_um``, the rms of
+the period-averaged error, the part learning removes) beside what the noise leaves in that
+average (``repeatable_noise_um``, the floor over sqrt(periods)).  With ``stop_at_floor`` learning
+ends once two trials in a row come within that factor of their floor: nothing is left to learn
+that the trials can see (``IlcResult.at_floor`` says so).  Two tests (``floor_test``): ``e_rms``
+against the error that does not repeat -- the measurement can get no better -- and
+``repeatable``, the repeatable error against its noise -- what repeats is gone.  A repeatable
+error a fifth of the noise changes e_rms by 2 %, within 1.05 of the floor, but in the average over
+10-40 periods it stands out 3-6x more; on a loop that feeds next to none of the sensor noise to the
+stage (``composite_quiet``) it is most of the stage's own error.  ``auto`` tests the repeatable
+error where L is regularised relative to the plant, and e_rms where relative to max |P_S|: L then
+leaves the loop's low frequencies to the feedback -- a window's mean error among them: under
+composite on ``paper_stage`` the repeatable error stayed at 1.1-2.1x its noise on four of five
+references, and waiting for it to go ran all ten trials for nothing.  The learned command u_ff + u
 never leaves the voltage range or the slew limit: it is clipped before it is stored (so nothing
 winds up), and the clipped samples are marked (flag ``LEARNED_CLIPPED`` in telemetry).
 """
@@ -68,10 +97,15 @@ from .loop_analysis import hysteresis_gain_um_per_v, model_design
 from .loop_analysis import plant_response as loop_plant_response
 from .loop_analysis import process_sensitivity as loop_process_sensitivity
 
-__all__ = ["IlcSettings", "LearningFilter", "HarmonicEstimate", "ConvergenceReport", "TrialRequest", "TrialRecord",
+__all__ = ["REGULARIZATION_BASES", "FLOOR_TESTS", "IlcSettings", "LearningFilter", "HarmonicEstimate",
+           "ConvergenceReport", "TrialRequest", "TrialRecord",
            "TrialRunner", "TrialFault", "LoopTrialRunner", "IterativeLearning", "IlcResult", "TrialMetrics",
            "loop_design", "plant_response", "process_sensitivity", "measured_plant_response", "clip_learned_command",
            "coherent_band_top"]
+
+
+REGULARIZATION_BASES = ("auto", "peak", "plant")
+FLOOR_TESTS = ("auto", "e_rms", "repeatable")
 
 
 @dataclass(frozen=True)
@@ -80,7 +114,8 @@ class IlcSettings:
 
     trials: int = 10                  # learning trials after the first (plain) one
     gain: float = 1.0                 # learning gain in L (1: the full model inverse)
-    regularization: float = 0.02      # beta = this * max |P_S|
+    regularization: float = 0.02      # beta = this * max |P_S| (peak), or this * |P(f)| (plant)
+    regularization_basis: str = "auto"  # peak | plant | auto (plant for the pi_quiet loop, see the module)
     q_order: int = 8                  # Butterworth order of Q (run forward and backward): flat where
     #                                   it learns (|Q| > 0.995 below 0.72 f_c), 0.0015 at 1.5 f_c
     q_cutoff_hz: float = None         # None: the highest that keeps the convergence margin
@@ -108,15 +143,20 @@ class IlcSettings:
     saturation_patience: int = 2      # with the stage found saturated at a harmonic (the warning of
     #                                   HarmonicEstimate), learning stops after this many trials without a
     #                                   new best (0: never stops for it)
-    stop_at_floor: float = 0.0        # periodic references: learning ends once two trials in a row have
-    #                                   e_rms within this factor of their floor, the error that does not
-    #                                   repeat from period to period (nothing left to learn; e.g. 1.05;
-    #                                   0: every trial runs)
+    stop_at_floor: float = 0.0        # periodic references: learning ends once two trials in a row are
+    #                                   within this factor of their floor (floor_test; nothing left to
+    #                                   learn; e.g. 1.05; 0: every trial runs)
+    floor_test: str = "auto"          # e_rms (against the error that does not repeat) | repeatable (the
+    #                                   period-averaged error against what the noise leaves in it) | auto
+    #                                   (repeatable on the plant regularisation basis, else e_rms)
 
     def __post_init__(self):
         require_int_in_range("ILC trials", self.trials, 1, 1000)
         require_in_range("ILC gain", self.gain, -2.0, 2.0)
         require_in_range("ILC regularization", self.regularization, 1e-6, 1.0)
+        if self.regularization_basis not in REGULARIZATION_BASES:
+            raise PiezoValueError("ILC regularization_basis %r: one of %s" % (self.regularization_basis,
+                                                                              ", ".join(REGULARIZATION_BASES)))
         require_int_in_range("ILC q_order", self.q_order, 1, 16)
         if self.q_cutoff_hz is not None:
             require_positive("ILC q_cutoff_hz [Hz]", self.q_cutoff_hz)
@@ -131,6 +171,8 @@ class IlcSettings:
         require_in_range("ILC harmonic_forgetting", self.harmonic_forgetting, 0.0, 1.0)
         require_int_in_range("ILC saturation_patience", self.saturation_patience, 0, 1000)
         require_in_range("ILC harmonic_max_phase_deg [deg]", self.harmonic_max_phase_deg, 0.0, 180.0)
+        if self.floor_test not in FLOOR_TESTS:
+            raise PiezoValueError("ILC floor_test %r: one of %s" % (self.floor_test, ", ".join(FLOOR_TESTS)))
         if self.stop_at_floor != 0.0:
             require_in_range("ILC stop_at_floor (0, or a factor >= 1)", self.stop_at_floor, 1.0, 10.0)
 
@@ -210,7 +252,7 @@ class ConvergenceReport:
     """The monotonic-convergence check and the learning bandwidth it set."""
 
     q_cutoff_hz: float
-    beta: float
+    beta: float                        # the regularisation at 0 Hz, um/V (see regularization_basis)
     worst_model: float                 # max_f |Q (1 - L P_S)| on the identified model
     worst_measured: float              # the same on the measured response (nan without one)
     worst_measured_hz: float
@@ -221,10 +263,11 @@ class ConvergenceReport:
     model_curve: np.ndarray = None
     measured_f_hz: np.ndarray = None
     measured_curve: np.ndarray = None
+    regularization_basis: str = "peak"   # of beta: peak | plant (IlcSettings.regularization_basis)
 
     def as_dict(self):
         keys = ("q_cutoff_hz", "beta", "worst_model", "worst_measured", "worst_measured_hz", "monotonic", "margin",
-                "basis")
+                "basis", "regularization_basis")
         return {k: getattr(self, k) for k in keys}
 
 
@@ -254,11 +297,26 @@ class LearningFilter:
         self.m = scipy.fft.next_fast_len(self.n + settings.pad_samples, real=True)
         self.f_hz = scipy.fft.rfftfreq(self.m, 1.0 / fs)
         PS = process_sensitivity(self.model, controller, self.f_hz)
-        self.beta = settings.regularization * float(np.max(np.abs(PS)))
-        self.L = _learning_gain(PS, settings.gain, self.beta)
+        basis = settings.regularization_basis
+        if basis == "auto":
+            basis = "plant" if controller_kind(controller).gains == "pi_quiet" else "peak"
+        self.regularization_basis = basis
+        self._peak = float(np.max(np.abs(PS)))
+        self.L = _learning_gain(PS, settings.gain, self._beta(self.f_hz))
         self._PS = PS
         self.report = self._check()
         self.Q = _q_magnitude(self.f_hz, self.report.q_cutoff_hz, settings.q_order)
+
+    def _beta(self, f_hz):
+        """The regularisation beta at ``f_hz`` (um/V), on :attr:`regularization_basis`."""
+        if self.regularization_basis == "peak":
+            return np.full(np.shape(f_hz), self.settings.regularization * self._peak)
+        return self.settings.regularization * np.abs(plant_response(self.model, f_hz))
+
+    @property
+    def beta(self):
+        """beta at 0 Hz (the same at every frequency on the ``peak`` basis)."""
+        return float(self._beta(np.zeros(1))[0])
 
     def _measured(self):
         meas = measured_plant_response(self.model)
@@ -271,7 +329,7 @@ class LearningFilter:
             return None
         f, P = f[keep], P[keep]
         PSi = process_sensitivity(self.model, self.controller, f)
-        return f, process_sensitivity(self.model, self.controller, f, plant=P), PSi
+        return f, process_sensitivity(self.model, self.controller, f, plant=P), PSi, self._beta(f)
 
     def _evaluate(self, fc, meas):
         """(model curve, measured curve, active mask of the measured points) for cut-off ``fc``."""
@@ -279,9 +337,9 @@ class LearningFilter:
         model_curve = _q_magnitude(self.f_hz, fc, s.q_order) * np.abs(1.0 - self.L * self._PS)
         if meas is None:
             return model_curve, None, None
-        f, PSm, PSi = meas
+        f, PSm, PSi, beta = meas
         q = _q_magnitude(f, fc, s.q_order)
-        Li = _learning_gain(PSi, s.gain, self.beta)
+        Li = _learning_gain(PSi, s.gain, beta)
         curve = q * np.abs(1.0 - Li * PSm)
         active = q * np.abs(Li * PSi) >= 0.5         # where the model says learning acts
         return model_curve, curve, active
@@ -326,7 +384,8 @@ class LearningFilter:
         return ConvergenceReport(q_cutoff_hz=fc, beta=self.beta, worst_model=worst_model, worst_measured=worst_m,
                                  worst_measured_hz=worst_hz, monotonic=bool(ok), margin=margin, basis=basis,
                                  f_hz=self.f_hz, model_curve=model_curve,
-                                 measured_f_hz=None if meas is None else meas[0], measured_curve=curve)
+                                 measured_f_hz=None if meas is None else meas[0], measured_curve=curve,
+                                 regularization_basis=self.regularization_basis)
 
     def apply(self, u, e, ratio=None):
         """Q (u + L e) for a trial: ``u`` the correction it ran with (V), ``e`` its error r - y (um).
@@ -613,11 +672,19 @@ class TrialMetrics:
     experiment_id: str = ""
     floor_um: float = math.nan         # periodic references: the rms of the window's error that does not
     #                                    repeat from period to period, below which no learning goes
+    repeatable_um: float = math.nan    # the rms of the window's period-averaged error (what learning removes)
+    repeatable_noise_um: float = math.nan   # what the part that does not repeat leaves in that average
 
     @property
     def at_floor_ratio(self):
         """e_rms over the floor (NaN where there is no floor)."""
         return self.e_rms_um / self.floor_um if self.floor_um > 0 else math.nan
+
+    @property
+    def repeatable_ratio(self):
+        """The repeatable error over its noise (NaN where there is none): near 1, nothing left to learn
+        that the trial shows (``stop_at_floor``)."""
+        return self.repeatable_um / self.repeatable_noise_um if self.repeatable_noise_um > 0 else math.nan
 
     def as_dict(self):
         return dict(self.__dict__)
@@ -672,6 +739,7 @@ class IterativeLearning:
         self._period = period_samples(self.signal)          # of the reference, for the floor
         self.period = self._period if settings.periodic_average else None
         self.harmonic = self._harmonic_estimate()
+        self.best_trial = 0                 # of the run under way: its best trial so far (ranked by score)
 
     def _harmonic_estimate(self):
         """A fresh :class:`HarmonicEstimate` for this reference (None: not periodic, too short, or off)."""
@@ -687,13 +755,36 @@ class IterativeLearning:
     def report(self):
         return self.filter.report
 
+    @property
+    def floor_test(self):
+        """What ``stop_at_floor`` tests (``IlcSettings.floor_test``, ``auto`` resolved)."""
+        t = self.settings.floor_test
+        if t == "auto":
+            return "repeatable" if self.filter.regularization_basis == "plant" else "e_rms"
+        return t
+
+    def score(self, met):
+        """What ranks the trials for the best correction: e_rms, or with the ``repeatable`` floor test the
+        repeatable error -- the part a correction changes; trials that close to their floor differ in
+        e_rms by the noise (on the quiet loop the lowest e_rms was the third of six trials, its
+        repeatable error 1.3x the sixth's)."""
+        if self.floor_test == "repeatable" and math.isfinite(met.repeatable_um):
+            return met.repeatable_um
+        return met.e_rms_um
+
+    def _at_floor(self, met):
+        ratio = met.repeatable_ratio if self.floor_test == "repeatable" else met.at_floor_ratio
+        return ratio <= self.settings.stop_at_floor
+
     def metrics(self, trial, record, n_clipped):
         e_all = record.position_um - record.reference_um
         w = slice(self.settle, None)
         m = scan_metrics(e_all[w], record.reference_um[w], self._mask)
         rep = repeatable_error(e_all, self.settle, self._period) if self._period else None
         return TrialMetrics(trial, m["e_pv_um"], m["e_rms_um"], m["e_rms_pct"], m["e_pv_pct"], m.get("linear"),
-                            n_clipped, record.experiment_id, floor_um=rep["nonrep_um"] if rep else math.nan)
+                            n_clipped, record.experiment_id, floor_um=rep["nonrep_um"] if rep else math.nan,
+                            repeatable_um=rep["e_rms_um"] if rep else math.nan,
+                            repeatable_noise_um=rep["noise_um"] if rep else math.nan)
 
     def learning_error(self, e):
         """The error L learns from.
@@ -733,13 +824,15 @@ class IterativeLearning:
                                  self.model["sample_rate_hz"], corr, clipped, trial=trial,
                                  info={"q_cutoff_hz": self.report.q_cutoff_hz, "gain": self.settings.gain,
                                        "regularization": self.settings.regularization,
+                                       "regularization_basis": self.report.regularization_basis,
                                        "margin": self.report.margin, "basis": self.report.basis,
                                        "harmonic_estimate": self.harmonic.as_dict() if self.harmonic else None})
 
     def run(self, runner, trials=None, progress=None, bag_path=None, id_prefix="ilc"):
         """Trial 0 without correction, then up to ``trials`` learning trials; returns :class:`IlcResult`.
 
-        ``progress(trial_metrics)`` after each trial; ``bag_path(trial)`` gives each trial's bag ("" none).
+        ``progress(trial_metrics)`` after each trial (:attr:`best_trial` then the best so far, ranked
+        by :meth:`score`); ``bag_path(trial)`` gives each trial's bag ("" none).
         Learning ends early when a trial diverges, trips the loop's guard (:class:`TrialFault`) or
         the stage is found saturated (``stopped``), or when it has reached its floor (``at_floor``,
         with ``stop_at_floor``).
@@ -759,7 +852,9 @@ class IterativeLearning:
         history, used = [], []
         prev = None
         self.harmonic = self._harmonic_estimate()          # what earlier runs measured does not carry over
-        best = (math.inf, None, 0)
+        best = (math.inf, None, 0, math.inf)               # (score, correction, trial, e_rms)
+        self.best_trial = 0
+        lowest = math.inf
         stopped = at_floor = ""
         for k in range(trials + 1):
             req = TrialRequest(self.reference_json, self.controller, corr, self.settle_s,
@@ -778,21 +873,32 @@ class IterativeLearning:
             met = self.metrics(k, rec, corr.n_clipped if corr is not None else 0)
             history.append(met)
             used.append(corr)
+            score = self.score(met)
+            if score < best[0]:
+                best = (score, corr, k, met.e_rms_um)
+            self.best_trial = best[2]
             if progress:
                 progress(met)
-            if met.e_rms_um < best[0]:
-                best = (met.e_rms_um, corr, k)
-            elif met.e_rms_um > s.divergence_factor * best[0]:
-                stopped = ("trial %d: e_rms %.4g um is more than %g x the best (%.4g um, trial %d): learning stopped, "
-                           "the best correction kept" % (k, met.e_rms_um, s.divergence_factor, best[0], best[2]))
+            lowest = min(lowest, met.e_rms_um)
+            if met.e_rms_um > s.divergence_factor * lowest:
+                stopped = ("trial %d: e_rms %.4g um is more than %g x the lowest so far (%.4g um): learning stopped, "
+                           "the best correction (trial %d) kept" % (k, met.e_rms_um, s.divergence_factor, lowest,
+                                                                    best[2]))
                 break
             if k == trials:
                 break
-            near = [t.at_floor_ratio <= s.stop_at_floor for t in history[-2:]]
-            if s.stop_at_floor and k >= 1 and all(near):
-                at_floor = ("trial %d: at its floor -- e_rms within %g x the error that does not repeat from period to "
-                            "period in trials %d and %d (%.4g um, %.2f x): nothing left to learn, the best correction "
-                            "kept" % (k, s.stop_at_floor, k - 1, k, met.floor_um, met.at_floor_ratio))
+            if s.stop_at_floor and k >= 1 and all(self._at_floor(t) for t in history[-2:]):
+                if self.floor_test == "repeatable":
+                    at_floor = ("trial %d: at its floor -- the repeatable error within %g x what the noise leaves in "
+                                "the period average in trials %d and %d (%.4g um, %.2f x; e_rms %.2f x the error that "
+                                "does not repeat, %.4g um): nothing left to learn, the best correction kept"
+                                % (k, s.stop_at_floor, k - 1, k, met.repeatable_um, met.repeatable_ratio,
+                                   met.at_floor_ratio, met.floor_um))
+                else:
+                    at_floor = ("trial %d: at its floor -- e_rms within %g x the error that does not repeat from "
+                                "period to period in trials %d and %d (%.4g um, %.2f x): nothing left to learn, the "
+                                "best correction kept"
+                                % (k, s.stop_at_floor, k - 1, k, met.floor_um, met.at_floor_ratio))
                 break
             if self.harmonic is not None and prev is not None:
                 self.harmonic.update(prev, rec)
@@ -800,7 +906,7 @@ class IterativeLearning:
                 if sat and s.saturation_patience and k - best[2] >= s.saturation_patience:
                     stopped = ("trial %d: the stage is saturated at %s Hz and %d trials brought no better one than "
                                "trial %d (e_rms %.4g um): learning stopped, the best correction kept"
-                               % (k, ", ".join("%.0f" % f for f in sat), k - best[2], best[2], best[0]))
+                               % (k, ", ".join("%.0f" % f for f in sat), k - best[2], best[2], best[3]))
                     break
             prev = rec
             base = np.zeros(n) if corr is None else np.asarray(corr.samples)
@@ -808,7 +914,7 @@ class IterativeLearning:
         b = best[1]
         if b is not None:
             b = LearnedCorrection(b.reference_json, b.controller, b.model_version, b.sample_rate_hz, b.samples,
-                                  b.clipped, trial=best[2], e_rms_um=best[0], info=b.info)
+                                  b.clipped, trial=best[2], e_rms_um=best[3], info=b.info)
         return IlcResult(trials=history, best=b, best_trial=best[2], stopped=stopped, report=self.report,
                          corrections=used, harmonic=self.harmonic.as_dict() if self.harmonic else None,
                          warnings=self.harmonic.warnings() if self.harmonic else [], at_floor=at_floor)

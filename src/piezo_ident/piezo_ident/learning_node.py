@@ -21,7 +21,8 @@ from rclpy.action import ActionServer, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
-from piezo_feedback.ilc import IlcSettings, IterativeLearning, TrialFault, TrialRecord, TrialRunner
+from piezo_feedback.ilc import (FLOOR_TESTS, REGULARIZATION_BASES, IlcSettings, IterativeLearning, TrialFault,
+                                TrialRecord, TrialRunner)
 from piezo_feedforward.experiment import ExperimentFeedForward
 from piezo_ros.client import ActionCaller
 from piezo_ros.common import (ACTION_EXPERIMENT, ACTION_LEARN, CORRECTION_QOS, LATCHED_QOS, TOPIC_CORRECTION,
@@ -82,15 +83,24 @@ class LearningNode(Node):
             "controller": Param("composite", "controller the trials run by default",
                                 validator=lambda v: None if v else "must not be empty"),
             "margin": Param(0.2, "convergence margin demanded of the learning bandwidth", (0.0, 0.99)),
-            "divergence_factor": Param(1.5, "a trial this much worse than the best stops learning", (1.0, 100.0)),
+            "divergence_factor": Param(1.5, "a trial whose e_rms is this much above the lowest so far stops learning",
+                                       (1.0, 100.0)),
             "saturation_patience": Param(2, "with the stage found saturated, trials without a new best before "
                                          "learning stops (0: never)", (0, 1000)),
             "learn_lead_in": Param(False, "periodic references: the lead-in learns its own error (true) or the "
                                    "steady part's under the reference's fade-in (false: robust to a stale model)"),
             "stop_at_floor": Param(1.05, "periodic references: learning ends once two trials in a row are within "
-                                   "this factor of their floor, the error that does not repeat from period to "
-                                   "period (0: every trial runs)", (0.0, 10.0),
+                                   "this factor of their floor (floor_test; 0: every trial runs)", (0.0, 10.0),
                                    validator=lambda v: None if v == 0.0 or v >= 1.0 else "0 (off) or a factor >= 1"),
+            "regularization_basis": Param("auto", "what L's regularisation is relative to: peak (max |P_S|: learning "
+                                          "fades out below the loop's crossover), plant (|P|: learns wherever the "
+                                          "loop leaves 2 percent of an error), auto (plant for composite_quiet's loop)",
+                                          validator=lambda v: None if v in REGULARIZATION_BASES else
+                                          "one of %s" % ", ".join(REGULARIZATION_BASES)),
+            "floor_test": Param("auto", "what stop_at_floor tests: e_rms (against the error that does not repeat), "
+                                "repeatable (the period-averaged error against what the noise leaves in it), auto "
+                                "(repeatable on the plant regularisation basis, else e_rms)",
+                                validator=lambda v: None if v in FLOOR_TESTS else "one of %s" % ", ".join(FLOOR_TESTS)),
             "trial_timeout_s": Param(600.0, "longest wait for one trial, s", (1.0, 1e6)),
         })
         self.cb = ReentrantCallbackGroup()
@@ -135,27 +145,26 @@ class LearningNode(Node):
                                 divergence_factor=self.params["divergence_factor"],
                                 saturation_patience=self.params["saturation_patience"],
                                 learn_lead_in=self.params["learn_lead_in"],
-                                stop_at_floor=self.params["stop_at_floor"])
+                                stop_at_floor=self.params["stop_at_floor"],
+                                regularization_basis=self.params["regularization_basis"],
+                                floor_test=self.params["floor_test"])
                 controller = g.controller or self.params["controller"]
                 ilc = IterativeLearning(model, controller, g.reference_json, float(g.settle_s), s)
                 rep = ilc.report
                 self.get_logger().info("learning %s under %s: bandwidth %.4g Hz, convergence margin %.3f (%s response)"
                                        % (ilc.signal.kind, controller, rep.q_cutoff_hz, rep.margin, rep.basis))
-                best = [0]
 
                 def progress(t):
                     self.worker.check()
-                    if t.e_rms_um <= min(x.e_rms_um for x in done + [t]):
-                        best[0] = t.trial
-                    done.append(t)
                     fb = LearnReference.Feedback(trial=t.trial, e_rms_um=t.e_rms_um, e_pv_um=t.e_pv_um,
-                                                 e_rms_pct=t.e_rms_pct, best_trial=best[0], n_clipped=t.n_clipped,
-                                                 floor_um=t.floor_um)
+                                                 e_rms_pct=t.e_rms_pct, best_trial=ilc.best_trial,
+                                                 n_clipped=t.n_clipped,
+                                                 floor_um=t.floor_um, repeatable_um=t.repeatable_um,
+                                                 repeatable_noise_um=t.repeatable_noise_um)
                     if self.executor is None:
                         goal_handle.publish_feedback(fb)
                     else:                   # from the executor's thread, as every other action-server call
                         self.executor.create_task(goal_handle.publish_feedback, fb)
-                done = []
                 prefix = g.bag_prefix
                 caller = ActionCaller(RunExperiment, ACTION_EXPERIMENT, "learning_node_client")
                 try:
@@ -186,7 +195,9 @@ class LearningNode(Node):
             success=True, message=msg, correction_id=res.best.correction_id if res.best else "",
             correction_path=os.path.abspath(path) if path else "", best_trial=res.best_trial,
             trial=[x.trial for x in t], e_rms_um=[x.e_rms_um for x in t], e_pv_um=[x.e_pv_um for x in t],
-            e_rms_pct=[x.e_rms_pct for x in t], floor_um=[x.floor_um for x in t], at_floor=res.at_floor,
+            e_rms_pct=[x.e_rms_pct for x in t], floor_um=[x.floor_um for x in t],
+            repeatable_um=[x.repeatable_um for x in t], repeatable_noise_um=[x.repeatable_noise_um for x in t],
+            at_floor=res.at_floor,
             q_cutoff_hz=rep.q_cutoff_hz, convergence_margin=rep.margin,
             convergence_basis=rep.basis, monotonic=rep.monotonic,
             harmonic_f_hz=list(h.get("f_hz", [])), harmonic_ratio_abs=list(h.get("ratio_abs", [])),
