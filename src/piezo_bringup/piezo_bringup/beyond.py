@@ -430,7 +430,7 @@ def beyond_markdown(result):
     for st, ref in keys:
         rs = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref]
         by = {r["controller"]: r for r in rs if r["trial"] is None}
-        ilc = [r for r in rs if r["controller"] == "composite_ilc"]
+        ilc = [r for r in rs if r["controller"] == ilc_name("composite")]
 
         def f(r):
             if r is not None and (tripped(r) or refused(r)):
@@ -555,20 +555,20 @@ def beyond_figures(result, out, save):
         noise = next(s["noise_std_um"] for s in result["stages"] if s["name"] == st)
         refs = []
         for r in result["beyond"]:
-            if r["stage"] == st and r["controller"] == "composite_ilc" and r["reference"] not in refs:
+            if r["stage"] == st and r["controller"] == ilc_name("composite") and r["reference"] not in refs:
                 refs.append(r["reference"])
         for ref in refs:
             tr = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref
-                  and r["controller"] == "composite_ilc"]
+                  and r["controller"] == ilc_name("composite")]
             line, = ax.semilogy([r["trial"] for r in tr], [_main_e(r) for r in tr], "o-", ms=3, label=ref)
             tq = [r for r in result["beyond"] if r["stage"] == st and r["reference"] == ref
-                  and r["controller"] == "composite_quiet_ilc"]
+                  and r["controller"] == ilc_name("composite_quiet")]
             if tq:
                 ax.semilogy([r["trial"] for r in tq], [_main_e(r) for r in tq], "s--", ms=2.5, lw=0.8,
                             color=line.get_color())
         ax.axhline(noise, color="k", lw=0.8, ls=":", label="sensor noise")
         ax.axhline(2 * noise, color="k", lw=0.8, ls="--", label="2 x noise")
-        if any(r["controller"] == "composite_quiet_ilc" and r["stage"] == st for r in result["beyond"]):
+        if any(r["controller"] == ilc_name("composite_quiet") and r["stage"] == st for r in result["beyond"]):
             ax.plot([], [], "s--", ms=2.5, lw=0.8, color="0.4", label="learned under composite_quiet")
         ax.set(title=st, xlabel="trial (0: composite alone)", ylabel="e_rms [um]")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))      # trials are whole
@@ -591,7 +591,7 @@ def beyond_figures(result, out, save):
         ref = pick[0][1]
         settle = result["settle_samples"]
         for label, key in (("composite", (st, ref, "composite")), ("composite + ILC, last trial", (st, ref, "ilc")),
-                           ("composite_quiet + ILC, last trial", (st, ref, "composite_quiet_ilc"))):
+                           ("composite_quiet + ILC, last trial", (st, ref, ilc_name("composite_quiet")))):
             e = result["records"].get(key)
             if e is not None:
                 e = np.asarray(e)[settle:]
